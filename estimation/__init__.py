@@ -1,0 +1,1 @@
+"""estimation (see DESIGN.md for what lives here)."""

@@ -1,0 +1,132 @@
+"""Touch: per-taxel normal forces from the simulation, and the tactile signal model.
+
+Per-taxel force (Sec. IV-C.1). MuJoCo's `tactile` sensor gives the penetration depth d_j >= 0
+of the pen at each taxel of a pad's shell; the contact solver gives the pad's total contact
+normal force F. The pressure under a soft pad is taken proportional to the local depth (an
+elastic-foundation model), scaled so the taxels carry the solver's force:
+
+    f_j = F d_j / sum_k d_k        (f_j = 0 where no taxel is penetrated)
+
+so the taxels of a pad sum to its contact normal force exactly, whenever the contact is inside
+the array's footprint.
+
+Signal model (Sec. IV-C.1 and IV-C.2), every parameter from `TactileParams`, seeded:
+gain scaling (per-taxel gains), additive noise, saturation at the ADC's full scale v_max
+through the paper's curve F = a b v / (1 - b v) + c, its dead zone (forces at or below c read
+zero), dead taxels (the layout's dead zones), rounding to `quantization`, and per-pad dropout
+with zero-order hold (a dropped frame repeats the previous one). Contact detection is
+threshold based: taxels above `taxel_threshold` are active; a pad is in contact when its active
+taxels sum above `contact_threshold`; its contact position is the pressure-weighted mean of the
+active taxels' positions and its force the vector sum of their normal forces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from writing_rl.params import TactileParams
+
+
+def taxel_forces(depth: np.ndarray, pad_force: np.ndarray) -> np.ndarray:
+    """Per-taxel normal force [..., T] (N) from depths [..., T] (m) and pad forces [...] (N)."""
+    total = depth.sum(axis=-1, keepdims=True)
+    safe = np.where(total > 0.0, total, 1.0)
+    return np.where(total > 0.0, depth * (pad_force[..., None] / safe), 0.0)
+
+
+def curve_force(voltage: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
+    """The paper's taxel curve F = a b v / (1 - b v) + c (Sec. IV-C.2), in N, for v in V."""
+    bv = b * voltage
+    return a * bv / (1.0 - bv) + c
+
+
+def curve_voltage(force: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
+    """The curve's inverse: v = y / (b (1 + y)), y = (F - c) / a; forces <= c give 0 V."""
+    y = np.maximum(force - c, 0.0) / a
+    return y / (b * (1.0 + y))
+
+
+def dead_taxel_mask(params: TactileParams) -> np.ndarray:
+    """[T] bool, True where a taxel never responds (listed ones, and corners if configured)."""
+    dead = np.zeros(params.num_taxels, dtype=bool)
+    dead[list(params.dead_taxels)] = True
+    if params.dead_corner_taxels:
+        r, c = params.rows, params.cols
+        dead[[0, c - 1, (r - 1) * c, r * c - 1]] = True
+    return dead
+
+
+class TactileSignalModel:
+    """The measured taxel forces of N hands x 3 pads x T taxels, with its per-sensor state.
+
+    State: per-taxel gains (drawn once per sensor at construction and on `reset`) and the last
+    output frame (for dropout's zero-hold).
+    """
+
+    def __init__(self, params: TactileParams, num_envs: int, rng: np.random.Generator):
+        self.params = params
+        self.rng = rng
+        self.dead = dead_taxel_mask(params)
+        shape = (num_envs, 3, params.num_taxels)
+        self.gains = np.empty(shape)
+        self.held = np.zeros(shape)
+        self.saturation_force = float(
+            curve_force(np.float64(params.v_max), params.curve_a, params.curve_b, params.curve_c)
+        )
+        self.reset(slice(None))
+
+    def reset(self, ids: np.ndarray | slice) -> None:
+        p = self.params
+        shape = self.gains[ids].shape
+        self.gains[ids] = p.gain * (1.0 + p.gain_spread * self.rng.standard_normal(shape))
+        self.held[ids] = 0.0
+
+    def measure(self, force: np.ndarray) -> np.ndarray:
+        """Measured taxel forces [N, 3, T] (N) from true taxel forces [N, 3, T] (N)."""
+        p = self.params
+        f = force * self.gains
+        if p.noise_std > 0.0:
+            f = f + p.noise_std * self.rng.standard_normal(f.shape)
+        f = np.clip(f, 0.0, self.saturation_force)
+        f = np.where(f > p.curve_c, f, 0.0)
+        if p.quantization > 0.0:
+            f = np.round(f / p.quantization) * p.quantization
+        f[..., self.dead] = 0.0
+        if p.dropout_prob > 0.0:
+            dropped = self.rng.random(f.shape[:2]) < p.dropout_prob
+            f = np.where(dropped[..., None], self.held, f)
+        self.held = f
+        return f
+
+    def voltage(self, measured_force: np.ndarray) -> np.ndarray:
+        """Taxel voltages [..., T] (V) that the calibrated curve maps to `measured_force`."""
+        p = self.params
+        v = curve_voltage(measured_force, p.curve_a, p.curve_b, p.curve_c)
+        return np.minimum(v, p.v_max)
+
+
+def contact_features(
+    force: np.ndarray,
+    taxel_pos_w: np.ndarray,
+    taxel_normal_w: np.ndarray,
+    params: TactileParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pad contact detection, position and force from taxel forces.
+
+    Args:
+        force: [N, 3, T] taxel normal forces (N).
+        taxel_pos_w: [N, 3, T, 3] taxel positions, world frame (m).
+        taxel_normal_w: [N, 3, T, 3] outward taxel normals, world frame (unit).
+    Returns:
+        in_contact [N, 3] bool; position [N, 3, 3] (m, world; zeros where not in contact), the
+        pressure-weighted mean of active taxels; force [N, 3, 3] (N, world), the vector sum of
+        the active taxels' normal forces, the force each pad applies to the pen.
+    """
+    active = np.where(force > params.taxel_threshold, force, 0.0)
+    total = active.sum(axis=-1)
+    in_contact = total > params.contact_threshold
+    weight = np.where(in_contact, 1.0 / np.where(in_contact, total, 1.0), 0.0)
+    position = np.einsum("npt,nptk->npk", active, taxel_pos_w) * weight[..., None]
+    vector = np.einsum("npt,nptk->npk", active, taxel_normal_w)
+    vector = np.where(in_contact[..., None], vector, 0.0)
+    return in_contact, position, vector
