@@ -77,3 +77,20 @@ def run_grasp(sim: HandSim, ids: np.ndarray | None = None) -> GraspResult:
 def _settle(sim: HandSim, seconds: float, unstable: np.ndarray) -> None:
     for _ in range(int(round(seconds / sim.control_dt))):
         unstable |= sim.control_step(wrist=False)
+
+
+def descend(sim: HandSim, settle_time: float = 0.3, max_time: float = 3.0) -> np.ndarray:
+    """Run the compliant wrist until every simulation is in force mode, then `settle_time` more.
+
+    Returns [N] bool, True where the wrist reached force mode (the pen tip is on the paper).
+    """
+    from writing_rl.wrist import WristMode
+
+    unstable = np.zeros(sim.num_envs, dtype=bool)
+    for _ in range(int(round(max_time / sim.control_dt))):
+        if (sim.wrist.mode == WristMode.FORCE).all():
+            break
+        unstable |= sim.control_step()
+    for _ in range(int(round(settle_time / sim.control_dt))):
+        unstable |= sim.control_step()
+    return (sim.wrist.mode == WristMode.FORCE) & ~unstable

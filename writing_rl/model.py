@@ -176,8 +176,8 @@ def _add_finger(
         pos=centre,
         mass=0.005,
         rgba=[0.9, 0.6, 0.3, 1],
-        condim=4,
-        friction=[params.pen.pad_friction, 0.005, 0.0001],
+        condim=_PAD_CONDIM,
+        friction=[params.pen.pad_friction, 0.005, _PAD_ROLLING],
         solref=[hand.pad_solref_timeconst, 1.0],
         solimp=list(_PAD_SOLIMP),
         **_TOUCH_BITS,
@@ -364,6 +364,8 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
     return spec
 
 
+_PAD_CONDIM = 6
+_PAD_ROLLING = 0.002  # m: the soft pad's contact patch resists rolling (a ~2 mm lever)
 _PAD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)  # stiffer than default: less grasp creep
 _FOUND_FORCE = 1 | 2  # contact sensor data bits: found, force
 _SLOTS = 4  # contacts reported per contact sensor (reduce: largest force first)

@@ -1,0 +1,87 @@
+"""The `inhand` command: the one place that sees every package (subcommands import lazily).
+
+inhand sim-demo [--out DIR] [--params FILE]   grasp, descend, hold 0.5 N, scripted circle
+inhand bench sim [--json]                     raw physics vs the full step with touch
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from writing_rl.errors import InhandError
+
+
+def _sim_demo(args: argparse.Namespace) -> int:
+    from writing_rl.demo import DemoConfig, run_demo, write_demo
+    from writing_rl.params import load_params, save_params
+
+    params = load_params(args.params)
+    config = DemoConfig(circle_radius=args.circle_radius, circles=args.circles, seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_params(params, out / "params.json")  # the resolved parameters, before any work
+    summary = write_demo(run_demo(params, config, progress=not args.quiet), out)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {out / 'summary.json'} and {out / 'sim_demo.png'}", file=sys.stderr)
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from writing_rl.params import load_params
+
+    params = load_params(args.params)
+    if args.target == "sim":
+        from writing_rl.bench import bench_sim
+
+        result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    else:  # argparse restricts the choices
+        raise AssertionError(args.target)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:28s} {value:.6g}" if isinstance(value, float) else f"{key:28s} {value}")
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="inhand", description="A three-finger hand that writes with a pen using touch alone."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("sim-demo", help="grasp, descend, hold 0.5 N, draw a scripted circle")
+    demo.add_argument("--out", default="runs/sim-demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--params", default=None, help="JSON parameter file (default: built-in)")
+    demo.add_argument(
+        "--circle-radius", type=float, default=0.0015, help="m (default: %(default)s)"
+    )
+    demo.add_argument("--circles", type=int, default=2)
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_sim_demo)
+
+    bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
+    bench.add_argument("target", choices=["sim"])
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--params", default=None)
+    bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
+    bench.add_argument("--repeats", type=int, default=7)
+    bench.set_defaults(func=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InhandError as e:
+        print(f"inhand: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
