@@ -222,7 +222,7 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
             fov=[tactile.fov_cols_deg, tactile.fov_rows_deg],
             gamma=0.0,
         )
-        mesh.scale = [hand.pad_radius] * 3
+        mesh.scale = [hand.pad_radius + tactile.shell_offset] * 3
 
     world = spec.worldbody
     world.add_geom(

@@ -160,6 +160,10 @@ class TactileParams(_Validated):
     cols: int = _p(16, 1, 32, "")
     fov_cols_deg: float = _p(70.0, 1.0, 180.0, "deg")
     fov_rows_deg: float = _p(50.0, 1.0, 89.0, "deg")
+    shell_offset: float = _p(5e-4, 0.0, 3e-3, "m")
+    """The taxel shell sits this far outside the pad's collision sphere: load spreads through
+    the pad's 1 mm silicone layer, so a taxel feels the pen once it is this close. Without it a
+    light contact's footprint (~1.5 mm at 0.4 N) can fall between taxels (~1.2-2 mm apart)."""
     dead_taxels: tuple[int, ...] = ()
     """Taxels (array indices) that never respond: the layout's dead zones (wiring, edges)."""
     dead_corner_taxels: bool = True
