@@ -102,7 +102,8 @@ class PenParams(_Validated):
     def _check(self) -> None:
         if self.tip_radius >= self.radius:
             raise ParameterError(
-                f"pen.tip_radius = {self.tip_radius} must be smaller than pen.radius = {self.radius}"
+                f"pen.tip_radius = {self.tip_radius} must be smaller than "
+                f"pen.radius = {self.radius}"
             )
         if not self.tip_length + 0.01 <= self.grasp_height <= self.length - 0.01:
             raise ParameterError(

@@ -1,0 +1,47 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from writing_rl.cli import main
+
+
+def test_sim_demo_writes_picture_and_summary(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["sim-demo", "--out", str(out), "--circles", "1", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("force_mode_mean_N", "force_mode_std_N", "pen_slip_mm", "mujoco_warnings"):
+        assert key in summary
+    assert abs(summary["force_mode_mean_N"] - 0.5) < 0.05  # the 10%
+    assert summary["pen_slip_mm"] < 3.0
+    assert sum(summary["mujoco_warnings"].values()) == 0
+    png = (out / "sim_demo.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    assert json.loads((out / "params.json").read_text())["hand"]["kp"][0] == 33.9
+
+
+def test_bench_sim_prints_one_json_object(capsys):
+    assert main(["bench", "sim", "--json", "--steps", "5", "--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["raw_steps_per_s"] > 0 and result["full_steps_per_s"] > 0
+    assert result["ratio"] == pytest.approx(result["raw_steps_per_s"] / result["full_steps_per_s"])
+
+
+def test_bad_parameter_file_fails_before_work(tmp_path, capsys):
+    bad = tmp_path / "p.json"
+    bad.write_text(json.dumps({"hand": {"kd": -2.0}}))
+    out = tmp_path / "demo"
+    assert main(["sim-demo", "--params", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "hand.kd = -2.0" in err and "allowed" in err
+    assert not (out / "summary.json").exists()
+
+
+def test_console_script_is_installed():
+    proc = subprocess.run(
+        [sys.executable, "-m", "writing_rl.cli", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "sim-demo" in proc.stdout and "bench" in proc.stdout

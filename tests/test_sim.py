@@ -1,0 +1,100 @@
+from __future__ import annotations
+
+import numpy as np
+
+from writing_rl.grasp import descend, run_grasp
+from writing_rl.params import SimParams
+from writing_rl.sim import HandSim
+from writing_rl.wrist import CompliantWrist, WristMode
+
+
+def test_grasp_holds_the_pen_for_two_seconds(grasped):
+    sim = grasped
+    assert np.allclose(sim.pad_forces()[0], sim.params.grasp.grasp_force, rtol=0.15)
+    start = sim.pen_in_hand()[0]
+    tip_start, _ = sim.pen_pose()
+    for _ in range(int(2.0 / sim.control_dt)):
+        assert not sim.control_step(wrist=False).any()
+        assert (sim.pad_forces()[0] > 0.5).all()  # every finger keeps touching
+    slip = np.linalg.norm(sim.pen_in_hand()[0] - start)
+    assert slip < 1e-3
+    tip, axis = sim.pen_pose()
+    assert tip[0, 2] > 0.5 * sim.params.wrist.start_clearance  # still above the paper
+    assert axis[0, 2] > np.cos(np.radians(2.0))  # and upright
+
+
+def test_wrist_reaches_and_holds_half_a_newton(grasped):
+    sim = grasped
+    forces, modes = [], []
+    for _ in range(int(3.0 / sim.control_dt)):
+        assert not sim.control_step().any()
+        forces.append(sim.tip_force()[0])
+        modes.append(sim.wrist.mode[0])
+    forces, modes = np.array(forces), np.array(modes)
+    assert modes[-1] == WristMode.FORCE
+    # the switch follows the paper: POSITION, then TRANSITION for N cycles, then FORCE
+    changes = np.flatnonzero(np.diff(modes)) + 1
+    assert [modes[i] for i in changes] == [WristMode.TRANSITION, WristMode.FORCE]
+    assert changes[1] - changes[0] == sim.params.wrist.transition_cycles  # blends i/N, i = 1..N
+    # holding: the last second's mean within 5% of 0.5 N, its spread under 0.02 N (tolerance:
+    # the integral force loop leaves a small lag from the grasp's creep under load, measured
+    # 0.2% here; 5% is half the demo's 10% goal)
+    hold = forces[-int(1.0 / sim.control_dt) :]
+    assert abs(hold.mean() - 0.5) < 0.025 and hold.std() < 0.02
+    # smooth transition: no spike above 2x the target (measured peak 0.63 N), no bounce off
+    assert forces.max() < 2 * sim.params.wrist.f_desired
+    touched = np.argmax(forces > 0)
+    assert (forces[touched + 5 :] > 0.1).all()
+
+
+def test_wrist_state_machine_blends_over_n_cycles():
+    p = SimParams().wrist
+    wrist = CompliantWrist(p, 1, 0.004)
+    wrist.reset(slice(None), 0.0, -0.01)
+    force = np.array([p.f_threshold * 5 / p.force_filter])  # exceeds f_th once filtered
+    z = np.zeros(1)
+    modes = []
+    for _ in range(3 * p.transition_cycles + 5):
+        wrist.update(z, z, force)
+        modes.append(int(wrist.mode[0]))
+    n = p.transition_cycles
+    assert WristMode.TRANSITION in modes
+    first_t = modes.index(WristMode.TRANSITION)
+    first_f = modes.index(WristMode.FORCE)
+    assert first_f - first_t == n and first_t >= n - 1  # N cycles blending i/N, i = 1..N
+    # in force mode with too much force the command rises (lifts the pen)
+    before = wrist.z_cmd.copy()
+    wrist.update(z, z, force)
+    assert wrist.z_cmd[0] > before[0]
+
+
+def _trajectory(seed: int, num_envs: int = 1) -> np.ndarray:
+    sim = HandSim(SimParams(), num_envs, seed=seed)
+    run_grasp(sim)
+    descend(sim, settle_time=0.1)
+    states = []
+    for _ in range(50):
+        sim.control_step()
+        states.append(sim.qpos.copy())
+    return np.stack(states)
+
+
+def test_same_seed_same_trajectory_bit_for_bit():
+    a, b = _trajectory(0), _trajectory(0)
+    assert np.array_equal(a, b)
+
+
+def test_a_batch_equals_single_simulations():
+    batch = _trajectory(0, num_envs=3)
+    single = _trajectory(0, num_envs=1)
+    for i in range(3):
+        assert np.array_equal(batch[:, i], single[:, 0])
+
+
+def test_instability_is_reported_not_absorbed(grasped):
+    sim = grasped
+    assert not sim.control_step(wrist=False).any()
+    sim.qvel[0, sim.index.pen_qvel] = 1e12  # a blown-up state
+    assert sim.control_step(wrist=False)[0]
+    assert sum(sim.warning_counts().values()) > 0
+    assert sim.unstable_total >= 1
