@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from writing_rl.errors import ParameterError
 from writing_rl.grasp import descend, run_grasp
 from writing_rl.params import SimParams
 from writing_rl.scripted import flexion_offsets
@@ -31,8 +32,6 @@ class DemoConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from writing_rl.errors import ParameterError
-
         for name in ("circle_radius", "circle_period", "hold_time"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ParameterError(f"demo.{name} = {getattr(self, name)!r} must be >= 0")

@@ -26,13 +26,13 @@ Physics settings, and why:
   silently resets the state (only the warning counters show it).
 - timestep 2 ms (`physics.timestep`): 2 physics steps per 250 Hz control cycle, 10 per 50 Hz
   policy step. With 4 ms, MuJoCo's safety clamp (solref time constant >= 2 dt) forces the pad
-  contacts to 8 ms or softer, which on a 12 g pen lets the grasp sag and creep; at 2 ms the pads
-  are stiff enough that the pen holds still (tests/test_sim.py) at twice the cost per second.
-- elliptic friction cones with impratio 50: grasp contacts stick instead of creeping (at impratio
-  10 a pen loaded with 0.5 N at the tip creeps 0.7 mm in 4 s, at 50 0.16 mm; pyramidal
-  cones with impratio 1 let the pen slide down the pads under its own weight).
-- condim 4 at the pads (torsional friction keeps the pen from spinning about a contact normal),
-  condim 3 at the tip.
+  contacts to 8 ms or softer; measured on the 12 g pen, the pad forces then fall from 1.15 N to
+  0.8 N when the grasp lets go of the pen and the pen slides 0.6 mm, against a steady 1.36 N and
+  0.13 mm of creep in 1.8 s at 2 ms (twice the cost per simulated second).
+- condim 6 at the pads: torsional friction keeps the pen from spinning about a contact normal,
+  and rolling friction (`_PAD_ROLLING`, a ~2 mm lever) stands for the soft pad's contact patch.
+  Without it three point contacts at one height let the pen pivot freely in the grasp: a 1 mm
+  scripted move of the grasp point swung the tip 6 mm; with it, about 1 mm. Condim 3 at the tip.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from writing_rl.errors import ParameterError
 from writing_rl.params import (
     FINGER_JOINTS,
     FLEXION_JOINTS,
@@ -86,8 +87,6 @@ def grasp_pose(hand: HandParams, pen: PenParams, distal_pitch: float = 0.5) -> F
     reach = hand.base_radius - hand.pad_radius - pen.radius
     s = (reach - hand.distal_length * math.sin(distal_pitch)) / hand.proximal_length
     if not -1.0 < s < 1.0:
-        from writing_rl.errors import ParameterError
-
         raise ParameterError(
             f"the fingers cannot reach a pen of radius {pen.radius} m with hand.base_radius = "
             f"{hand.base_radius} m (reach {reach:.4f} m)"
@@ -240,30 +239,23 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
 
     grasp = grasp_pose(hand, pen)
     z_palm = palm_height(params, params.wrist.start_clearance)
-    stage = world.add_body(name="wrist_x_stage", pos=[0, 0, z_palm])
-    slide = mujoco.mjtJoint.mjJNT_SLIDE
-    for axis_name, axis, parent in (("x", [1, 0, 0], None), ("y", [0, 1, 0], None)):
-        del parent
+    # one body per slide axis (pytorch-kinematics wants the hand body as its root, below them)
+    parent = world
+    for axis_name, axis in (("x", [1, 0, 0]), ("y", [0, 1, 0]), ("z", [0, 0, 1])):
+        stage = parent.add_body(
+            name=f"wrist_{axis_name}_stage", pos=[0, 0, z_palm] if parent is world else [0, 0, 0]
+        )
         stage.add_joint(
             name=f"wrist_{axis_name}",
-            type=slide,
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
             axis=axis,
-            range=[-0.1, 0.1],
+            range=[-0.15, 0.15],
             damping=[params.wrist.servo_damping, 0.0, 0.0],
         )
         stage.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.005], mass=0.05, **_VISUAL_BITS)
-        stage.gravcomp = 1.0
-        stage = stage.add_body(name=f"wrist_{'y' if axis_name == 'x' else 'z'}_stage")
-    stage.add_joint(
-        name="wrist_z",
-        type=slide,
-        axis=[0, 0, 1],
-        range=[-0.15, 0.15],
-        damping=[params.wrist.servo_damping, 0.0, 0.0],
-    )
-    stage.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.005], mass=0.05, **_VISUAL_BITS)
-    stage.gravcomp = 1.0
-    palm = stage.add_body(name="hand")
+        stage.gravcomp = 1.0  # the arm carries the hand's weight
+        parent = stage
+    palm = parent.add_body(name="hand")
     palm.gravcomp = 1.0
     palm.add_geom(
         type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -350,7 +342,7 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
             objname=f"{name}_pad",
             reftype=mujoco.mjtObj.mjOBJ_BODY,
             refname="pen",
-            intprm=[_FOUND_FORCE, 2, _SLOTS],
+            intprm=[_FOUND_FORCE, 2, CONTACT_SLOTS],
         )
     spec.add_sensor(
         name="tip_contact",
@@ -359,7 +351,7 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
         objname="paper",
         reftype=mujoco.mjtObj.mjOBJ_BODY,
         refname="pen",
-        intprm=[_FOUND_FORCE, 2, _SLOTS],
+        intprm=[_FOUND_FORCE, 2, CONTACT_SLOTS],
     )
     return spec
 
@@ -368,7 +360,7 @@ _PAD_CONDIM = 6
 _PAD_ROLLING = 0.002  # m: the soft pad's contact patch resists rolling (a ~2 mm lever)
 _PAD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)  # stiffer than default: less grasp creep
 _FOUND_FORCE = 1 | 2  # contact sensor data bits: found, force
-_SLOTS = 4  # contacts reported per contact sensor (reduce: largest force first)
+CONTACT_SLOTS = 4  # contacts reported per contact sensor (reduce: largest force first)
 CONTACT_SLOT_SIZE = 4  # found + force(3)
 
 

@@ -2,8 +2,8 @@
 
 Every physical number of the hand, pen, paper, touch and wrist lives here once, with its unit
 and its allowed range as field metadata. Validation is generic (`__post_init__` walks the
-fields), so a range is written exactly once; the same table is what domain randomization and
-calibration read (`parameter_table`).
+fields), so a range is written exactly once (domain randomization and calibration are to read
+the same fields, issues 3 and 6).
 
 Units are SI (m, kg, s, N, rad) unless a name says otherwise (`_deg`, `_hz`).
 A parameter file is JSON with the same nesting as `SimParams`, e.g.::

@@ -17,7 +17,14 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from writing_rl.model import CONTACT_SLOT_SIZE, ModelIndex, make_model, palm_height
+from writing_rl.model import (
+    CONTACT_SLOT_SIZE,
+    CONTACT_SLOTS,
+    ModelIndex,
+    grasp_pose,
+    make_model,
+    palm_height,
+)
 from writing_rl.params import SimParams
 from writing_rl.tactile import TactileSignalModel, taxel_forces
 from writing_rl.wrist import CompliantWrist
@@ -33,10 +40,8 @@ def ground_truth_tip_force(sim: HandSim) -> np.ndarray:
 
 def _contact_normal_sum(sensordata: np.ndarray, adr: int) -> np.ndarray:
     """Sum of the normal components of a contact sensor's slots ([N] N)."""
-    from writing_rl.model import _SLOTS
-
-    block = sensordata[:, adr : adr + _SLOTS * CONTACT_SLOT_SIZE].reshape(
-        -1, _SLOTS, CONTACT_SLOT_SIZE
+    block = sensordata[:, adr : adr + CONTACT_SLOTS * CONTACT_SLOT_SIZE].reshape(
+        -1, CONTACT_SLOTS, CONTACT_SLOT_SIZE
     )
     return np.abs(block[:, :, 1]).sum(axis=1)
 
@@ -105,8 +110,6 @@ class HandSim:
         The spread joints sit at the grasp spread, the flexion joints at `open_angle` (rad) less
         than the nominal grasp, the pen tip `wrist.start_clearance` above the paper.
         """
-        from writing_rl.model import grasp_pose
-
         ids = self._ids(ids)
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         idx, p = self.index, self.params
