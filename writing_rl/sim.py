@@ -23,7 +23,6 @@ from writing_rl.model import (
     ModelIndex,
     grasp_pose,
     make_model,
-    palm_height,
 )
 from writing_rl.params import SimParams
 from writing_rl.tactile import TactileSignalModel, taxel_forces
@@ -138,9 +137,6 @@ class HandSim:
     def z_touch(self) -> float:
         """The wrist z coordinate (m) at which the pen tip reaches the paper, nominally."""
         return -self.params.wrist.start_clearance
-
-    def palm_start_height(self) -> float:
-        return palm_height(self.params, self.params.wrist.start_clearance)
 
     def _warning_counts(self) -> np.ndarray:
         return self.batch.warning[:, :, 1].astype(np.int64).sum(axis=1)
