@@ -23,6 +23,7 @@ from writing_rl.model import (
     ModelIndex,
     grasp_pose,
     make_model,
+    taxel_frames_body,
 )
 from writing_rl.params import SimParams
 from writing_rl.tactile import TactileSignalModel, taxel_forces
@@ -72,7 +73,6 @@ class HandSim:
         self.xquat = b.bind("xquat")
         self.xmat = b.bind("xmat")
         self.geom_xpos = b.bind("geom_xpos")
-        self.geom_xmat = b.bind("geom_xmat")
         self.rng = np.random.default_rng(seed)
         self.tactile = TactileSignalModel(params.tactile, num_envs, self.rng)
         self.force_source = force_source
@@ -81,21 +81,9 @@ class HandSim:
         self.wrist = CompliantWrist(params.wrist, num_envs, self.control_dt)
         self._warnings_seen = np.zeros(num_envs, dtype=np.int64)
         idx = self.index
-        self._taxel_vert = np.stack(
-            [
-                self.model.mesh_vert[s : s + idx.num_taxels].astype(np.float64)
-                for s in idx.taxel_mesh_vert
-            ]
-        )  # [3, T, 3] in each taxel geom's (mesh) frame
-        centre_in_mesh = []
-        for f in range(3):
-            # the pad centre in the taxel geom's frame: R^T (pad_pos - geom_pos), same body
-            rot = np.zeros(9)
-            mujoco.mju_quat2Mat(rot, self.model.geom_quat[idx.taxel_geom[f]])
-            d = self.model.geom_pos[idx.pad_geom[f]] - self.model.geom_pos[idx.taxel_geom[f]]
-            centre_in_mesh.append(rot.reshape(3, 3).T @ d)
-        n = self._taxel_vert - np.stack(centre_in_mesh)[:, None, :]
-        self._taxel_normal = n / np.linalg.norm(n, axis=-1, keepdims=True)
+        # the taxel layout in each distal link's frame, [3, T, 3] each (one source: the model)
+        self._taxel_pos_body, self._taxel_normal_body = taxel_frames_body(self.model, idx)
+        self._distal_body = self.model.geom_bodyid[idx.taxel_geom]  # [3]
         self.unstable_total = 0
 
     # --- state -----------------------------------------------------------------------------
@@ -189,11 +177,11 @@ class HandSim:
 
     def taxel_frames_w(self) -> tuple[np.ndarray, np.ndarray]:
         """Taxel positions [N, 3, T, 3] (m) and outward normals [N, 3, T, 3], world frame."""
-        g = self.index.taxel_geom
-        pos = self.geom_xpos[:, g]  # [N, 3, 3]
-        rot = self.geom_xmat[:, g].reshape(-1, 3, 3, 3)  # [N, F, 3, 3]
-        p = np.einsum("nfij,ftj->nfti", rot, self._taxel_vert) + pos[:, :, None, :]
-        n = np.einsum("nfij,ftj->nfti", rot, self._taxel_normal)
+        b = self._distal_body
+        pos = self.xpos[:, b]  # [N, 3, 3]
+        rot = self.xmat[:, b].reshape(-1, 3, 3, 3)  # [N, F, 3, 3]
+        p = np.einsum("nfij,ftj->nfti", rot, self._taxel_pos_body) + pos[:, :, None, :]
+        n = np.einsum("nfij,ftj->nfti", rot, self._taxel_normal_body)
         return p, n
 
     def pen_pose(self) -> tuple[np.ndarray, np.ndarray]:
