@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from writing_rl.errors import ParameterError
-from writing_rl.strokes import DEFAULT_SPEED, SHAPES, make_stroke, sample_stroke
+from writing_rl.strokes import (
+    DEFAULT_SPEED,
+    DIGITS,
+    SHAPES,
+    make_stroke,
+    sample_stroke,
+    text_stroke,
+)
 
 TABLE_I = {  # m; the line's 0.004 m is read as a misprint of 0.040 m (see writing_rl.strokes)
     "circle_small": 0.094,
@@ -20,7 +27,9 @@ TABLE_I = {  # m; the line's 0.004 m is read as a misprint of 0.040 m (see writi
 def test_stroke_has_the_stated_perimeter_and_is_continuous(name):
     stroke = make_stroke(name)
     assert stroke.length == pytest.approx(TABLE_I[name], rel=0.01)
-    pos, vel = sample_stroke(stroke)
+    traj = sample_stroke(stroke)
+    pos, vel = traj.pos, traj.vel
+    assert traj.pen_down.all()  # one path: never lifted
     # the sampled path (50 Hz) also has the perimeter, to 1%
     assert np.linalg.norm(np.diff(pos, axis=0), axis=1).sum() == pytest.approx(
         TABLE_I[name], rel=0.01
@@ -38,7 +47,7 @@ def test_stroke_has_the_stated_perimeter_and_is_continuous(name):
 
 
 def test_default_speed_draws_the_small_circle_in_140_steps():
-    pos, _ = sample_stroke(make_stroke("circle_small"))
+    pos = sample_stroke(make_stroke("circle_small")).pos
     assert len(pos) == 141  # 140 steps and the end point
     np.testing.assert_allclose(pos[-1], pos[0], atol=1e-9)  # a closed circle
 
@@ -55,3 +64,48 @@ def test_plot_of_every_stroke(tmp_path):
 
     plot_strokes(tmp_path / "strokes.png")
     assert (tmp_path / "strokes.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("name", DIGITS)
+def test_digits_are_continuous_targets_with_pen_lifts_inside_the_reach(name):
+    stroke = make_stroke(name)
+    traj = sample_stroke(stroke)
+    step = DEFAULT_SPEED / 50.0
+    assert np.linalg.norm(np.diff(traj.pos, axis=0), axis=1).max() <= step * (1 + 1e-9)
+    np.testing.assert_allclose(traj.pos[0], 0.0)  # starts where the pen is
+    assert np.abs(traj.pos).max() <= 0.020 + 1e-9  # centred, inside a 40 mm box
+    # the pen-down samples retrace the paths: their length is the drawn length, to 3% (chords
+    # of 0.67 mm cut the glyphs' sharp corners, as they would for any 50 Hz target)
+    down = traj.pen_down
+    both = down[:-1] & down[1:]
+    drawn = np.linalg.norm(np.diff(traj.pos, axis=0), axis=1)[both].sum()
+    assert drawn == pytest.approx(stroke.length, rel=0.03)
+    lifts = np.count_nonzero(np.diff(down.astype(int)) == 1)  # up -> down transitions
+    assert lifts == len(stroke.paths)  # the first path is reached pen-up from the centre
+    # at rest while lifting and lowering
+    assert np.all(traj.vel[~down][:5] == 0.0)
+
+
+def test_text_is_in_reading_order_and_fits_the_reach():
+    stroke = text_stroke("hi 42")
+    starts = [p[:, 0].min() for p in stroke.paths]
+    # glyph by glyph, left to right: each path starts right of the previous glyph's left edge
+    lefts = np.maximum.accumulate(starts)
+    assert np.all(np.diff(lefts) >= 0)
+    assert starts[0] == pytest.approx(np.concatenate(stroke.paths)[:, 0].min())
+    assert stroke.paths[-1][:, 0].max() == pytest.approx(np.concatenate(stroke.paths)[:, 0].max())
+    pts = np.concatenate(stroke.paths)
+    assert (pts.max(axis=0) - pts.min(axis=0)).max() <= 0.040 + 1e-9
+    assert make_stroke("text:hi 42").length == pytest.approx(stroke.length)
+    # a short word keeps the 15 mm cap height; a long sentence is scaled down to fit
+    h = text_stroke("H")
+    assert np.ptp(np.concatenate(h.paths)[:, 1]) == pytest.approx(0.015)
+    long = np.concatenate(text_stroke("the quick brown fox").paths)
+    assert np.ptp(long[:, 0]) == pytest.approx(0.040)
+
+
+def test_bad_text_is_an_error():
+    with pytest.raises(ParameterError, match="nothing to write"):
+        text_stroke("   ")
+    with pytest.raises(ParameterError, match="unknown Hershey font"):
+        text_stroke("a", font="comic")

@@ -6,6 +6,7 @@ import pytest
 
 from writing_rl.model import grasp_pose
 from writing_rl.params import TactileParams
+from writing_rl.rng import EnvRandom
 from writing_rl.sim import HandSim
 from writing_rl.tactile import (
     TactileSignalModel,
@@ -110,7 +111,7 @@ def test_voltage_curve_inverts_and_has_a_dead_zone():
 def _signal(**kw) -> TactileSignalModel:
     base = dict(noise_std=0.0, dropout_prob=0.0, quantization=0.0, gain_spread=0.0)
     base.update(kw)
-    return TactileSignalModel(TactileParams(**base), 2, np.random.default_rng(0))
+    return TactileSignalModel(TactileParams(**base), 2, EnvRandom.from_seed(0, 2))
 
 
 def test_signal_model_dead_taxels_quantization_and_saturation():
@@ -138,9 +139,9 @@ def test_signal_model_dropout_holds_the_previous_frame():
 def test_signal_model_is_seeded():
     p = TactileParams(gain_spread=0.1)
     force = np.full((2, 3, 128), 0.5)
-    a = TactileSignalModel(p, 2, np.random.default_rng(3)).measure(force)
-    b = TactileSignalModel(p, 2, np.random.default_rng(3)).measure(force)
-    c = TactileSignalModel(p, 2, np.random.default_rng(4)).measure(force)
+    a = TactileSignalModel(p, 2, EnvRandom.from_seed(3, 2)).measure(force)
+    b = TactileSignalModel(p, 2, EnvRandom.from_seed(3, 2)).measure(force)
+    c = TactileSignalModel(p, 2, EnvRandom.from_seed(4, 2)).measure(force)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
 

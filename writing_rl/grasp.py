@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from writing_rl.model import grasp_pose
 from writing_rl.sim import HandSim
 
 
@@ -38,11 +37,8 @@ def run_grasp(sim: HandSim, ids: np.ndarray | None = None) -> GraspResult:
     idx = sim.index
     dq_max = p.close_speed * sim.control_dt
     unstable = np.zeros(sim.num_envs, dtype=bool)
-    g = grasp_pose(sim.params.hand, sim.params.pen)
     q_open = sim.finger_targets()
-    q_touch = q_open.copy()
-    q_touch[:, idx.flexion[0::2]] = g.q_mcp
-    q_touch[:, idx.flexion[1::2]] = g.q_pip
+    q_touch = sim.contact_q()
     ramp = max(1, int(np.ceil(np.abs(q_touch - q_open).max() / dq_max)))
     for k in range(1, ramp + 1):
         sim.set_finger_targets(q_open + (q_touch - q_open) * (k / ramp), ids)

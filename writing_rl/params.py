@@ -44,9 +44,23 @@ SPREAD_JOINTS = ("f2_spread", "f3_spread")
 WRIST_JOINTS = ("wrist_x", "wrist_y", "wrist_z")
 
 
-def _p(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "") -> Any:
-    """A dataclass field with its allowed closed range [lo, hi] and unit as metadata."""
-    return field(default=default, metadata={"range": (lo, hi), "unit": unit})
+def _p(
+    default: Any,
+    lo: float | None = None,
+    hi: float | None = None,
+    unit: str = "",
+    randomize: float = 0.0,
+) -> Any:
+    """A dataclass field with its allowed closed range [lo, hi] and unit as metadata.
+
+    `randomize` > 0 makes it a domain-randomized parameter (Sec. IV-C.3): each episode's value
+    is drawn uniformly within +-randomize (relative) of the configured value, so the range
+    centres on whatever the parameter file (e.g. a calibration) sets; see
+    `writing_rl.randomization`.
+    """
+    return field(
+        default=default, metadata={"range": (lo, hi), "unit": unit, "randomize": randomize}
+    )
 
 
 def _check_value(path: str, value: Any, lo: float | None, hi: float | None, unit: str) -> None:
@@ -89,14 +103,14 @@ class PenParams(_Validated):
     """
 
     _section = "pen"
-    radius: float = _p(0.004, 1e-3, 0.015, "m")
-    length: float = _p(0.14, 0.05, 0.30, "m")
-    mass: float = _p(0.012, 1e-3, 0.2, "kg")
+    radius: float = _p(0.004, 1e-3, 0.015, "m", randomize=0.15)
+    length: float = _p(0.14, 0.05, 0.30, "m", randomize=0.15)
+    mass: float = _p(0.012, 1e-3, 0.2, "kg", randomize=0.4)
     tip_radius: float = _p(0.0012, 2e-4, 0.005, "m")
     tip_length: float = _p(0.012, 1e-3, 0.05, "m")
-    pad_friction: float = _p(1.0, 0.05, 3.0, "")
-    tip_friction: float = _p(0.3, 0.0, 3.0, "")
-    grasp_height: float = _p(0.06, 0.02, 0.25, "m")
+    pad_friction: float = _p(1.0, 0.05, 3.0, "", randomize=0.25)
+    tip_friction: float = _p(0.3, 0.0, 3.0, "", randomize=0.5)
+    grasp_height: float = _p(0.06, 0.02, 0.25, "m", randomize=0.15)
     """Distance from the tip point up the pen axis to the grasp (fingertip contact) height."""
 
     def _check(self) -> None:
@@ -122,8 +136,8 @@ class HandParams(_Validated):
     """
 
     _section = "hand"
-    kp: tuple[float, ...] = _p((33.90,) * 8, 1e-3, 1e4, "N m/rad")
-    kd: tuple[float, ...] = _p((2.63,) * 8, 1e-4, 1e3, "N m s/rad")
+    kp: tuple[float, ...] = _p((33.90,) * 8, 1e-3, 1e4, "N m/rad", randomize=0.1)
+    kd: tuple[float, ...] = _p((2.63,) * 8, 1e-4, 1e3, "N m s/rad", randomize=0.1)
     armature: float = _p(1e-4, 0.0, 1.0, "kg m^2")
     torque_limit: float = _p(2.0, 0.01, 100.0, "N m")
     base_radius: float = _p(0.040, 0.01, 0.1, "m")

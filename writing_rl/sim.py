@@ -6,12 +6,24 @@ substeps), runs the wrist's compliant controller on the resulting tip force, and
 warning counters: a simulation whose counters rose is reported as unstable (never silently
 absorbed); the caller decides to reset it.
 
+`policy_step` is the fast path the environment uses: one 50 Hz policy step (5 control cycles,
+the wrist updated every cycle) with MuJoCo's sensors computed only on the last substep (they
+cost ~40% of a step: the tactile shells), so sensor readouts and derived fields describe the
+state one substep (2 ms) before the step's end, as after any `mj_step`. The wrist's force input
+is then read once per policy step and held for its five cycles, as an estimator running at the
+policy rate would give it.
+
+Simulations may run different models (`variants`: one `SimParams` per simulation, compiled
+from the same spec, e.g. domain randomization); `snapshot`/`restore` copy whole simulation
+states between rows, so a grasped state computed once can start many episodes.
+
 Shapes: N simulations; fingers F = 3; taxels T = 128. Frames: `_w` world.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import copy
+from collections.abc import Callable, Sequence
 
 import mujoco
 import mujoco.batch
@@ -26,6 +38,7 @@ from writing_rl.model import (
     taxel_frames_body,
 )
 from writing_rl.params import SimParams
+from writing_rl.rng import EnvRandom
 from writing_rl.tactile import TactileSignalModel, taxel_forces
 from writing_rl.wrist import CompliantWrist
 
@@ -46,6 +59,26 @@ def _contact_normal_sum(sensordata: np.ndarray, adr: int) -> np.ndarray:
     return np.abs(block[:, :, 1]).sum(axis=1)
 
 
+STATE_FIELDS = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "eq_active")
+"""The MjData fields that make up a simulation's whole state here (no mocap, plugins, user)."""
+
+
+def open_hand_q(params: SimParams, open_angle: float) -> np.ndarray:
+    """Finger joint angles [8] (rad): grasp spread, flexion `open_angle` short of contact."""
+    g = grasp_pose(params.hand, params.pen)
+    q = np.empty(8)
+    q[[2, 5]] = np.radians(params.hand.grasp_spread_deg)
+    q[[0, 3, 6]] = g.q_mcp - open_angle
+    q[[1, 4, 7]] = g.q_pip - open_angle
+    return q
+
+
+def _without_sensors(model: mujoco.MjModel) -> mujoco.MjModel:
+    quiet = copy.copy(model)
+    quiet.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    return quiet
+
+
 class HandSim:
     """The batched simulator. Construct, `reset`, then `control_step` repeatedly."""
 
@@ -54,15 +87,22 @@ class HandSim:
         params: SimParams,
         num_envs: int = 1,
         *,
-        seed: int = 0,
+        seed: int | Sequence[int] = 0,
         nthread: int = 1,
         force_source: ForceSource = ground_truth_tip_force,
+        variants: Sequence[SimParams] | None = None,
     ):
+        """`params` sets the batch's model, its touch and wrist; `variants` (one per
+        simulation) gives each simulation its own model. `seed`: an int (simulation i draws
+        from seed + i) or one seed per simulation."""
         self.params = params
         self.num_envs = num_envs
         self.model = make_model(params)
         self.index = ModelIndex.of(self.model)
         self.batch = mujoco.batch.Batch(self.model, num_envs, nthread)
+        seeds = [seed + i for i in range(num_envs)] if isinstance(seed, int) else list(seed)
+        if len(seeds) != num_envs:
+            raise ValueError(f"{len(seeds)} seeds for {num_envs} simulations")
         b = self.batch
         self.qpos = b.bind("qpos")
         self.qvel = b.bind("qvel")
@@ -73,7 +113,7 @@ class HandSim:
         self.xquat = b.bind("xquat")
         self.xmat = b.bind("xmat")
         self.geom_xpos = b.bind("geom_xpos")
-        self.rng = np.random.default_rng(seed)
+        self.rng = EnvRandom(seeds)
         self.tactile = TactileSignalModel(params.tactile, num_envs, self.rng)
         self.force_source = force_source
         physics = params.physics
@@ -85,6 +125,31 @@ class HandSim:
         self._taxel_pos_body, self._taxel_normal_body = taxel_frames_body(self.model, idx)
         self._distal_body = self.model.geom_bodyid[idx.taxel_geom]  # [3]
         self.unstable_total = 0
+        self.variant_params: list[SimParams] = [params] * num_envs
+        self._models: list[mujoco.MjModel] = [self.model] * num_envs
+        self._quiet: list[mujoco.MjModel] = [_without_sensors(self.model)] * num_envs
+        self._open_q = np.tile(open_hand_q(params, 0.0), (num_envs, 1))  # + open angle
+        if variants is not None:
+            if len(variants) != num_envs:
+                raise ValueError(f"{len(variants)} variants for {num_envs} simulations")
+            models = [make_model(v) for v in variants]
+            self.assign_models(
+                np.arange(num_envs), models, [_without_sensors(m) for m in models], variants
+            )
+
+    def assign_models(
+        self,
+        ids: np.ndarray,
+        models: Sequence[mujoco.MjModel],
+        quiet_models: Sequence[mujoco.MjModel],
+        variants: Sequence[SimParams],
+    ) -> None:
+        """Run simulations `ids` on `models` (and their sensor-less twins `quiet_models`,
+        used inside `policy_step`), compiled from `variants`. Takes effect at the next call."""
+        for i, m, q, v in zip(ids, models, quiet_models, variants, strict=True):
+            self._models[i], self._quiet[i], self.variant_params[i] = m, q, v
+            self._open_q[i] = open_hand_q(v, 0.0)
+        self.batch.set_models(self._models)
 
     # --- state -----------------------------------------------------------------------------
 
@@ -100,11 +165,8 @@ class HandSim:
         ids = self._ids(ids)
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         idx, p = self.index, self.params
-        g = grasp_pose(p.hand, p.pen)
-        q = np.zeros(8)
-        q[idx.spread] = np.radians(p.hand.grasp_spread_deg)
-        q[idx.flexion[0::2]] = g.q_mcp - open_angle
-        q[idx.flexion[1::2]] = g.q_pip - open_angle
+        q = self._open_q[ids].copy()
+        q[:, idx.flexion] -= open_angle
         rows = self.qpos[ids]
         rows[:, idx.finger_qpos] = q
         rows[:, idx.wrist_qpos] = 0.0
@@ -120,6 +182,32 @@ class HandSim:
         self._warnings_seen[ids] = self._warning_counts()[ids]
         self.tactile.reset(ids)
         self.wrist.reset(ids, 0.0, self.z_touch - p.wrist.target_depth)
+
+    def contact_q(self, ids: np.ndarray | None = None) -> np.ndarray:
+        """Each simulation's nominal contact pose [n, 8] (rad): pads tangent to the pen."""
+        return self._open_q[self._ids(ids)].copy()
+
+    def snapshot(self, ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Copies of the simulations' whole states and wrist states, by field, [n, ...]."""
+        ids = self._ids(ids)
+        snap = {f: self.batch.bind(f)[ids].copy() for f in STATE_FIELDS}
+        snap.update({f"wrist.{k}": v for k, v in self.wrist.state(ids).items()})
+        return snap
+
+    def restore(self, ids: np.ndarray, snap: dict[str, np.ndarray], rows: np.ndarray) -> None:
+        """Set simulations `ids` to rows `rows` of `snap` (from `snapshot`) and recompute.
+
+        The tactile model's state (gains, held frame) is reset, from each simulation's stream.
+        """
+        ids = np.asarray(ids, dtype=np.int64)
+        for f in STATE_FIELDS:
+            self.batch.bind(f)[ids] = snap[f][rows]
+        self.wrist.set_state(
+            ids, {k.removeprefix("wrist."): v[rows] for k, v in snap.items() if k[:6] == "wrist."}
+        )
+        self.batch.forward(ids)
+        self._warnings_seen[ids] = self._warning_counts()[ids]
+        self.tactile.reset(ids)
 
     @property
     def z_touch(self) -> float:
@@ -137,7 +225,6 @@ class HandSim:
         counts = self._warning_counts()
         unstable = counts > self._warnings_seen
         self._warnings_seen = counts
-        self.unstable_total += int(unstable.sum())
         return unstable
 
     def control_step(self, wrist: bool = True) -> np.ndarray:
@@ -146,11 +233,38 @@ class HandSim:
         Returns [N] bool, True where MuJoCo's warning counters rose in this cycle.
         """
         unstable = self.physics_step(self.params.physics.substeps_per_control)
+        self.unstable_total += int(unstable.sum())
         if wrist:
             idx = self.index
             z = self.qpos[:, idx.wrist_qpos[2]]
             zdot = self.qvel[:, idx.wrist_qvel[2]]
             self.ctrl[:, idx.wrist_ctrl[2]] = self.wrist.update(z, zdot, self.force_source(self))
+        return unstable
+
+    def policy_step(self) -> np.ndarray:
+        """One policy step (`physics.controls_per_policy` control cycles), sensors on its last
+        substep only; the wrist updates every cycle on the force read at the step's start.
+
+        Returns [N] bool, True where MuJoCo's warning counters rose during the step.
+        """
+        phys = self.params.physics
+        idx = self.index
+        f_ext = self.force_source(self)
+        unstable = np.zeros(self.num_envs, dtype=bool)
+        self.batch.set_models(self._quiet)
+        for cycle in range(phys.controls_per_policy):
+            last = cycle == phys.controls_per_policy - 1
+            if last:
+                if phys.substeps_per_control > 1:
+                    unstable |= self.physics_step(phys.substeps_per_control - 1)
+                self.batch.set_models(self._models)
+                unstable |= self.physics_step(1)
+            else:
+                unstable |= self.physics_step(phys.substeps_per_control)
+            z = self.qpos[:, idx.wrist_qpos[2]]
+            zdot = self.qvel[:, idx.wrist_qvel[2]]
+            self.ctrl[:, idx.wrist_ctrl[2]] = self.wrist.update(z, zdot, f_ext)
+        self.unstable_total += int(unstable.sum())
         return unstable
 
     # --- readouts --------------------------------------------------------------------------

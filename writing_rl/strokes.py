@@ -1,8 +1,11 @@
-"""Target strokes: the paper's trained shapes as paths on the paper, sampled in time.
+"""Target strokes: the paper's trained shapes, the digits and any text, sampled in time.
 
-A `Stroke` is a polyline in the paper plane (m, relative to where the pen tip starts) with the
-arc length it is scaled to. `sample_stroke` walks it at constant speed and gives the target
-position and velocity at the policy rate (Sec. IV-B.1: x_tg, v_tg).
+A `Stroke` is one or more pen-down polylines ("paths") in the paper plane (m, relative to
+where the pen tip starts). `sample_stroke` walks it at constant speed and gives a
+`Trajectory`: the target position and velocity at the policy rate (Sec. IV-B.1: x_tg, v_tg)
+and whether the pen should be on the paper. Between paths the pen lifts: the target holds
+for `lift_time`, travels straight to the next path's start at the same speed, and holds for
+`lower_time` while the wrist brings the pen down again.
 
 Perimeters are Table I's: small circle 0.094 m, big circle 0.126 m, heart 0.093 m, figure-eight
 0.122 m, spiral 0.631 m. The table prints 0.004 m for the straight line; that looks like a
@@ -10,10 +13,14 @@ misprint: a 4 mm line would be a dot in Fig. 5(a) and its reported y error (1.72
 43% of its length. We use 0.040 m, a line across the ~5 cm range where tracking stays good
 (Sec. V-A).
 
+Digits "0"-"9" and arbitrary text (`text_stroke`) come from the Hershey single-line fonts
+(`hershey-fonts`), scaled to a glyph height (default 15 mm) and, if needed, further down so the
+whole string fits in `max_extent` (default 40 mm: Sec. V-A reports tracking degrading past about
+5 cm), centred on the start point; their trajectories begin with a pen-up move to the first
+path.
+
 The default speed draws the small circle in 140 policy steps at 50 Hz (2.8 s), as the paper's
 ablation does (Sec. V-B.1): 0.094 m / 2.8 s = 0.0336 m/s.
-
-Digits and text (hershey-fonts) are still to come (issue 3).
 """
 
 from __future__ import annotations
@@ -30,24 +37,48 @@ DEFAULT_SPEED = 0.094 / (140 / 50.0)  # m/s: the small circle in 140 steps at 50
 _DENSE = 4001  # points of a shape's defining polyline
 
 
+def _path_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
 @dataclass(frozen=True)
 class Stroke:
-    """A path of `points` [M, 2] (m, paper frame, starting at the origin) and its length (m)."""
+    """Pen-down `paths`, each [M_i, 2] (m, paper frame), drawn in order with lifts between."""
 
     name: str
-    points: np.ndarray
+    paths: tuple[np.ndarray, ...]
 
     @property
     def length(self) -> float:
-        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+        """The drawn (pen-down) length (m)."""
+        return sum(_path_length(p) for p in self.paths)
+
+    @property
+    def points(self) -> np.ndarray:
+        """All paths' points in drawing order [M, 2] (m)."""
+        return np.concatenate(self.paths)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A stroke sampled at `rate_hz`: target position [T, 2] (m), velocity [T, 2] (m/s),
+    pen down [T] (bool; False while lifted between paths)."""
+
+    name: str
+    pos: np.ndarray
+    vel: np.ndarray
+    pen_down: np.ndarray
+    rate_hz: float
+
+    def __len__(self) -> int:
+        return len(self.pos)
 
 
 def _scaled(name: str, curve: Callable[[np.ndarray], np.ndarray], t_end: float, length: float):
     t = np.linspace(0.0, t_end, _DENSE)
     pts = curve(t)
     pts = pts - pts[0]
-    raw = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
-    return Stroke(name, pts * (length / raw))
+    return Stroke(name, (pts * (length / _path_length(pts)),))
 
 
 def _circle(t: np.ndarray) -> np.ndarray:
@@ -86,49 +117,153 @@ SHAPES: dict[str, Callable[[], Stroke]] = {
 """The trained shapes of Table I / Fig. 5(a), by name."""
 
 
+DIGITS = tuple(str(d) for d in range(10))
+"""The digits of Fig. 5(b), written with the Hershey font `futural` (never trained on)."""
+
+TEXT_PREFIX = "text:"
+
+
 def make_stroke(name: str) -> Stroke:
-    try:
+    """A built-in shape (`SHAPES`), a digit "0"-"9", or `text:<any string>`."""
+    if name in SHAPES:
         return SHAPES[name]()
-    except KeyError:
-        raise ParameterError(f"unknown stroke {name!r}: expected one of {sorted(SHAPES)}") from None
+    if name in DIGITS:
+        return text_stroke(name, name=name)
+    if name.startswith(TEXT_PREFIX):
+        return text_stroke(name[len(TEXT_PREFIX) :])
+    raise ParameterError(
+        f"unknown stroke {name!r}: expected one of {sorted(SHAPES)}, a digit 0-9, "
+        f"or '{TEXT_PREFIX}<text>'"
+    )
+
+
+def text_stroke(
+    text: str,
+    *,
+    font: str = "futural",
+    height: float = 0.015,
+    max_extent: float = 0.040,
+    name: str | None = None,
+) -> Stroke:
+    """`text` in a Hershey single-line font: cap height `height` (m), scaled down further if
+    the string's bounding box exceeds `max_extent` (m) either way, centred on the origin.
+    Paths are in reading order (glyph by glyph, left to right)."""
+    from HersheyFonts import HersheyFonts
+
+    if not text.strip():
+        raise ParameterError(f"text stroke {text!r} has nothing to write")
+    fonts = HersheyFonts()
+    if font not in fonts.default_font_names:
+        raise ParameterError(
+            f"unknown Hershey font {font!r}: expected one of {sorted(fonts.default_font_names)}"
+        )
+    fonts.load_default_font(font)
+    cap = [pt for line in fonts.strokes_for_text("H") for pt in line]
+    cap_height = max(p[1] for p in cap) - min(p[1] for p in cap)
+    paths = []
+    for line in fonts.strokes_for_text(text):
+        pts = np.array(line, dtype=float) * [1.0, -1.0]  # the font's y axis points down
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 0])
+        if keep.sum() >= 2:
+            paths.append(pts[keep])
+    if not paths:
+        raise ParameterError(f"text stroke {text!r}: the font {font!r} has no strokes for it")
+    allpts = np.concatenate(paths)
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    scale = height / cap_height
+    scale = min(scale, max_extent / max(float((hi - lo).max()), 1e-12))
+    centre = 0.5 * (lo + hi)
+    return Stroke(name or f"{TEXT_PREFIX}{text}", tuple((p - centre) * scale for p in paths))
+
+
+def _walk(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points every `step` (m) of arc length along a polyline, its end included, and the unit
+    tangents there ([K, 2] each)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s_knots = np.concatenate([[0.0], np.cumsum(seg)])
+    total = s_knots[-1]
+    n = int(math.ceil(total / step - 1e-9)) + 1
+    s = np.minimum(np.arange(n) * step, total)
+    pos = np.stack([np.interp(s, s_knots, points[:, i]) for i in range(2)], axis=1)
+    k = np.clip(np.searchsorted(s_knots, s, side="right") - 1, 0, len(seg) - 1)
+    tangent = np.diff(points, axis=0)[k] / np.maximum(seg[k], 1e-12)[:, None]
+    return pos, tangent
 
 
 def sample_stroke(
-    stroke: Stroke, speed: float = DEFAULT_SPEED, rate_hz: float = 50.0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Target position [T, 2] (m) and velocity [T, 2] (m/s) at `rate_hz`, constant speed.
+    stroke: Stroke,
+    speed: float = DEFAULT_SPEED,
+    rate_hz: float = 50.0,
+    *,
+    lift_time: float = 0.3,
+    lower_time: float = 0.6,
+) -> Trajectory:
+    """The stroke at constant `speed` (m/s), sampled at `rate_hz`.
 
-    Sample k is the point at arc length min(k dt speed, length); T covers the whole stroke
-    (the last sample is its end). Velocity is the path tangent times the speed (0 at the end).
+    Pen-down samples lie every speed/rate_hz of arc length along each path, its end included
+    (velocity: tangent x speed, 0 at a path's end). A pen-up move starts at the origin if the
+    first path does not, and joins consecutive paths: `lift_time` (s) at rest, a straight move
+    at `speed`, `lower_time` at rest at the next path's start.
     """
     if not (speed > 0 and math.isfinite(speed)):
         raise ParameterError(f"stroke speed = {speed!r} must be a positive number of m/s")
-    seg = np.linalg.norm(np.diff(stroke.points, axis=0), axis=1)
-    s_knots = np.concatenate([[0.0], np.cumsum(seg)])
-    total = s_knots[-1]
-    n = int(math.ceil(total / (speed / rate_hz))) + 1
-    s = np.minimum(np.arange(n) * (speed / rate_hz), total)
-    pos = np.stack([np.interp(s, s_knots, stroke.points[:, i]) for i in range(2)], axis=1)
-    k = np.clip(np.searchsorted(s_knots, s, side="right") - 1, 0, len(seg) - 1)
-    tangent = np.diff(stroke.points, axis=0)[k] / np.maximum(seg[k], 1e-12)[:, None]
-    vel = tangent * speed
-    vel[s >= total] = 0.0
-    return pos, vel
+    for key, v in (("lift_time", lift_time), ("lower_time", lower_time)):
+        if not (v >= 0 and math.isfinite(v)):
+            raise ParameterError(f"{key} = {v!r} must be >= 0 s")
+    step = speed / rate_hz
+    parts: list[tuple[np.ndarray, np.ndarray, bool]] = []
+
+    def pen_up(a: np.ndarray, b: np.ndarray) -> None:
+        hold_a = np.repeat(a[None], int(round(lift_time * rate_hz)), axis=0)
+        hold_b = np.repeat(b[None], int(round(lower_time * rate_hz)), axis=0)
+        travel = np.empty((0, 2))
+        tangent = np.empty((0, 2))
+        if np.linalg.norm(b - a) > 0:
+            travel, tangent = _walk(np.stack([a, b]), step)
+            travel, tangent = travel[1:-1], tangent[1:-1]  # ends are the holds
+        pos = np.concatenate([hold_a, travel, hold_b])
+        vel = np.concatenate([np.zeros_like(hold_a), tangent * speed, np.zeros_like(hold_b)])
+        parts.append((pos, vel, False))
+
+    here = np.zeros(2)
+    for i, path in enumerate(stroke.paths):
+        if i > 0 or np.linalg.norm(path[0] - here) > 1e-9:
+            pen_up(here, path[0])
+        pos, tangent = _walk(path, step)
+        vel = tangent * speed
+        vel[-1] = 0.0
+        parts.append((pos, vel, True))
+        here = path[-1]
+    return Trajectory(
+        name=stroke.name,
+        pos=np.concatenate([p for p, _, _ in parts]),
+        vel=np.concatenate([v for _, v, _ in parts]),
+        pen_down=np.concatenate([np.full(len(p), d) for p, _, d in parts]),
+        rate_hz=rate_hz,
+    )
 
 
-def plot_strokes(path, names: list[str] | None = None) -> None:
-    """A PNG of the built-in strokes' target paths (mm), start marked, one panel each."""
+def plot_strokes(path, names: list[str] | None = None, columns: int = 8) -> None:
+    """A PNG of strokes' target paths (mm; default: every shape and digit), start marked,
+    pen-up moves dashed, one panel each."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = sorted(SHAPES) if names is None else names
-    fig, axes = plt.subplots(1, len(names), figsize=(3.0 * len(names), 3.2))
-    for ax, name in zip(np.atleast_1d(axes), names, strict=True):
+    names = list(SHAPES) + list(DIGITS) if names is None else names
+    cols = min(columns, len(names))
+    rows = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.4 * cols, 2.6 * rows), squeeze=False)
+    for ax in axes.flat[len(names) :]:
+        ax.axis("off")
+    for ax, name in zip(axes.flat, names, strict=False):
         stroke = make_stroke(name)
-        pts = stroke.points * 1000
-        ax.plot(pts[:, 0], pts[:, 1], color="tab:red", lw=1.2)
+        traj = sample_stroke(stroke)
+        up = np.where(traj.pen_down, np.nan, 1.0)[:, None]
+        ax.plot(*(traj.pos * up * 1000).T, color="0.6", lw=0.8, ls="--")
+        for p in stroke.paths:
+            ax.plot(p[:, 0] * 1000, p[:, 1] * 1000, color="tab:red", lw=1.2)
         ax.plot(0, 0, "o", color="tab:green", ms=4)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"{name}\n{stroke.length:.3f} m", fontsize=9)

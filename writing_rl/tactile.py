@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from writing_rl.params import TactileParams
+from writing_rl.rng import EnvRandom
 
 
 def taxel_forces(depth: np.ndarray, pad_force: np.ndarray) -> np.ndarray:
@@ -60,10 +61,13 @@ class TactileSignalModel:
     """The measured taxel forces of N hands x 3 pads x T taxels, with its per-sensor state.
 
     State: per-taxel gains (drawn once per sensor at construction and on `reset`) and the last
-    output frame (for dropout's zero-hold).
+    output frame (for dropout's zero-hold). Randomness comes from one stream per hand (`rng`),
+    so hand i's signal does not depend on the batch it runs in.
     """
 
-    def __init__(self, params: TactileParams, num_envs: int, rng: np.random.Generator):
+    def __init__(self, params: TactileParams, num_envs: int, rng: EnvRandom):
+        if len(rng) != num_envs:
+            raise ValueError(f"rng has {len(rng)} streams for {num_envs} hands")
         self.params = params
         self.rng = rng
         self.dead = dead_taxel_mask(params)
@@ -77,8 +81,9 @@ class TactileSignalModel:
 
     def reset(self, ids: np.ndarray | slice) -> None:
         p = self.params
-        shape = self.gains[ids].shape
-        self.gains[ids] = p.gain * (1.0 + p.gain_spread * self.rng.standard_normal(shape))
+        shape = self.gains.shape[1:]
+        noise = self.rng.standard_normal(shape, ids)
+        self.gains[ids] = p.gain * (1.0 + p.gain_spread * noise)
         self.held[ids] = 0.0
 
     def measure(self, force: np.ndarray) -> np.ndarray:
@@ -86,14 +91,14 @@ class TactileSignalModel:
         p = self.params
         f = force * self.gains
         if p.noise_std > 0.0:
-            f = f + p.noise_std * self.rng.standard_normal(f.shape)
+            f = f + p.noise_std * self.rng.standard_normal(f.shape[1:])
         f = np.clip(f, 0.0, self.saturation_force)
         f = np.where(f > p.curve_c, f, 0.0)
         if p.quantization > 0.0:
             f = np.round(f / p.quantization) * p.quantization
         f[..., self.dead] = 0.0
         if p.dropout_prob > 0.0:
-            dropped = self.rng.random(f.shape[:2]) < p.dropout_prob
+            dropped = self.rng.random(f.shape[1:2]) < p.dropout_prob
             f = np.where(dropped[..., None], self.held, f)
         self.held = f
         return f

@@ -53,6 +53,24 @@ class CompliantWrist:
         self.z_target[ids] = z_target
         self.force[ids] = 0.0
 
+    _STATE = ("mode", "cycles_above", "transition_i", "z_cmd", "z_target", "force")
+
+    def state(self, ids: np.ndarray | slice) -> dict[str, np.ndarray]:
+        """Copies of the controller state of wrists `ids`, by name, [n] each."""
+        return {k: getattr(self, k)[ids].copy() for k in self._STATE}
+
+    def set_state(self, ids: np.ndarray | slice, state: dict[str, np.ndarray]) -> None:
+        for k in self._STATE:
+            getattr(self, k)[ids] = state[k]
+
+    def move_to(self, ids: np.ndarray, z_target: np.ndarray | float) -> None:
+        """Position mode towards `z_target`, from the current command: above the paper lifts
+        the pen; below it descends again, and the transition to force mode follows contact."""
+        self.mode[ids] = WristMode.POSITION
+        self.cycles_above[ids] = 0
+        self.transition_i[ids] = 0
+        self.z_target[ids] = z_target
+
     def update(self, z: np.ndarray, zdot: np.ndarray, f_ext: np.ndarray) -> np.ndarray:
         """One control cycle: new vertical commands [N] from heights, velocities and forces [N]."""
         p = self.params
