@@ -30,6 +30,24 @@ def test_bench_sim_prints_one_json_object(capsys):
     assert result["ratio"] == pytest.approx(result["raw_steps_per_s"] / result["full_steps_per_s"])
 
 
+def test_bench_env_prints_the_issue_keys(capsys):
+    args = ["bench", "env", "--json", "--num-envs", "1", "2", "--env-steps", "20"]
+    assert main(args + ["--repeats", "1", "--pool-size", "2"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert [r["num_envs"] for r in result["results"]] == [1, 2]
+    for r in result["results"]:
+        assert r["steps_per_s"] > 0 and r["raw_physics_steps_per_s"] > 0
+        assert r["ratio"] == pytest.approx(r["raw_physics_steps_per_s"] / r["steps_per_s"])
+        assert sum(r["time_share"].values()) == pytest.approx(1.0)
+
+
+def test_strokes_command_plots_text(tmp_path):
+    out = tmp_path / "s.png"
+    assert main(["strokes", "--out", str(out), "circle_small", "7", "text:ab"]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    assert main(["strokes", "--out", str(out), "square"]) == 2
+
+
 def test_bad_parameter_file_fails_before_work(tmp_path, capsys):
     bad = tmp_path / "p.json"
     bad.write_text(json.dumps({"hand": {"kd": -2.0}}))

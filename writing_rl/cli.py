@@ -2,6 +2,8 @@
 
 inhand sim-demo [--out DIR] [--params FILE]   grasp, descend, hold 0.5 N, scripted circle
 inhand bench sim [--json]                     raw physics vs the full step with touch
+inhand bench env [--json] [--num-envs 1 12 64 256]   the TorchRL environment vs raw physics
+inhand strokes [--out PNG] [NAME ...]         plot target strokes (shapes, digits, text:...)
 """
 
 from __future__ import annotations
@@ -37,13 +39,39 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.bench import bench_sim
 
         result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "env":
+        from writing_rl.bench import bench_env
+
+        result = bench_env(
+            params,
+            num_envs=tuple(args.num_envs),
+            env_steps=args.env_steps,
+            repeats=args.repeats,
+            pool_size=args.pool_size,
+            progress=not args.json,
+        )
     else:  # argparse restricts the choices
         raise AssertionError(args.target)
     if args.json:
         print(json.dumps(result))
+    elif "results" in result:
+        print(json.dumps(result, indent=2))
     else:
         for key, value in result.items():
             print(f"{key:28s} {value:.6g}" if isinstance(value, float) else f"{key:28s} {value}")
+    return 0
+
+
+def _strokes(args: argparse.Namespace) -> int:
+    from writing_rl.strokes import make_stroke, plot_strokes
+
+    names = args.names or None
+    for name in names or []:
+        make_stroke(name)  # unknown names fail before plotting
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_strokes(out, names)
+    print(f"wrote {out}", file=sys.stderr)
     return 0
 
 
@@ -65,12 +93,26 @@ def make_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_sim_demo)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
-    bench.add_argument("target", choices=["sim"])
+    bench.add_argument("target", choices=["sim", "env"])
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
     bench.add_argument("--repeats", type=int, default=7)
+    bench.add_argument(
+        "--num-envs", type=int, nargs="+", default=[1, 12, 64, 256], help="env: batch sizes"
+    )
+    bench.add_argument(
+        "--env-steps", type=int, default=4096, help="env: environment steps per timed block"
+    )
+    bench.add_argument("--pool-size", type=int, default=32, help="env: grasped variants")
     bench.set_defaults(func=_bench)
+
+    strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
+    strokes.add_argument(
+        "names", nargs="*", help="shapes, digits 0-9 or text:<string> (default: shapes, digits)"
+    )
+    strokes.add_argument("--out", default="docs/strokes.png", help="(default: %(default)s)")
+    strokes.set_defaults(func=_strokes)
     return parser
 
 

@@ -79,12 +79,8 @@ def build_pool(
         snap = sim.snapshot()
         for row, k in enumerate(todo):
             if ok[row]:
-                kept[k] = (
-                    variants[k],
-                    sim._models[row],
-                    sim._quiet[row],
-                    {f: v[row] for f, v in snap.items()},
-                )
+                model, quiet = sim.models_of(row)
+                kept[k] = (variants[k], model, quiet, {f: v[row] for f, v in snap.items()})
             else:
                 failed = variants[k]
                 variants[k] = sample_params(params, rng, scale)

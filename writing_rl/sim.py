@@ -22,8 +22,9 @@ Shapes: N simulations; fingers F = 3; taxels T = 128. Frames: `_w` world.
 
 from __future__ import annotations
 
+import contextlib
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import mujoco
 import mujoco.batch
@@ -125,6 +126,8 @@ class HandSim:
         self._taxel_pos_body, self._taxel_normal_body = taxel_frames_body(self.model, idx)
         self._distal_body = self.model.geom_bodyid[idx.taxel_geom]  # [3]
         self.unstable_total = 0
+        self.control_log: list[np.ndarray] | None = None
+        """If a list, `policy_step` appends each control cycle's ctrl [N, nu] (benchmarks)."""
         self.variant_params: list[SimParams] = [params] * num_envs
         self._models: list[mujoco.MjModel] = [self.model] * num_envs
         self._quiet: list[mujoco.MjModel] = [_without_sensors(self.model)] * num_envs
@@ -182,6 +185,19 @@ class HandSim:
         self._warnings_seen[ids] = self._warning_counts()[ids]
         self.tactile.reset(ids)
         self.wrist.reset(ids, 0.0, self.z_touch - p.wrist.target_depth)
+
+    def models_of(self, i: int) -> tuple[mujoco.MjModel, mujoco.MjModel]:
+        """Simulation i's model and its sensor-less twin."""
+        return self._models[i], self._quiet[i]
+
+    @contextlib.contextmanager
+    def sensors_off(self) -> Iterator[None]:
+        """Inside the block, every simulation runs without sensors (benchmarks)."""
+        self.batch.set_models(self._quiet)
+        try:
+            yield
+        finally:
+            self.batch.set_models(self._models)
 
     def contact_q(self, ids: np.ndarray | None = None) -> np.ndarray:
         """Each simulation's nominal contact pose [n, 8] (rad): pads tangent to the pen."""
@@ -264,6 +280,8 @@ class HandSim:
             z = self.qpos[:, idx.wrist_qpos[2]]
             zdot = self.qvel[:, idx.wrist_qvel[2]]
             self.ctrl[:, idx.wrist_ctrl[2]] = self.wrist.update(z, zdot, f_ext)
+            if self.control_log is not None:
+                self.control_log.append(self.ctrl.copy())
         self.unstable_total += int(unstable.sum())
         return unstable
 
@@ -289,13 +307,21 @@ class HandSim:
         """True per-taxel normal forces [N, 3, T] (N) (see `writing_rl.tactile`)."""
         return taxel_forces(self.taxel_depth(), self.pad_forces())
 
+    def distal_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each fingertip link's origin [N, 3, 3] (m, world) and rotation [N, 3, 3, 3]
+        (body to world): the frame of `taxel_frames_body`."""
+        b = self._distal_body
+        return self.xpos[:, b], self.xmat[:, b].reshape(-1, 3, 3, 3)
+
+    def taxel_frames_body(self) -> tuple[np.ndarray, np.ndarray]:
+        """Taxel positions [3, T, 3] (m) and outward normals [3, T, 3], fingertip link frames."""
+        return self._taxel_pos_body, self._taxel_normal_body
+
     def taxel_frames_w(self) -> tuple[np.ndarray, np.ndarray]:
         """Taxel positions [N, 3, T, 3] (m) and outward normals [N, 3, T, 3], world frame."""
-        b = self._distal_body
-        pos = self.xpos[:, b]  # [N, 3, 3]
-        rot = self.xmat[:, b].reshape(-1, 3, 3, 3)  # [N, F, 3, 3]
-        p = np.einsum("nfij,ftj->nfti", rot, self._taxel_pos_body) + pos[:, :, None, :]
-        n = np.einsum("nfij,ftj->nfti", rot, self._taxel_normal_body)
+        pos, rot = self.distal_pose()
+        p = self._taxel_pos_body[None] @ np.swapaxes(rot, -1, -2) + pos[:, :, None, :]
+        n = self._taxel_normal_body[None] @ np.swapaxes(rot, -1, -2)
         return p, n
 
     def pen_pose(self) -> tuple[np.ndarray, np.ndarray]:

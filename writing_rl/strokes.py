@@ -62,12 +62,14 @@ class Stroke:
 @dataclass(frozen=True)
 class Trajectory:
     """A stroke sampled at `rate_hz`: target position [T, 2] (m), velocity [T, 2] (m/s),
-    pen down [T] (bool; False while lifted between paths)."""
+    pen down [T] (bool; False while lifted between paths), and when the wrist should bring
+    the pen down, `wrist_down` [T] (pen down, and the `lower_time` hold before it)."""
 
     name: str
     pos: np.ndarray
     vel: np.ndarray
     pen_down: np.ndarray
+    wrist_down: np.ndarray
     rate_hz: float
 
     def __len__(self) -> int:
@@ -211,7 +213,7 @@ def sample_stroke(
         if not (v >= 0 and math.isfinite(v)):
             raise ParameterError(f"{key} = {v!r} must be >= 0 s")
     step = speed / rate_hz
-    parts: list[tuple[np.ndarray, np.ndarray, bool]] = []
+    parts: list[tuple[np.ndarray, np.ndarray, bool, np.ndarray]] = []
 
     def pen_up(a: np.ndarray, b: np.ndarray) -> None:
         hold_a = np.repeat(a[None], int(round(lift_time * rate_hz)), axis=0)
@@ -223,7 +225,8 @@ def sample_stroke(
             travel, tangent = travel[1:-1], tangent[1:-1]  # ends are the holds
         pos = np.concatenate([hold_a, travel, hold_b])
         vel = np.concatenate([np.zeros_like(hold_a), tangent * speed, np.zeros_like(hold_b)])
-        parts.append((pos, vel, False))
+        lowering = np.arange(len(pos)) >= len(pos) - len(hold_b)
+        parts.append((pos, vel, False, lowering))
 
     here = np.zeros(2)
     for i, path in enumerate(stroke.paths):
@@ -232,13 +235,14 @@ def sample_stroke(
         pos, tangent = _walk(path, step)
         vel = tangent * speed
         vel[-1] = 0.0
-        parts.append((pos, vel, True))
+        parts.append((pos, vel, True, np.ones(len(pos), dtype=bool)))
         here = path[-1]
     return Trajectory(
         name=stroke.name,
-        pos=np.concatenate([p for p, _, _ in parts]),
-        vel=np.concatenate([v for _, v, _ in parts]),
-        pen_down=np.concatenate([np.full(len(p), d) for p, _, d in parts]),
+        pos=np.concatenate([p[0] for p in parts]),
+        vel=np.concatenate([p[1] for p in parts]),
+        pen_down=np.concatenate([np.full(len(p[0]), p[2]) for p in parts]),
+        wrist_down=np.concatenate([p[3] for p in parts]),
         rate_hz=rate_hz,
     )
 

@@ -86,21 +86,23 @@ class TactileSignalModel:
         self.gains[ids] = p.gain * (1.0 + p.gain_spread * noise)
         self.held[ids] = 0.0
 
-    def measure(self, force: np.ndarray) -> np.ndarray:
-        """Measured taxel forces [N, 3, T] (N) from true taxel forces [N, 3, T] (N)."""
+    def measure(self, force: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        """Measured taxel forces [n, 3, T] (N) from true taxel forces [n, 3, T] (N) of hands
+        `ids` (None: all N); only those hands' state and random streams advance."""
         p = self.params
-        f = force * self.gains
+        sel = slice(None) if ids is None else ids
+        f = force * self.gains[sel]
         if p.noise_std > 0.0:
-            f = f + p.noise_std * self.rng.standard_normal(f.shape[1:])
+            f = f + p.noise_std * self.rng.standard_normal(f.shape[1:], ids)
         f = np.clip(f, 0.0, self.saturation_force)
         f = np.where(f > p.curve_c, f, 0.0)
         if p.quantization > 0.0:
             f = np.round(f / p.quantization) * p.quantization
         f[..., self.dead] = 0.0
         if p.dropout_prob > 0.0:
-            dropped = self.rng.random(f.shape[1:2]) < p.dropout_prob
-            f = np.where(dropped[..., None], self.held, f)
-        self.held = f
+            dropped = self.rng.random(f.shape[1:2], ids) < p.dropout_prob
+            f = np.where(dropped[..., None], self.held[sel], f)
+        self.held[sel] = f
         return f
 
     def voltage(self, measured_force: np.ndarray) -> np.ndarray:
@@ -112,26 +114,30 @@ class TactileSignalModel:
 
 def contact_features(
     force: np.ndarray,
-    taxel_pos_w: np.ndarray,
-    taxel_normal_w: np.ndarray,
+    taxel_pos: np.ndarray,
+    taxel_normal: np.ndarray,
     params: TactileParams,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-pad contact detection, position and force from taxel forces.
 
+    The position and force are linear in the taxel frames, so they come out in whatever frame
+    the taxels are given in: the world ([N, 3, T, 3]), or each pad's link frame ([3, T, 3],
+    broadcast over N; then transform the [N, 3, 3] results, which is much cheaper).
+
     Args:
         force: [N, 3, T] taxel normal forces (N).
-        taxel_pos_w: [N, 3, T, 3] taxel positions, world frame (m).
-        taxel_normal_w: [N, 3, T, 3] outward taxel normals, world frame (unit).
+        taxel_pos: [N, 3, T, 3] or [3, T, 3] taxel positions (m).
+        taxel_normal: the same shape, outward taxel normals (unit).
     Returns:
-        in_contact [N, 3] bool; position [N, 3, 3] (m, world; zeros where not in contact), the
-        pressure-weighted mean of active taxels; force [N, 3, 3] (N, world), the vector sum of
+        in_contact [N, 3] bool; position [N, 3, 3] (m; zeros where not in contact), the
+        pressure-weighted mean of active taxels; force [N, 3, 3] (N), the vector sum of
         the active taxels' normal forces, the force each pad applies to the pen.
     """
     active = np.where(force > params.taxel_threshold, force, 0.0)
     total = active.sum(axis=-1)
     in_contact = total > params.contact_threshold
     weight = np.where(in_contact, 1.0 / np.where(in_contact, total, 1.0), 0.0)
-    position = np.einsum("npt,nptk->npk", active, taxel_pos_w) * weight[..., None]
-    vector = np.einsum("npt,nptk->npk", active, taxel_normal_w)
+    position = (active[..., None, :] @ taxel_pos)[..., 0, :] * weight[..., None]
+    vector = (active[..., None, :] @ taxel_normal)[..., 0, :]
     vector = np.where(in_contact[..., None], vector, 0.0)
     return in_contact, position, vector

@@ -43,6 +43,7 @@ class CompliantWrist:
         self.z_cmd = np.zeros(num_envs)
         self.z_target = np.zeros(num_envs)
         self.force = np.zeros(num_envs)
+        self.armed = np.ones(num_envs, dtype=bool)  # may contact start the transition?
 
     def reset(self, ids: np.ndarray | slice, z_cmd: np.ndarray | float, z_target: float) -> None:
         """Position mode, command `z_cmd`, descending towards `z_target`."""
@@ -52,8 +53,9 @@ class CompliantWrist:
         self.z_cmd[ids] = z_cmd
         self.z_target[ids] = z_target
         self.force[ids] = 0.0
+        self.armed[ids] = True
 
-    _STATE = ("mode", "cycles_above", "transition_i", "z_cmd", "z_target", "force")
+    _STATE = ("mode", "cycles_above", "transition_i", "z_cmd", "z_target", "force", "armed")
 
     def state(self, ids: np.ndarray | slice) -> dict[str, np.ndarray]:
         """Copies of the controller state of wrists `ids`, by name, [n] each."""
@@ -64,12 +66,14 @@ class CompliantWrist:
             getattr(self, k)[ids] = state[k]
 
     def move_to(self, ids: np.ndarray, z_target: np.ndarray | float) -> None:
-        """Position mode towards `z_target`, from the current command: above the paper lifts
-        the pen; below it descends again, and the transition to force mode follows contact."""
+        """Position mode towards `z_target`, from the current command. Upwards it lifts the
+        pen, and contact does not bring force mode back; downwards it descends again, and the
+        transition to force mode follows contact."""
         self.mode[ids] = WristMode.POSITION
         self.cycles_above[ids] = 0
         self.transition_i[ids] = 0
         self.z_target[ids] = z_target
+        self.armed[ids] = self.z_target[ids] < self.z_cmd[ids]
 
     def update(self, z: np.ndarray, zdot: np.ndarray, f_ext: np.ndarray) -> np.ndarray:
         """One control cycle: new vertical commands [N] from heights, velocities and forces [N]."""
@@ -90,7 +94,8 @@ class CompliantWrist:
 
         # mode changes for the next cycle
         pos = self.mode == WristMode.POSITION
-        self.cycles_above = np.where(pos & (self.force > p.f_threshold), self.cycles_above + 1, 0)
+        above = pos & self.armed & (self.force > p.f_threshold)
+        self.cycles_above = np.where(above, self.cycles_above + 1, 0)
         start = pos & (self.cycles_above >= n)
         trans = self.mode == WristMode.TRANSITION
         self.transition_i = np.where(start, 1, np.where(trans, self.transition_i + 1, 0))

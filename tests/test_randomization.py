@@ -1,0 +1,82 @@
+"""Domain randomization: the table, the draws, and per-simulation models that really differ."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from writing_rl.errors import ParameterError
+from writing_rl.params import SimParams, params_to_dict
+from writing_rl.pool import build_pool
+from writing_rl.randomization import randomization_ranges, randomization_table, sample_params
+from writing_rl.task import TaskConfig, WritingTask
+
+PAPER_SET = {  # Sec. IV-C.3: pen mass, geometry, grasp position, frictions; joint gains
+    "pen.mass",
+    "pen.radius",
+    "pen.length",
+    "pen.grasp_height",
+    "pen.pad_friction",
+    "pen.tip_friction",
+    "hand.kp",
+    "hand.kd",
+}
+
+
+def _value(params: SimParams, path: str):
+    section, name = path.split(".")
+    return np.asarray(getattr(getattr(params, section), name), dtype=float)
+
+
+def test_the_table_is_the_parameter_metadata():
+    assert {row.path for row in randomization_table()} == PAPER_SET
+
+
+def test_draws_stay_in_bounds_vary_and_centre_on_the_configured_values():
+    base = SimParams().replace(hand={"kp": (40.0,) * 8})  # e.g. a calibration's gains
+    ranges = randomization_ranges(base)
+    lo, hi = ranges["hand.kp"]
+    np.testing.assert_allclose(0.5 * (lo + hi), 40.0)  # centred on the calibrated value
+    rng = np.random.default_rng(0)
+    draws = [sample_params(base, rng) for _ in range(200)]
+    for path, (lo, hi) in ranges.items():
+        values = np.array([_value(d, path) for d in draws])
+        assert np.all(values >= lo - 1e-12) and np.all(values <= hi + 1e-12), path
+        assert values.std(axis=0).min() > 0, path  # it does vary
+    kp = np.array([d.hand.kp for d in draws])
+    assert not np.allclose(kp[:, 0], kp[:, 1])  # per joint, independently
+    # the rest of the parameters is untouched
+    fixed = params_to_dict(base)
+    for d in draws[:5]:
+        got = params_to_dict(d)
+        assert got["tactile"] == fixed["tactile"] and got["wrist"] == fixed["wrist"]
+        assert got["pen"]["tip_radius"] == fixed["pen"]["tip_radius"]
+    assert sample_params(base, rng, scale=0.0) is base
+    with pytest.raises(ParameterError, match="scale"):
+        sample_params(base, rng, scale=-1.0)
+
+
+def test_pool_variants_have_their_own_models_and_the_batch_runs_them():
+    pool = build_pool(SimParams(), 3, seed=1)
+    pen_masses = []
+    for params, model in zip(pool.params, pool.models, strict=True):
+        pen = model.body("pen")
+        assert pen.mass[0] == pytest.approx(params.pen.mass)
+        np.testing.assert_allclose(model.actuator_gainprm[:8, 0], params.hand.kp)
+        barrel = model.geom("pen_barrel")
+        assert barrel.size[0] == pytest.approx(params.pen.radius)
+        assert barrel.friction[0] == pytest.approx(params.pen.pad_friction)
+        pen_masses.append(pen.mass[0])
+    assert len(set(pen_masses)) == 3
+    # the same seed draws the same variants
+    again = build_pool(SimParams(), 3, seed=1)
+    assert [params_to_dict(p) for p in again.params] == [params_to_dict(p) for p in pool.params]
+
+    task = WritingTask(config=TaskConfig(pool_size=4), num_envs=6, seed=0)
+    task.reset()
+    for i in range(6):
+        model = task.sim.batch.get_model(i)
+        variant = task.pool.params[task.variant[i]]
+        assert model.body("pen").mass[0] == pytest.approx(variant.pen.mass)
+        assert model.geom("pen_barrel").size[0] == pytest.approx(variant.pen.radius)
+    assert len(set(task.variant.tolist())) > 1

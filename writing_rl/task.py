@@ -1,0 +1,419 @@
+"""The writing task on N simulated hands, in numpy: reset, step, observe, reward, terminate.
+
+This is the environment's logic without any RL framework; `writing_rl.env` wraps it as a
+TorchRL `EnvBase` and `writing_rl.gym_env` as a Gymnasium environment, so both behave alike.
+
+One `step` is one 50 Hz policy step (Sec. IV-B.1):
+1. the action a [N, 6] in [-1, 1] moves the six flexion joints' position commands by
+   a * `action_scale` rad (a desired displacement), kept within `max_offset` rad of the grasp's
+   commands and inside the joint ranges; the spread joints hold the grasp;
+2. `HandSim.policy_step`: five 250 Hz control cycles, the wrist's compliant controller in each,
+   sensors on the last substep;
+3. touch: true taxel forces -> the tactile signal model -> per-pad contact position and force;
+   the `PoseSource` (privileged now, the estimator later) gives pen axis, x_ext and f_ext;
+4. reward (eq. 3, `writing_rl.reward`) from ground truth; termination and truncation.
+
+Frames: positions in the observation and the truth keys are in the *stroke frame*: the world
+frame shifted so that the pen tip's start point on the paper is the origin (the paper is z = 0).
+
+Episodes end with `terminated` when the pen is dropped (fingertip forces all lost, or the
+grasp point slid `drop_distance` along the pen, or the pen tilted by `max_tilt_deg`), or when
+the tip has been off the paper for longer than `max_off_paper_time` while it should write;
+with `truncated` at the stroke's end and when MuJoCo's warning counters rose (the step is then
+marked `unstable`, counted, and the environment must be reset: the caller's next reset).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from writing_rl.errors import ParameterError
+from writing_rl.params import SimParams
+from writing_rl.pool import grasped_pool
+from writing_rl.reward import TERMS, RewardConfig, reward_terms, weigh
+from writing_rl.rng import EnvRandom
+from writing_rl.sim import HandSim
+from writing_rl.sources import PoseSource, PrivilegedSource
+from writing_rl.strokes import DEFAULT_SPEED, SHAPES, make_stroke, sample_stroke
+from writing_rl.tactile import contact_features
+
+NUM_ACTIONS = 6
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskConfig:
+    """Everything about the writing task that is not the simulator's physics."""
+
+    strokes: tuple[str, ...] = tuple(SHAPES)
+    """Names for `strokes.make_stroke`; each episode draws one uniformly."""
+    speed: float = DEFAULT_SPEED  # m/s along the stroke
+    lift_time: float = 0.3  # s at rest before a pen-up move
+    lower_time: float = 0.6  # s at rest after it, while the wrist lowers the pen
+    lift_height: float = 0.002  # m: the tip's target height during a pen-up move
+    action_scale: float = 0.02  # rad per policy step at |a| = 1
+    max_offset: float = 0.5  # rad: flexion commands stay within this of the grasp's
+    max_off_paper_time: float = 0.3  # s with the tip off the paper while writing: terminate
+    drop_distance: float = 0.01  # m the grasp may slide along / across the pen: terminate
+    max_tilt_deg: float = 45.0  # deg the pen axis may tilt from its start: terminate
+    touch_force: float = 0.02  # N: the tip touches the paper above this force
+    pool_size: int = 32  # grasped model variants (domain randomization draws)
+    randomize: float = 1.0  # scale of the randomization table (0: off)
+    pool_seed: int = 0
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("speed", "action_scale", "max_offset", "drop_distance", "touch_force"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ParameterError(f"task.{name} = {v!r} must be > 0")
+        for name in ("lift_time", "lower_time", "lift_height", "max_off_paper_time"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ParameterError(f"task.{name} = {v!r} must be >= 0")
+        if not 0 < self.max_tilt_deg <= 90:
+            raise ParameterError(f"task.max_tilt_deg = {self.max_tilt_deg!r}: allowed (0, 90]")
+        if self.pool_size < 1:
+            raise ParameterError(f"task.pool_size = {self.pool_size} must be >= 1")
+        if not self.strokes:
+            raise ParameterError("task.strokes is empty: name at least one stroke")
+        for name in self.strokes:
+            make_stroke(name)  # raises, naming the stroke, if unknown
+
+
+# The policy observation, in order: name -> width. Positions in m (stroke frame), forces in N.
+OBSERVATION_LAYOUT = {
+    "contact_pos": 9,  # 3 fingertips x (x, y, z): in-hand contact positions (touch)
+    "contact_force": 9,  # 3 x vector force on the pen (touch)
+    "in_contact": 3,  # 3 x {0, 1} (touch)
+    "pen_axis_rel": 3,  # pen axis minus its initial axis (source)
+    "ext_pos": 3,  # extrinsic contact (pen tip) position (source)
+    "ext_force": 1,  # extrinsic contact normal force f_ext (source)
+    "finger_q": 8,  # joint angles, normalized to [-1, 1] over the joint ranges
+    "target_pos": 2,  # x_tg for the end of this step
+    "target_vel": 2,  # v_tg
+    "pen_down": 1,  # 1 while the stroke writes, 0 during a pen-up move
+    "target_err": 2,  # x_tg minus ext_pos (x, y): from the source, not the truth
+    "prev_action": NUM_ACTIONS,
+}
+OBS_SOURCE_KEYS = ("pen_axis_rel", "ext_pos", "ext_force", "target_err")
+"""Observation parts that come from the `PoseSource` (privileged now, estimated later)."""
+
+
+def observation_slices() -> dict[str, slice]:
+    out, i = {}, 0
+    for name, width in OBSERVATION_LAYOUT.items():
+        out[name] = slice(i, i + width)
+        i += width
+    return out
+
+
+OBS_DIM = sum(OBSERVATION_LAYOUT.values())
+
+TRUTH_LAYOUT = {
+    "tip_pos": 3,  # m, stroke frame
+    "pen_axis": 3,
+    "tip_force": 1,  # N
+    "pad_force": 3,  # N
+    "track_err": 2,  # m: tip minus target, x and y
+}
+"""Simulator ground truth reported every step, never in the observation."""
+
+
+@dataclass
+class StepResult:
+    """What one step (or a reset) gives, [N, ...] numpy arrays."""
+
+    observation: np.ndarray  # [N, OBS_DIM] float32
+    truth: dict[str, np.ndarray]  # TRUTH_LAYOUT, float32
+    reward: np.ndarray  # [N] float32
+    terms: dict[str, np.ndarray]  # weighted terms, [N] float32 each
+    terminated: np.ndarray  # [N] bool
+    truncated: np.ndarray  # [N] bool
+    unstable: np.ndarray  # [N] bool
+
+    def copy_rows_from(self, other: StepResult, ids: np.ndarray) -> StepResult:
+        """A copy of this result with rows `ids` taken from `other` (which has len(ids) rows)."""
+
+        def put(mine: np.ndarray, theirs: np.ndarray) -> np.ndarray:
+            out = mine.copy()
+            out[ids] = theirs
+            return out
+
+        return StepResult(
+            observation=put(self.observation, other.observation),
+            truth={k: put(v, other.truth[k]) for k, v in self.truth.items()},
+            reward=put(self.reward, other.reward),
+            terms={k: put(v, other.terms[k]) for k, v in self.terms.items()},
+            terminated=put(self.terminated, other.terminated),
+            truncated=put(self.truncated, other.truncated),
+            unstable=put(self.unstable, other.unstable),
+        )
+
+
+class WritingTask:
+    """N writing episodes on one `HandSim` batch."""
+
+    def __init__(
+        self,
+        params: SimParams | None = None,
+        config: TaskConfig | None = None,
+        num_envs: int = 1,
+        *,
+        seed: int = 0,
+        source: PoseSource | None = None,
+        nthread: int = 1,
+    ):
+        self.params = SimParams() if params is None else params
+        self.config = TaskConfig() if config is None else config
+        self.num_envs = num_envs
+        self.source = PrivilegedSource() if source is None else source
+        cfg = self.config
+        self.pool = grasped_pool(self.params, cfg.pool_size, cfg.pool_seed, cfg.randomize, nthread)
+        self.sim = HandSim(
+            self.params, num_envs, seed=seed, nthread=nthread, force_source=lambda sim: self._f_ext
+        )
+        self.rng = self.sim.rng
+        trajs = [
+            sample_stroke(
+                make_stroke(n),
+                cfg.speed,
+                self.params.physics.policy_hz,
+                lift_time=cfg.lift_time,
+                lower_time=cfg.lower_time,
+            )
+            for n in cfg.strokes
+        ]
+        self.stroke_names = tuple(cfg.strokes)
+        self.stroke_len = np.array([len(t) for t in trajs])
+        t_max = self.stroke_len.max()
+        self._target = np.zeros((len(trajs), t_max, 6))  # pos 2, vel 2, pen_down, wrist_down
+        for s, t in enumerate(trajs):
+            self._target[s, : len(t)] = np.concatenate(
+                [t.pos, t.vel, t.pen_down[:, None], t.wrist_down[:, None]], axis=1
+            )
+            self._target[s, len(t) :] = self._target[s, len(t) - 1]
+        idx = self.sim.index
+        rng_lo = self.sim.model.jnt_range[self.sim.model.actuator_trnid[idx.finger_ctrl, 0]]
+        self._q_lo, self._q_hi = rng_lo[:, 0], rng_lo[:, 1]
+        n = num_envs
+        self.variant = np.zeros(n, dtype=np.int64)
+        self.stroke = np.zeros(n, dtype=np.int64)
+        self.t = np.zeros(n, dtype=np.int64)
+        self.origin = np.zeros((n, 3))
+        self.axis0 = np.zeros((n, 3))
+        self.in_hand0 = np.zeros((n, 3))
+        self.q_grasp = np.zeros((n, 8))
+        self.z_down = np.zeros(n)  # the wrist's descent target
+        self.prev_action = np.zeros((n, NUM_ACTIONS))
+        self.off_paper = np.zeros(n, dtype=np.int64)
+        self.lifted = np.zeros(n, dtype=bool)  # has the wrist been told to lift the pen?
+        self._f_ext = np.zeros(n)
+        self._last: StepResult | None = None
+        self.timings: defaultdict[str, float] = defaultdict(float)
+        """Cumulative wall time (s) in `physics`, `touch`, `observation`, `action`, `reset`."""
+        self.unstable_count = 0
+        self.episodes = 0
+
+    # --- episodes --------------------------------------------------------------------------
+
+    def seed(self, seed: int) -> None:
+        """Re-seed every environment's stream (environment i: seed + i)."""
+        rng = EnvRandom.from_seed(seed, self.num_envs)
+        self.rng = self.sim.rng = self.sim.tactile.rng = rng
+
+    def reset(self, ids: np.ndarray | None = None) -> StepResult:
+        """Start new episodes in `ids` (None: all; an index array or an [N] bool mask).
+
+        Returns every environment's result: fresh observations for `ids`, the last step's
+        result, untouched, for the others (which are not advanced in any way).
+        """
+        ids = np.arange(self.num_envs) if ids is None else np.asarray(ids)
+        if ids.dtype == bool:
+            ids = np.flatnonzero(ids)
+        ids = ids.astype(np.int64)
+        t0 = time.perf_counter()
+        if len(ids):
+            self._reset_ids(ids)
+        self.timings["reset"] += time.perf_counter() - t0
+        fresh = self._observe(
+            ids, np.zeros((len(ids), NUM_ACTIONS)), np.zeros(len(ids), bool), reset=True
+        )
+        if self._last is None or len(ids) == self.num_envs:
+            self._last = fresh
+            return fresh
+        out = self._last.copy_rows_from(fresh, ids)
+        self._last = out
+        return out
+
+    def _reset_ids(self, ids: np.ndarray) -> None:
+        pool, sim = self.pool, self.sim
+        variant = self.rng.integers(pool.size, ids)
+        stroke = self.rng.integers(len(self.stroke_names), ids)
+        sim.assign_models(
+            ids,
+            [pool.models[k] for k in variant],
+            [pool.quiet_models[k] for k in variant],
+            [pool.params[k] for k in variant],
+        )
+        sim.restore(ids, pool.states, variant)
+        self.variant[ids], self.stroke[ids] = variant, stroke
+        self.t[ids] = 0
+        tip, axis = sim.pen_pose()
+        self.origin[ids] = tip[ids] * [1.0, 1.0, 0.0]
+        self.axis0[ids] = axis[ids]
+        self.in_hand0[ids] = sim.pen_in_hand()[ids]
+        self.q_grasp[ids] = sim.finger_targets()[ids]
+        self.z_down[ids] = sim.wrist.z_target[ids]
+        self.prev_action[ids] = 0.0
+        self.off_paper[ids] = 0
+        self.lifted[ids] = False
+        self.source.reset(sim, ids)
+        self.episodes += len(ids)
+
+    def _targets(self, t: np.ndarray, stroke: np.ndarray | None = None) -> np.ndarray:
+        """[n, 6] targets (pos 2, vel 2, pen_down, wrist_down) at step indices t of `stroke`
+        (default: every environment's)."""
+        stroke = self.stroke if stroke is None else stroke
+        return self._target[stroke, np.minimum(t, self.stroke_len[stroke] - 1)]
+
+    # --- stepping --------------------------------------------------------------------------
+
+    def step(self, action: np.ndarray) -> StepResult:
+        """One policy step for every environment; `action` [N, 6] in [-1, 1] (clipped)."""
+        t0 = time.perf_counter()
+        action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, NUM_ACTIONS)
+        if not np.isfinite(action).all():
+            bad = np.flatnonzero(~np.isfinite(action).all(axis=1))
+            raise ParameterError(f"action is not finite in environments {bad.tolist()}")
+        action = np.clip(action, -1.0, 1.0)
+        cfg, sim = self.config, self.sim
+        flex = sim.index.flexion
+        q = sim.finger_targets()
+        grasp = self.q_grasp[:, flex]
+        q[:, flex] = np.clip(
+            q[:, flex] + cfg.action_scale * action, grasp - cfg.max_offset, grasp + cfg.max_offset
+        )
+        sim.set_finger_targets(q)
+        # the wrist lifts / lowers the pen when the target's pen state differs from its own
+        want_down = self._targets(self.t + 1)[:, 5] > 0.5
+        lift, lower = (
+            np.flatnonzero(~want_down & ~self.lifted),
+            np.flatnonzero(want_down & self.lifted),
+        )
+        if len(lift):
+            sim.wrist.move_to(lift, sim.wrist.z_cmd[lift] + cfg.lift_height)
+        if len(lower):
+            sim.wrist.move_to(lower, self.z_down[lower])
+        self.lifted = ~want_down
+        t1 = time.perf_counter()
+        unstable = sim.policy_step()
+        self.timings["action"] += t1 - t0
+        self.timings["physics"] += time.perf_counter() - t1
+        self.t += 1
+        self._last = self._observe(np.arange(self.num_envs), action, unstable, reset=False)
+        return self._last
+
+    def _observe(
+        self, ids: np.ndarray, action: np.ndarray, unstable: np.ndarray, reset: bool
+    ) -> StepResult:
+        """Observation, truth, reward and done flags of environments `ids` ([n, ...])."""
+        cfg, sim, n = self.config, self.sim, len(ids)
+        t0 = time.perf_counter()
+        measured = sim.tactile.measure(sim.taxel_forces()[ids], ids)
+        # contact features in each fingertip's frame, then to the world (they are linear)
+        in_contact, pos_b, force_b = contact_features(
+            measured, *sim.taxel_frames_body(), self.params.tactile
+        )
+        link_pos, link_rot = sim.distal_pose()
+        link_pos, link_rot = link_pos[ids], link_rot[ids]
+        contact_pos = (link_rot @ pos_b[..., None])[..., 0] + link_pos
+        contact_force = (link_rot @ force_b[..., None])[..., 0]
+        t1 = time.perf_counter()
+        self.timings["touch"] += t1 - t0
+        est = self.source.estimate(sim, measured, ids)
+        f_ext = np.asarray(est.tip_force, dtype=float)
+        self._f_ext[ids] = f_ext
+        t, stroke = self.t[ids], self.stroke[ids]
+        target = self._targets(t + 1, stroke)  # what the next step should reach
+        now = self._targets(t, stroke)
+        o = self.origin[ids]
+        contact_rel = np.where(in_contact[..., None], contact_pos - o[:, None, :], 0.0)
+        ext_pos = est.tip_pos - o
+        q = sim.finger_qpos()[ids]
+        q_norm = 2.0 * (q - self._q_lo) / (self._q_hi - self._q_lo) - 1.0
+        parts = {
+            "contact_pos": contact_rel.reshape(n, 9),
+            "contact_force": contact_force.reshape(n, 9),
+            "in_contact": in_contact.astype(float),
+            "pen_axis_rel": est.pen_axis - self.axis0[ids],
+            "ext_pos": ext_pos,
+            "ext_force": f_ext[:, None],
+            "finger_q": q_norm,
+            "target_pos": target[:, 0:2],
+            "target_vel": target[:, 2:4],
+            "pen_down": target[:, 4:5],
+            "target_err": target[:, 0:2] - ext_pos[:, 0:2],
+            "prev_action": action,
+        }
+        observation = np.concatenate([parts[k] for k in OBSERVATION_LAYOUT], axis=1)
+
+        tip, axis = sim.pen_pose()
+        tip_rel, axis = tip[ids] - o, axis[ids]
+        tip_force = sim.tip_force()[ids]
+        pad_force = sim.pad_forces()[ids]
+        pen_down = now[:, 4] > 0.5
+        track_err = tip_rel[:, :2] - now[:, 0:2]
+        truth = {
+            "tip_pos": tip_rel,
+            "pen_axis": axis,
+            "tip_force": tip_force[:, None],
+            "pad_force": pad_force,
+            "track_err": track_err,
+        }
+        terms = reward_terms(
+            cfg.reward,
+            tip_err_xy=track_err,
+            tip_height_err=tip_rel[:, 2] - np.where(pen_down, 0.0, cfg.lift_height),
+            action=action,
+            prev_action=self.prev_action[ids],
+            pad_force=pad_force,
+            grasp_force=self.params.grasp.grasp_force,
+            tip_force_err=tip_force - np.where(pen_down, self.params.wrist.f_desired, 0.0),
+        )
+        # termination
+        touching = tip_force > cfg.touch_force
+        off_paper = np.where(pen_down & ~touching, self.off_paper[ids] + 1, 0)
+        self.off_paper[ids] = off_paper
+        off_limit = int(math.floor(cfg.max_off_paper_time * self.params.physics.policy_hz))
+        slid = np.linalg.norm(sim.pen_in_hand()[ids] - self.in_hand0[ids], axis=1)
+        tilt_cos = np.einsum("ni,ni->n", axis, self.axis0[ids])
+        lost = pad_force.sum(axis=1) < cfg.touch_force
+        dropped = (slid > cfg.drop_distance) | (tilt_cos < math.cos(math.radians(cfg.max_tilt_deg)))
+        terminated = (dropped | lost | (off_paper > off_limit)) & ~unstable
+        truncated = (t >= self.stroke_len[stroke] - 1) | unstable
+        if reset:  # a fresh episode is neither done nor rewarded
+            terminated[:] = truncated[:] = False
+        for term in terms.values():
+            term[unstable | reset] = 0.0  # an unstable step's state is garbage
+        weighted, reward = weigh(cfg.reward, terms)
+        self.prev_action[ids] = action
+        self.unstable_count += int(unstable.sum())
+        result = StepResult(
+            observation=observation.astype(np.float32),
+            truth={k: v.astype(np.float32) for k, v in truth.items()},
+            reward=reward,
+            terms=weighted,
+            terminated=terminated,
+            truncated=truncated,
+            unstable=unstable,
+        )
+        self.timings["observation"] += time.perf_counter() - t1
+        return result
+
+
+__all__ = ["OBSERVATION_LAYOUT", "OBS_DIM", "TERMS", "TRUTH_LAYOUT", "TaskConfig", "WritingTask"]
