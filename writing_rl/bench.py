@@ -4,8 +4,10 @@
 the raw physics limit of the same batch measured in the same run: one `Batch.rollout` call
 (bare `mj_step`, `substeps_per_policy` per policy step, sensors on as the model defines them)
 replaying the controls a timed block of the environment produced, from the same starting
-states, on the same models; `ratio` = full cost / raw cost. Also the raw limit with sensors
-off, and the time shares of physics, touch, observation building (with reward and
+states, on the same models; `ratio` = full cost / raw cost. The environment computes sensors
+on the last substep of a policy step only, so it can beat that limit; the raw limit with
+sensors off (`raw_physics_no_sensor_steps_per_s`, `ratio_vs_no_sensor`) is the stricter peer.
+Also the time shares of physics, touch, observation building (with reward and
 termination), action handling, resets and TorchRL.
 
 `inhand bench sim`: raw physics against the full step with touch.
@@ -106,7 +108,7 @@ def _bench_env_at(params: SimParams, n: int, steps: int, repeats: int, pool_size
     def full() -> None:
         td = state["td"]
         for _ in range(steps):
-            td["action"] = torch.rand(n, 6, generator=gen) * 0.6 - 0.3
+            td["action"] = torch.rand(n, 6, generator=gen) * 0.2 - 0.1
             _, td = env.step_and_maybe_reset(td)
         state["td"] = td
 
@@ -143,6 +145,7 @@ def _bench_env_at(params: SimParams, n: int, steps: int, repeats: int, pool_size
         "cpu_steps_per_s": n * steps / full_cpu,
         "raw_physics_cpu_steps_per_s": n * steps / raw_cpu,
         "raw_physics_no_sensor_steps_per_s": n * steps / quiet_wall,
+        "ratio_vs_no_sensor": full_wall / quiet_wall,
         "time_share": shares,
         "policy_steps_per_repeat": steps,
         "unstable_steps": env.unstable_count,
@@ -162,13 +165,13 @@ def bench_env(
     progress: bool = False,
 ) -> dict:
     """The environment against raw physics, per N; medians of `repeats` timed blocks of
-    max(10, env_steps // N) policy steps with random actions (resets included)."""
+    max(32, env_steps // N) policy steps with random actions (resets included)."""
     import torch
     from tqdm import tqdm
 
     torch.set_num_threads(1)
     results = [
-        _bench_env_at(params, n, max(10, env_steps // n), repeats, pool_size)
+        _bench_env_at(params, n, max(32, env_steps // n), repeats, pool_size)
         for n in tqdm(num_envs, desc="bench env", disable=not progress)
     ]
     return {
@@ -179,7 +182,7 @@ def bench_env(
         "repeats": repeats,
         "statistic": "median",
         "threads": 1,
-        "actions": "uniform in [-0.3, 0.3]",
+        "actions": "uniform in [-0.1, 0.1]",
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,
         "torch": torch.__version__,
