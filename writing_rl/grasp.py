@@ -78,11 +78,15 @@ def _settle(sim: HandSim, seconds: float, unstable: np.ndarray) -> None:
 def descend(sim: HandSim, settle_time: float = 0.3, max_time: float = 3.0) -> np.ndarray:
     """Run the compliant wrist until every simulation is in force mode, then `settle_time` more.
 
+    First records the wrist's load with the pen in the air (`wrist.air_load`, the tare the
+    estimator's force balance subtracts).
+
     Returns [N] bool, True where the wrist reached force mode (the pen tip is on the paper).
     """
     from writing_rl.wrist import WristMode
 
     unstable = np.zeros(sim.num_envs, dtype=bool)
+    sim.wrist.air_load[:] = sim.wrist_load()  # the tare: the pen hangs in the grasp, at rest
     for _ in range(int(round(max_time / sim.control_dt))):
         if (sim.wrist.mode == WristMode.FORCE).all():
             break

@@ -287,6 +287,14 @@ class HandSim:
 
     # --- readouts --------------------------------------------------------------------------
 
+    def wrist_load(self) -> np.ndarray:
+        """The wrist servo's upward force on the hand [N] (N): its position error times its
+        stiffness, minus its damping (proprioception: command, height, velocity)."""
+        w, idx = self.params.wrist, self.index
+        z = self.qpos[:, idx.wrist_qpos[2]]
+        zdot = self.qvel[:, idx.wrist_qvel[2]]
+        return w.servo_kp * (self.ctrl[:, idx.wrist_ctrl[2]] - z) - w.servo_damping * zdot
+
     def tip_force(self) -> np.ndarray:
         """Pen-tip normal force on the paper [N] (N), ground truth."""
         return _contact_normal_sum(self.sensordata, self.index.tip_contact_adr)
@@ -327,7 +335,7 @@ class HandSim:
     def pen_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Pen tip position [N, 3] (m, world) and unit axis [N, 3] (world)."""
         b = self.index.pen_body
-        axis = self.xmat[:, b].reshape(-1, 3, 3)[:, :, 2]
+        axis = self.xmat[:, b].reshape(-1, 3, 3)[:, :, 2].copy()
         return self.xpos[:, b].copy(), axis
 
     def pen_in_hand(self) -> np.ndarray:

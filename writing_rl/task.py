@@ -43,6 +43,7 @@ from writing_rl.strokes import DEFAULT_SPEED, SHAPES, make_stroke, sample_stroke
 from writing_rl.tactile import contact_features
 
 NUM_ACTIONS = 6
+POSE_SOURCES = ("estimator", "estimator:paper", "privileged")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,6 +65,10 @@ class TaskConfig:
     pool_size: int = 32  # grasped model variants (domain randomization draws)
     randomize: float = 1.0  # scale of the randomization table (0: off)
     pool_seed: int = 0
+    pose_source: str = "estimator"
+    """Where the observation's pen pose and extrinsic contact come from: `estimator` (the
+    tactile estimator, default formulation), `estimator:paper`, or `privileged` (simulator
+    values). A `source=` object passed to `WritingTask` overrides it."""
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
@@ -79,6 +84,10 @@ class TaskConfig:
             raise ParameterError(f"task.max_tilt_deg = {self.max_tilt_deg!r}: allowed (0, 90]")
         if self.pool_size < 1:
             raise ParameterError(f"task.pool_size = {self.pool_size} must be >= 1")
+        if self.pose_source not in POSE_SOURCES:
+            raise ParameterError(
+                f"task.pose_source = {self.pose_source!r}: expected one of {POSE_SOURCES}"
+            )
         if not self.strokes:
             raise ParameterError("task.strokes is empty: name at least one stroke")
         for name in self.strokes:
@@ -171,13 +180,13 @@ class WritingTask:
         self.params = SimParams() if params is None else params
         self.config = TaskConfig() if config is None else config
         self.num_envs = num_envs
-        self.source = PrivilegedSource() if source is None else source
         cfg = self.config
         self.pool = grasped_pool(self.params, cfg.pool_size, cfg.pool_seed, cfg.randomize, nthread)
         self.sim = HandSim(
             self.params, num_envs, seed=seed, nthread=nthread, force_source=lambda sim: self._f_ext
         )
         self.rng = self.sim.rng
+        self.source = self._make_source(cfg.pose_source) if source is None else source
         trajs = [
             sample_stroke(
                 make_stroke(n),
@@ -218,6 +227,13 @@ class WritingTask:
         """Cumulative wall time (s) in `physics`, `touch`, `observation`, `action`, `reset`."""
         self.unstable_count = 0
         self.episodes = 0
+
+    def _make_source(self, name: str) -> PoseSource:
+        if name == "privileged":
+            return PrivilegedSource()
+        from writing_rl.estimator_source import EstimatorSource
+
+        return EstimatorSource(self.sim, name.partition(":")[2] or "default")
 
     # --- episodes --------------------------------------------------------------------------
 

@@ -44,6 +44,7 @@ class CompliantWrist:
         self.z_target = np.zeros(num_envs)
         self.force = np.zeros(num_envs)
         self.armed = np.ones(num_envs, dtype=bool)  # may contact start the transition?
+        self.air_load = np.zeros(num_envs)  # N: the servo's load with the pen in the air (tare)
 
     def reset(self, ids: np.ndarray | slice, z_cmd: np.ndarray | float, z_target: float) -> None:
         """Position mode, command `z_cmd`, descending towards `z_target`."""
@@ -55,7 +56,16 @@ class CompliantWrist:
         self.force[ids] = 0.0
         self.armed[ids] = True
 
-    _STATE = ("mode", "cycles_above", "transition_i", "z_cmd", "z_target", "force", "armed")
+    _STATE = (
+        "mode",
+        "cycles_above",
+        "transition_i",
+        "z_cmd",
+        "z_target",
+        "force",
+        "armed",
+        "air_load",
+    )
 
     def state(self, ids: np.ndarray | slice) -> dict[str, np.ndarray]:
         """Copies of the controller state of wrists `ids`, by name, [n] each."""

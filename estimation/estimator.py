@@ -1,0 +1,253 @@
+"""The tactile estimator: per step, from taxel forces, kinematic taxel frames and the wrist's
+load, estimate the pen axis, the extrinsic contact (tip) position and force, and the in-hand
+contacts, for B environments at once; incremental, warm-started from the previous step.
+
+`Estimator(config, num_envs)`; `reset(ids, ...)` at each episode's start; `step(...)` every
+policy step (optionally for a subset of environments). Formulations by name: `default`
+(`estimation.default`, documented there) and `paper` (`estimation.paper`, as written).
+
+When every fingertip has lost contact the estimate holds its last value and `held` says so.
+Shapes: B environments, F = 3 fingertips, T taxels; world frame, m, N.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from estimation import default as dflt
+from estimation import paper
+from estimation.lm import LMConfig, Status
+from estimation.measurements import contact_measurement
+
+FORMULATIONS = ("default", "paper")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EstimatorConfig:
+    formulation: str = "default"
+    pen_radius: float = 0.004  # m (nominal: the estimator does not know a randomized pen)
+    pen_mass: float = 0.012  # kg (paper formulation's f_g)
+    contact_offset: float = 0.0001  # m: pressure centroid to pen surface (see estimator_source)
+    plane_height: float = 0.0  # m: the writing surface z = h
+    taxel_threshold: float = 0.01  # N
+    contact_threshold: float = 0.05  # N
+    window: int = 1  # steps solved jointly (default formulation); the state before is held
+    lm: LMConfig = field(
+        default_factory=lambda: LMConfig(max_iter=8, loss="cauchy", loss_scale=3.0, tol=1e-8)
+    )
+    sigmas_default: dflt.DefaultSigmas = field(default_factory=dflt.DefaultSigmas)
+    sigmas_paper: paper.PaperSigmas = field(default_factory=paper.PaperSigmas)
+
+    def __post_init__(self) -> None:
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation = {self.formulation!r}: expected one of {FORMULATIONS}")
+        if self.window < 1:
+            raise ValueError(f"window = {self.window} must be >= 1")
+        if self.formulation == "paper" and self.window != 1:
+            raise ValueError("the paper formulation is solved one step at a time (window = 1)")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """[B, ...] tensors: pen axis (unit, from the tip up), tip position (m) and normal force f_ext
+    (N), in-hand contact positions [B, 3, 3] (m) and forces [B, 3, 3] (N, on the pen), the
+    contact gates [B, 3], LM status and iterations [B], and `held` [B] (no contact: the
+    previous estimate, unchanged)."""
+
+    axis: torch.Tensor
+    tip: torch.Tensor
+    tip_force: torch.Tensor
+    contact_pos: torch.Tensor
+    contact_force: torch.Tensor
+    in_contact: torch.Tensor
+    status: torch.Tensor
+    iterations: torch.Tensor
+    held: torch.Tensor
+
+
+class Estimator:
+    def __init__(self, config: EstimatorConfig, num_envs: int, dtype: torch.dtype = torch.float64):
+        self.config = config
+        self.num_envs = num_envs
+        self.dtype = dtype
+        b, k = num_envs, config.window
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        self.axis = z(b, 3)
+        self.axis[:, 2] = 1.0
+        self.tip = z(b, 3)
+        self.tip_force = z(b)
+        self.contact_pos = z(b, 3, 3)
+        self.contact_force = z(b, 3, 3)
+        self.first = torch.ones(b, dtype=torch.bool)
+        self.axis_prior = self.axis.clone()
+        self.sign = torch.ones(b, dtype=dtype)  # paper: orientation of the contact triangle
+        # default formulation's window: per step inputs and solutions, oldest first
+        self.win_a, self.win_n = z(b, k, 3, 3), z(b, k, 3, 3)
+        self.win_g, self.win_first = z(b, k, 3), z(b, k)
+        self.win_x = z(b, k, dflt.STATE)
+        self.x_before = z(b, dflt.STATE)
+        self.paper_x = z(b, paper.STATE)
+        self.last_result = None
+
+    def reset(
+        self,
+        ids: torch.Tensor,
+        axis_prior: torch.Tensor,
+        tip_prior: torch.Tensor,
+        tip_force: torch.Tensor | float = 0.0,
+    ) -> None:
+        """Start episodes `ids` from the known initial pose: axis [n, 3], tip [n, 3] (m)."""
+        ids = torch.as_tensor(ids, dtype=torch.long)
+        axis_prior = axis_prior.to(self.dtype)
+        axis_prior = axis_prior / axis_prior.norm(dim=-1, keepdim=True)
+        self.axis[ids] = axis_prior
+        self.axis_prior[ids] = axis_prior
+        self.tip[ids] = tip_prior.to(self.dtype)
+        self.tip_force[ids] = torch.as_tensor(tip_force, dtype=self.dtype)
+        self.contact_pos[ids] = 0.0
+        self.contact_force[ids] = 0.0
+        self.first[ids] = True
+        x = torch.cat([axis_prior, tip_prior.to(self.dtype)[:, :2]], dim=1)
+        self.x_before[ids] = x
+        self.win_x[ids] = x[:, None, :]
+        self.win_g[ids] = 0.0
+        self.win_first[ids] = 0.0
+
+    def step(
+        self,
+        taxel_force: torch.Tensor,
+        taxel_pos: torch.Tensor,
+        taxel_normal: torch.Tensor,
+        ext_force_measured: torch.Tensor | None = None,
+        ids: torch.Tensor | None = None,
+        *,
+        check_jacobian: bool = False,
+    ) -> Estimate:
+        """One step for environments `ids` (default all): taxel forces [n, 3, T] (N), their
+        world positions and outward normals [n, 3, T, 3] (from kinematics), and for the default
+        formulation the wrist-load force measurement [n] (N; None: the paper's balance)."""
+        c = self.config
+        ids = torch.arange(self.num_envs) if ids is None else torch.as_tensor(ids, dtype=torch.long)
+        cast = lambda t: t.to(self.dtype)  # noqa: E731
+        meas = contact_measurement(
+            cast(taxel_force),
+            cast(taxel_pos),
+            cast(taxel_normal),
+            c.taxel_threshold,
+            c.contact_threshold,
+        )
+        g = meas.in_contact
+        first = self.first[ids]
+        # a first step initializes the in-hand contacts from the measurement (x_0)
+        prev_pos = torch.where(
+            first[:, None, None] & g[..., None], meas.position, self.contact_pos[ids]
+        )
+        prev_force = torch.where(
+            first[:, None, None] & g[..., None], meas.force, self.contact_force[ids]
+        )
+        if c.formulation == "default":
+            out = self._step_default(
+                ids, meas, g, first, prev_pos, prev_force, ext_force_measured, check_jacobian
+            )
+        else:
+            out = self._step_paper(ids, meas, g, first, prev_pos, prev_force, check_jacobian)
+        self.first[ids] = False
+        return out
+
+    def _step_default(self, ids, meas, g, first, prev_pos, prev_force, f_meas, check):
+        c, s = self.config, self.config.sigmas_default
+        gf = g.to(self.dtype)
+        x_int = dflt.blend(meas.position, prev_pos, g, s.int_position, s.int_consistency)
+        f_int = dflt.blend(meas.force, prev_force, g, s.int_force, s.int_force_consistency)
+        a = x_int + (c.pen_radius - c.contact_offset) * meas.direction
+        # roll the window: the oldest step's solution becomes the held state before it
+        win_x = self.win_x[ids]
+        x_before = win_x[:, 0] if c.window > 1 else self.x_before[ids]
+        shift = lambda t, new: torch.cat([t[:, 1:], new[:, None]], dim=1)  # noqa: E731
+        win_a = shift(self.win_a[ids], a)
+        win_n = shift(self.win_n[ids], meas.direction)
+        win_g = shift(self.win_g[ids], gf)
+        win_first = shift(self.win_first[ids], first.to(self.dtype))
+        win_x = shift(win_x, win_x[:, -1])  # warm start: the previous step's solution
+        u_prior = self.axis_prior[ids]
+        steps = [
+            dflt.GeometryStep(
+                win_a[:, i], win_n[:, i], win_g[:, i], c.plane_height, win_first[:, i], u_prior
+            )
+            for i in range(c.window)
+        ]
+        result = dflt.solve_window(win_x.flatten(1), x_before, steps, s, c.lm, check)
+        held = ~g.any(-1)
+        x = result.x.reshape(-1, c.window, dflt.STATE)
+        x = torch.where(held[:, None, None], win_x, x)  # nothing to estimate from: hold
+        self.win_a[ids], self.win_n[ids], self.win_g[ids] = win_a, win_n, win_g
+        self.win_first[ids], self.win_x[ids], self.x_before[ids] = win_first, x, x[:, -1]
+        u = x[:, -1, :3] / x[:, -1, :3].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        tip = torch.cat([x[:, -1, 3:5], torch.full_like(u[:, :1], c.plane_height)], dim=1)
+        if f_meas is None:  # no wrist load: the paper's balance, what the taxels can see
+            f_meas = c.pen_mass * paper.GRAVITY - f_int[..., 2].sum(-1)
+        f_prev = torch.where(first, f_meas.to(self.dtype), self.tip_force[ids])
+        f_ext = dflt.blend(
+            f_meas.to(self.dtype),
+            f_prev,
+            torch.ones_like(held),
+            s.wrist_load_balance,
+            s.ext_force_consistency,
+        )
+        return self._store(ids, u, tip, f_ext, x_int, f_int, g, result, held)
+
+    def _step_paper(self, ids, meas, g, first, prev_pos, prev_force, check):
+        c, s = self.config, self.config.sigmas_paper
+        down = -self.axis_prior[ids]  # the paper's p points from the grasp to the tip
+        # orient the contact triangle once per episode (the paper's sign depends on order)
+        d2 = meas.position[:, 1] - meas.position[:, 0]
+        d3 = meas.position[:, 2] - meas.position[:, 0]
+        cross_dir = (torch.linalg.cross(d2, d3) * down).sum(-1)
+        sign = torch.where(
+            first & g.all(-1), torch.where(cross_dir < 0, -1.0, 1.0).to(self.dtype), self.sign[ids]
+        )
+        self.sign[ids] = sign
+        x_prev = self.paper_x[ids].clone()
+        b = len(ids)
+        prev_p = torch.where(first[:, None], down, x_prev[:, 0:3])
+        x_prev = torch.cat(
+            [
+                prev_p,
+                prev_pos.reshape(b, 9),
+                prev_force.reshape(b, 9),
+                torch.where(first[:, None], self.tip[ids], x_prev[:, 21:24]),
+                torch.where(first, self.tip_force[ids], x_prev[:, 24])[:, None],
+            ],
+            1,
+        )
+        step = paper.PaperStep(
+            meas.position, meas.force, g.to(self.dtype), down, c.plane_height, c.pen_mass, sign=sign
+        )
+        result = paper.solve_step(x_prev, x_prev, step, s, c.lm, check)
+        held = ~g.any(-1)
+        x = torch.where(held[:, None], x_prev, result.x)
+        self.paper_x[ids] = x
+        p, xi, fi, xe, fe = paper.unpack(x)
+        u = -p / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return self._store(ids, u, xe, fe, xi, fi, g, result, held)
+
+    def _store(self, ids, u, tip, f_ext, x_int, f_int, g, result, held) -> Estimate:
+        self.axis[ids], self.tip[ids], self.tip_force[ids] = u, tip, f_ext
+        self.contact_pos[ids], self.contact_force[ids] = x_int, f_int
+        self.last_result = result
+        status = torch.where(
+            held, torch.full_like(result.status, Status.NO_IMPROVEMENT), result.status
+        )
+        return Estimate(
+            axis=u,
+            tip=tip,
+            tip_force=f_ext,
+            contact_pos=x_int,
+            contact_force=f_int,
+            in_contact=g,
+            status=status,
+            iterations=result.iterations,
+            held=held,
+        )

@@ -1,0 +1,93 @@
+"""The tactile estimator as the environment's pose source (replacing the privileged one).
+
+Each step, for the environments asked: the measured taxel forces (the tactile signal model's
+output), the taxels' world frames from kinematics (`kinematics.FusedHandFK` on the measured
+joint angles and the wrist's stage position, never the simulator's body poses), and the wrist's
+load against its tare give the estimator's inputs (`estimation.Estimator`). The estimator knows
+the nominal pen (radius, mass), not a randomized one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from estimation.estimator import Estimate, Estimator, EstimatorConfig
+from kinematics import FusedHandFK, build_chain
+from writing_rl.model import FINGERS, make_spec
+from writing_rl.params import FINGER_JOINTS, SimParams
+from writing_rl.sim import HandSim
+from writing_rl.sources import PoseEstimate
+
+
+def estimator_config(params: SimParams, formulation: str = "default", **kw) -> EstimatorConfig:
+    """The estimator's constants from the simulator's nominal parameters."""
+    t = params.tactile
+    return EstimatorConfig(
+        formulation=formulation,
+        pen_radius=params.pen.radius,
+        pen_mass=params.pen.mass,
+        contact_offset=t.shell_offset,
+        plane_height=0.0,
+        taxel_threshold=t.taxel_threshold,
+        contact_threshold=t.contact_threshold,
+        **kw,
+    )
+
+
+class HandKinematics:
+    """Fused FK of the simulator's hand, from its own MJCF, with its taxel layout."""
+
+    def __init__(self, sim: HandSim):
+        xml = make_spec(sim.params).to_xml()
+        chain = build_chain(xml, root="hand")
+        self.fk = FusedHandFK(chain, FINGER_JOINTS, tuple(f"{f}_distal" for f in FINGERS))
+        pos, normal = sim.taxel_frames_body()
+        self.taxel_pos = torch.from_numpy(pos)
+        self.taxel_normal = torch.from_numpy(normal)
+        model = sim.model
+        # the wrist stages are pure translations along x, y, z from the first stage's origin
+        self.stage_origin = torch.from_numpy(model.body("wrist_x_stage").pos.copy())
+        self.wrist_qpos = sim.index.wrist_qpos
+
+    def taxels(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """World taxel positions and normals [n, 3, T, 3] from joint angles [n, 8] and the
+        wrist's stage positions [n, 3]."""
+        base = self.stage_origin + torch.from_numpy(wrist_q)
+        return self.fk.taxels(torch.from_numpy(q), self.taxel_pos, self.taxel_normal, base)
+
+
+class EstimatorSource:
+    """A `PoseSource` backed by the tactile estimator."""
+
+    def __init__(self, sim: HandSim, formulation: str = "default", **config):
+        self.name = f"estimator:{formulation}"
+        self.kin = HandKinematics(sim)
+        self.estimator = Estimator(
+            estimator_config(sim.params, formulation, **config), sim.num_envs
+        )
+        self.last: Estimate | None = None
+
+    def reset(self, sim: HandSim, ids: np.ndarray) -> None:
+        n = len(ids)
+        axis = torch.tensor([0.0, 0.0, 1.0]).expand(n, 3)  # the known initial pose: upright
+        tip = torch.zeros(n, 3)  # at the world origin, where the grasp put the pen
+        self.estimator.reset(
+            torch.from_numpy(np.asarray(ids)), axis, tip, sim.params.wrist.f_desired
+        )
+
+    def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
+        idx = sim.index
+        pos, normal = self.kin.taxels(sim.finger_qpos()[ids], sim.qpos[ids][:, idx.wrist_qpos])
+        f_meas = sim.wrist.air_load[ids] - sim.wrist_load()[ids]
+        est = self.estimator.step(
+            torch.from_numpy(measured_taxels),
+            pos,
+            normal,
+            torch.from_numpy(f_meas),
+            torch.from_numpy(np.asarray(ids)),
+        )
+        self.last = est
+        return PoseEstimate(
+            pen_axis=est.axis.numpy(), tip_pos=est.tip.numpy(), tip_force=est.tip_force.numpy()
+        )
