@@ -6,12 +6,15 @@ contacts, for B environments at once; incremental, warm-started from the previou
 policy step (optionally for a subset of environments). Formulations by name: `default`
 (`estimation.default`, documented there) and `paper` (`estimation.paper`, as written).
 
-When every fingertip has lost contact the estimate holds its last value and `held` says so.
+When every fingertip has lost contact the estimate holds its last value and `held` says so. A
+fingertip whose inputs are not finite counts as out of contact, and that environment's status
+is NON_FINITE: NaN never reaches the estimate.
 Shapes: B environments, F = 3 fingertips, T taxels; world frame, m, N.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
@@ -19,7 +22,7 @@ import torch
 from estimation import default as dflt
 from estimation import paper
 from estimation.lm import LMConfig, Status
-from estimation.measurements import contact_measurement
+from estimation.measurements import ContactMeasurement, contact_measurement
 
 FORMULATIONS = ("default", "paper")
 
@@ -131,13 +134,59 @@ class Estimator:
         c = self.config
         ids = torch.arange(self.num_envs) if ids is None else torch.as_tensor(ids, dtype=torch.long)
         cast = lambda t: t.to(self.dtype)  # noqa: E731
-        meas = contact_measurement(
-            cast(taxel_force),
-            cast(taxel_pos),
-            cast(taxel_normal),
-            c.taxel_threshold,
-            c.contact_threshold,
+        taxel_force, taxel_pos, taxel_normal = map(cast, (taxel_force, taxel_pos, taxel_normal))
+        # a fingertip with any non-finite input reads as no contact; the step is flagged
+        bad = ~(
+            torch.isfinite(taxel_force).all(-1)
+            & torch.isfinite(taxel_pos).flatten(2).all(-1)
+            & torch.isfinite(taxel_normal).flatten(2).all(-1)
         )
+        if bool(bad.any()):
+            taxel_force = torch.where(bad[..., None], 0.0, torch.nan_to_num(taxel_force))
+            taxel_pos = torch.nan_to_num(taxel_pos)
+            taxel_normal = torch.nan_to_num(taxel_normal)
+        if ext_force_measured is not None:
+            ext_force_measured = cast(ext_force_measured)
+            bad_force = ~torch.isfinite(ext_force_measured)
+            ext_force_measured = torch.where(bad_force, self.tip_force[ids], ext_force_measured)
+            bad = bad | bad_force[:, None]
+        meas = contact_measurement(
+            taxel_force, taxel_pos, taxel_normal, c.taxel_threshold, c.contact_threshold
+        )
+        return self.step_contacts(
+            meas, ext_force_measured, ids, bad=bad, check_jacobian=check_jacobian
+        )
+
+    def step_contacts(
+        self,
+        meas: ContactMeasurement,
+        ext_force_measured: torch.Tensor | None = None,
+        ids: torch.Tensor | None = None,
+        *,
+        bad: torch.Tensor | None = None,
+        check_jacobian: bool = False,
+    ) -> Estimate:
+        """`step` from per-fingertip contact measurements already reduced from the taxels
+        (e.g. in each fingertip's frame, then moved to the world by kinematics: the reduction
+        is linear in the taxel frames). `bad` [n, 3]: fingertips whose inputs were not finite."""
+        c = self.config
+        ids = torch.arange(self.num_envs) if ids is None else torch.as_tensor(ids, dtype=torch.long)
+        if bad is None:
+            bad = ~(torch.isfinite(meas.position).all(-1) & torch.isfinite(meas.force).all(-1))
+            if bool(bad.any()):
+                keep = ~bad[..., None]
+                zero = torch.zeros_like(meas.position)
+                meas = ContactMeasurement(
+                    meas.in_contact & ~bad,
+                    torch.where(keep, meas.position, zero),
+                    torch.where(keep, meas.force, zero),
+                    torch.where(keep, torch.nan_to_num(meas.direction), zero),
+                )
+            if ext_force_measured is not None:
+                ext_force_measured = ext_force_measured.to(self.dtype)
+                bad_force = ~torch.isfinite(ext_force_measured)
+                ext_force_measured = torch.where(bad_force, self.tip_force[ids], ext_force_measured)
+                bad = bad | bad_force[:, None]
         g = meas.in_contact
         first = self.first[ids]
         # a first step initializes the in-hand contacts from the measurement (x_0)
@@ -154,6 +203,11 @@ class Estimator:
         else:
             out = self._step_paper(ids, meas, g, first, prev_pos, prev_force, check_jacobian)
         self.first[ids] = False
+        if bool(bad.any()):
+            status = torch.where(
+                bad.any(-1), torch.full_like(out.status, Status.NON_FINITE), out.status
+            )
+            out = dataclasses.replace(out, status=status)
         return out
 
     def _step_default(self, ids, meas, g, first, prev_pos, prev_force, f_meas, check):

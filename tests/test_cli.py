@@ -41,6 +41,20 @@ def test_bench_env_prints_the_issue_keys(capsys):
         assert sum(r["time_share"].values()) == pytest.approx(1.0)
 
 
+def test_estimate_writes_the_report_shape_and_a_plot(tmp_path, capsys):
+    out, png = tmp_path / "est.json", tmp_path / "est.png"
+    args = ["estimate", "--json", str(out), "--plot", str(png), "--steps", "12", "--quiet"]
+    assert main(args + ["--scenarios", "nominal", "contact_loss"]) == 0
+    report = json.loads(out.read_text())
+    for formulation in ("default", "paper"):
+        for scenario in ("nominal", "contact_loss"):
+            metrics = report["formulations"][formulation][scenario]
+            assert set(metrics) == {"axis_deg", "ext_pos_mm", "ext_force_N", "int_pos_mm"}
+            assert all(set(v) == {"median", "p95"} for v in metrics.values())
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert main(["estimate", "--scenarios", "sideways", "--quiet"]) == 2
+
+
 def test_strokes_command_plots_text(tmp_path):
     out = tmp_path / "s.png"
     assert main(["strokes", "--out", str(out), "circle_small", "7", "text:ab"]) == 0

@@ -135,7 +135,10 @@ def _bench_env_at(params: SimParams, n: int, steps: int, repeats: int, pool_size
     task.timings.clear()
     walls, cpus = zip(*(_timed(full, 1) for _ in range(repeats)), strict=True)
     full_wall, full_cpu = statistics.median(walls), statistics.median(cpus)
-    shares = {k: v / sum(walls) for k, v in sorted(task.timings.items())}
+    timings = dict(task.timings)
+    timings["observation"] -= timings.pop("estimator", 0.0)
+    timings["estimator"] = task.timings.get("estimator", 0.0)
+    shares = {k: v / sum(walls) for k, v in sorted(timings.items())}
     shares["torchrl"] = max(0.0, 1.0 - sum(shares.values()))
     return {
         "num_envs": n,
@@ -186,4 +189,177 @@ def bench_env(
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,
         "torch": torch.__version__,
+    }
+
+
+def _scipy_geometry_problem(a: np.ndarray, n: np.ndarray, x_prev: np.ndarray, s) -> tuple:
+    """The default formulation's per-step geometric problem for one environment in numpy (the
+    peer's own implementation of the same residuals and Jacobian)."""
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        u, tip = x[:3], np.array([x[3], x[4], 0.0])
+        v = a - tip
+        e = v - np.outer(v @ u, u)
+        return np.concatenate(
+            [
+                (n @ u) / s.axis_normal,
+                e.ravel() / s.axis_line,
+                [(u @ u - 1.0) / s.unit_axis],
+                (u - x_prev[:3]) / s.axis_smooth,
+                (x[3:5] - x_prev[3:5]) / s.tip_smooth,
+            ]
+        )
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        u, tip = x[:3], np.array([x[3], x[4], 0.0])
+        v = a - tip
+        j = np.zeros((18, 5))
+        j[0:3, 0:3] = n / s.axis_normal
+        eye = np.eye(3)
+        for i in range(3):
+            de_du = -(v[i] @ u) * eye - np.outer(u, v[i])
+            de_dt = -(eye - np.outer(u, u))
+            j[3 + 3 * i : 6 + 3 * i, 0:3] = de_du / s.axis_line
+            j[3 + 3 * i : 6 + 3 * i, 3:5] = de_dt[:, :2] / s.axis_line
+        j[12, 0:3] = 2 * u / s.unit_axis
+        j[13:16, 0:3] = eye / s.axis_smooth
+        j[16:18, 3:5] = np.eye(2) / s.tip_smooth
+        return j
+
+    return fun, jac
+
+
+def _pad_taxels(t):
+    """2 synthetic taxels per fingertip -> 128 (the rest read nothing)."""
+    import torch
+
+    return torch.cat([t, torch.zeros(*t.shape[:2], 126, *t.shape[3:], dtype=t.dtype)], 2)
+
+
+def bench_estimator(
+    batches: tuple[int, ...] = (1, 12, 256, 1024),
+    steps: int = 100,
+    scipy_problems: int = 32,
+    env_share_envs: int = 64,
+    params: SimParams | None = None,
+) -> dict:
+    """Per-step latency of the estimator (default formulation) on a synthetic writing sequence
+    (a pen tilting slowly, 128 taxels per fingertip), beside scipy's `least_squares(method="lm")`
+    on the same per-step geometric problem, one environment per call (measured on
+    min(B, `scipy_problems`) environments, scaled to B); FK timing at B = 1024; and the
+    estimator's share of the environment step at N = `env_share_envs`."""
+    import math
+
+    import scipy
+    import torch
+    from scipy.optimize import least_squares
+
+    from estimation.default import DefaultSigmas
+    from estimation.estimator import Estimator, EstimatorConfig
+    from estimation.synthetic import synthetic_pen
+
+    torch.set_num_threads(1)
+    sig = DefaultSigmas()
+    results = []
+    for b in batches:
+        est = Estimator(EstimatorConfig(), b)
+        est.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]]).expand(b, 3), torch.zeros(b, 3))
+        gen = torch.Generator().manual_seed(0)
+        phase = torch.rand(b, generator=gen, dtype=torch.float64) * 6.28
+        times = []
+        for k in range(steps + 5):
+            ang = 0.02 * math.sin(0.05 * k)
+            axis = torch.stack(
+                [
+                    ang * torch.cos(phase),
+                    ang * torch.sin(phase),
+                    torch.ones(b, dtype=torch.float64),
+                ],
+                -1,
+            )
+            force, pos, normal = synthetic_pen(axis, torch.zeros(b, 2, dtype=torch.float64))
+            force = force + 0.01 * torch.randn(force.shape, generator=gen, dtype=torch.float64)
+            force, pos, normal = (_pad_taxels(t) for t in (force, pos, normal))
+            f_ext = torch.full((b,), 0.5, dtype=torch.float64)
+            t0 = time.perf_counter()
+            est.step(force, pos, normal, f_ext)
+            if k >= 5:
+                times.append(time.perf_counter() - t0)
+        times_ms = np.array(times) * 1e3
+        # scipy on the same per-step problems (the last step's), one environment per call
+        result = est.last_result
+        x_prev = est.x_before.numpy()
+        a = est.win_a[:, -1].numpy()
+        n = est.win_n[:, -1].numpy()
+        m = min(b, scipy_problems)
+        sp = []
+        for i in range(m):
+            fun, jac = _scipy_geometry_problem(a[i], n[i], x_prev[i], sig)
+            x0 = x_prev[i].copy()
+            t0 = time.perf_counter()
+            least_squares(fun, x0, jac=jac, method="lm")
+            sp.append(time.perf_counter() - t0)
+        median = float(np.median(times_ms))
+        results.append(
+            {
+                "batch": b,
+                "median_ms": median,
+                "p99_ms": float(np.percentile(times_ms, 99)),
+                "per_env_us": 1000.0 * median / b,
+                "scipy_median_ms": float(np.median(sp)) * 1e3 * b,
+                "scipy_per_problem_ms": float(np.median(sp)) * 1e3,
+                "lm_iterations_median": float(result.iterations.double().median()),
+            }
+        )
+    return {
+        "results": results,
+        "fk": _bench_fk(),
+        "env_share": _estimator_share(params or SimParams(), env_share_envs),
+        "steps": steps,
+        "dtype": "float64",
+        "threads": 1,
+        "statistic": "median",
+        "scipy": scipy.__version__,
+        "torch": torch.__version__,
+    }
+
+
+def _bench_fk(batch: int = 1024, repeats: int = 50) -> dict:
+    import torch
+
+    from kinematics import FusedHandFK, build_chain
+    from writing_rl.model import FINGERS, make_spec
+    from writing_rl.params import FINGER_JOINTS
+
+    xml = make_spec(SimParams()).to_xml()
+    out = {"batch": batch}
+    for name, dtype in (("float32", torch.float32), ("float64", torch.float64)):
+        chain = build_chain(xml, "hand", dtype)
+        fused = FusedHandFK(chain, FINGER_JOINTS, tuple(f"{f}_distal" for f in FINGERS), dtype)
+        q = torch.rand(batch, 8, dtype=dtype)
+        out[f"fused_{name}_ms"] = 1e3 * _timed(lambda f=fused, q=q: f.forward(q), repeats)[0]
+        out[f"pytorch_kinematics_{name}_ms"] = (
+            1e3 * _timed(lambda c=chain, q=q: c.forward_kinematics(q), repeats)[0]
+        )
+    return out
+
+
+def _estimator_share(params: SimParams, n: int, steps: int = 40) -> dict:
+    from writing_rl.task import TaskConfig, WritingTask
+
+    task = WritingTask(params, TaskConfig(pool_size=8), n, seed=0)
+    task.reset()
+    rng = np.random.default_rng(0)
+    for k in range(steps):
+        if k == 5:
+            task.timings.clear()
+        r = task.step(rng.uniform(-0.1, 0.1, (n, 6)))
+        done = r.terminated | r.truncated
+        if done.any():
+            task.reset(done)
+    total = sum(v for k, v in task.timings.items() if k != "estimator")
+    return {
+        "num_envs": n,
+        "estimator_share_of_step": task.timings["estimator"] / total,
+        "estimator_ms_per_step": 1e3 * task.timings["estimator"] / (steps - 5),
     }

@@ -4,6 +4,8 @@ inhand sim-demo [--out DIR] [--params FILE]   grasp, descend, hold 0.5 N, script
 inhand bench sim [--json]                     raw physics vs the full step with touch
 inhand bench env [--json] [--num-envs 1 12 64 256]   the TorchRL environment vs raw physics
 inhand strokes [--out PNG] [NAME ...]         plot target strokes (shapes, digits, text:...)
+inhand estimate [--json OUT] [--plot PNG]     the tactile estimator against ground truth
+inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
 """
 
 from __future__ import annotations
@@ -39,6 +41,10 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.bench import bench_sim
 
         result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "estimator":
+        from writing_rl.bench import bench_estimator
+
+        result = bench_estimator(params=params)
     elif args.target == "env":
         from writing_rl.bench import bench_env
 
@@ -75,6 +81,29 @@ def _strokes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _estimate(args: argparse.Namespace) -> int:
+    from writing_rl.estimate_eval import SCENARIOS, evaluate, plot
+    from writing_rl.params import load_params
+
+    params = load_params(args.params)
+    scenarios = tuple(args.scenarios or SCENARIOS)
+    for name in scenarios:
+        if name not in SCENARIOS:
+            raise InhandError(f"unknown scenario {name!r}: expected one of {list(SCENARIOS)}")
+    report, runs = evaluate(
+        params, scenarios=scenarios, max_steps=args.steps, progress=not args.quiet
+    )
+    text = json.dumps(report, indent=2)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot(runs, args.plot, scenario=scenarios[0])
+    print(text)
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="inhand", description="A three-finger hand that writes with a pen using touch alone."
@@ -93,7 +122,7 @@ def make_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_sim_demo)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
-    bench.add_argument("target", choices=["sim", "env"])
+    bench.add_argument("target", choices=["sim", "env", "estimator"])
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
@@ -106,6 +135,20 @@ def make_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--pool-size", type=int, default=32, help="env: grasped variants")
     bench.set_defaults(func=_bench)
+
+    estimate = sub.add_parser("estimate", help="the tactile estimator against ground truth")
+    estimate.add_argument("--json", default=None, help="write the report here")
+    estimate.add_argument("--plot", default=None, help="a Fig. 6-style PNG")
+    estimate.add_argument("--params", default=None)
+    estimate.add_argument("--steps", type=int, default=200, help="policy steps per episode")
+    estimate.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=None,
+        help="nominal contact_loss spikes randomized (default: all)",
+    )
+    estimate.add_argument("--quiet", action="store_true", help="no progress bar")
+    estimate.set_defaults(func=_estimate)
 
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
     strokes.add_argument(

@@ -13,11 +13,13 @@ import numpy as np
 import torch
 
 from estimation.estimator import Estimate, Estimator, EstimatorConfig
+from estimation.measurements import ContactMeasurement
 from kinematics import FusedHandFK, build_chain
 from writing_rl.model import FINGERS, make_spec
 from writing_rl.params import FINGER_JOINTS, SimParams
 from writing_rl.sim import HandSim
 from writing_rl.sources import PoseEstimate
+from writing_rl.tactile import contact_features
 
 
 def estimator_config(params: SimParams, formulation: str = "default", **kw) -> EstimatorConfig:
@@ -50,6 +52,12 @@ class HandKinematics:
         self.stage_origin = torch.from_numpy(model.body("wrist_x_stage").pos.copy())
         self.wrist_qpos = sim.index.wrist_qpos
 
+    def links(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fingertip link origins [n, 3, 3] (m, world) and rotations [n, 3, 3, 3]."""
+        base = self.stage_origin + torch.from_numpy(wrist_q)
+        pos, rot = self.fk.forward(torch.from_numpy(q), base)
+        return pos.numpy(), rot.numpy()
+
     def taxels(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """World taxel positions and normals [n, 3, T, 3] from joint angles [n, 8] and the
         wrist's stage positions [n, 3]."""
@@ -67,6 +75,7 @@ class EstimatorSource:
             estimator_config(sim.params, formulation, **config), sim.num_envs
         )
         self.last: Estimate | None = None
+        self.layout_pos, self.layout_normal = sim.taxel_frames_body()
 
     def reset(self, sim: HandSim, ids: np.ndarray) -> None:
         n = len(ids)
@@ -78,14 +87,27 @@ class EstimatorSource:
 
     def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
         idx = sim.index
-        pos, normal = self.kin.taxels(sim.finger_qpos()[ids], sim.qpos[ids][:, idx.wrist_qpos])
+        # the contact reduction is linear in the taxel frames: do it in each fingertip's link
+        # frame (the layout), then move the three results to the world with kinematics
+        in_contact, pos_link, force_link = contact_features(
+            measured_taxels, self.layout_pos, self.layout_normal, sim.params.tactile
+        )
+        q, wrist_q = sim.finger_qpos()[ids], sim.qpos[ids][:, idx.wrist_qpos]
+        link_pos, link_rot = self.kin.links(q, wrist_q)
+        pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
+        force = (link_rot @ force_link[..., None])[..., 0]
+        pos = np.where(in_contact[..., None], pos, 0.0)
+        norm = np.linalg.norm(force, axis=-1, keepdims=True)
+        direction = np.where(norm > 0, force / np.maximum(norm, 1e-12), 0.0)
+        meas = ContactMeasurement(
+            *(
+                torch.from_numpy(np.ascontiguousarray(v))
+                for v in (in_contact, pos, force, direction)
+            )
+        )
         f_meas = sim.wrist.air_load[ids] - sim.wrist_load()[ids]
-        est = self.estimator.step(
-            torch.from_numpy(measured_taxels),
-            pos,
-            normal,
-            torch.from_numpy(f_meas),
-            torch.from_numpy(np.asarray(ids)),
+        est = self.estimator.step_contacts(
+            meas, torch.from_numpy(f_meas), torch.from_numpy(np.asarray(ids))
         )
         self.last = est
         return PoseEstimate(

@@ -224,7 +224,8 @@ class WritingTask:
         self._f_ext = np.zeros(n)
         self._last: StepResult | None = None
         self.timings: defaultdict[str, float] = defaultdict(float)
-        """Cumulative wall time (s) in `physics`, `touch`, `observation`, `action`, `reset`."""
+        """Cumulative wall time (s) in `physics`, `touch`, `observation`, `action`, `reset`;
+        `estimator` (the pose source) is part of `observation`."""
         self.unstable_count = 0
         self.episodes = 0
 
@@ -351,7 +352,9 @@ class WritingTask:
         contact_force = (link_rot @ force_b[..., None])[..., 0]
         t1 = time.perf_counter()
         self.timings["touch"] += t1 - t0
+        t_est = time.perf_counter()
         est = self.source.estimate(sim, measured, ids)
+        self.timings["estimator"] += time.perf_counter() - t_est
         f_ext = np.asarray(est.tip_force, dtype=float)
         self._f_ext[ids] = f_ext
         t, stroke = self.t[ids], self.stroke[ids]
