@@ -16,9 +16,14 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job. Until training lands (issue 5) it is the simulation demo.
+# The main job: PPO training with the default configuration (resumable: make train again
+# continues it). `inhand train --help` lists every setting.
 train: $(STAMP)
-	$(VENV)/bin/inhand sim-demo --out runs/sim-demo
+	if [ -f runs/train-default/config.json ]; then \
+		$(VENV)/bin/inhand train --resume runs/train-default; \
+	else \
+		$(VENV)/bin/inhand train --run runs/train-default; \
+	fi
 
 test: $(STAMP)
 	$(PY) -m pytest -q

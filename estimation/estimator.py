@@ -38,7 +38,7 @@ class EstimatorConfig:
     contact_threshold: float = 0.05  # N
     window: int = 1  # steps solved jointly (default formulation); the state before is held
     lm: LMConfig = field(
-        default_factory=lambda: LMConfig(max_iter=8, loss="cauchy", loss_scale=3.0, tol=1e-8)
+        default_factory=lambda: LMConfig(max_iter=4, loss="cauchy", loss_scale=3.0, tol=1e-8)
     )
     sigmas_default: dflt.DefaultSigmas = field(default_factory=dflt.DefaultSigmas)
     sigmas_paper: paper.PaperSigmas = field(default_factory=paper.PaperSigmas)

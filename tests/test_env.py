@@ -172,12 +172,11 @@ def test_termination_off_paper_and_dropped_pen_and_truncation_at_the_end():
     task.reset()
     # env 0: the wrist lifts the pen off the paper; env 1: the fingers open and drop it
     task.sim.wrist.move_to(np.array([0]), task.sim.wrist.z_cmd[0] + 0.01)
-    q = task.sim.finger_targets()
-    q[1, task.sim.index.flexion] -= 0.4
-    task.sim.set_finger_targets(q)
+    action = np.zeros((2, 6))
+    action[1] = -1.0  # every flexion joint 0.5 rad open of the grasp
     ended = np.full(2, -1)
     for k in range(40):  # the line takes 60 steps
-        r = task.step(np.zeros((2, 6)))
+        r = task.step(action)
         ended = np.where((ended < 0) & r.terminated, k, ended)
         assert not r.truncated.any()
     # off the paper for more than 0.1 s = 5 steps (after the lift itself); dropped at once

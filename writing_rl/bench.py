@@ -363,3 +363,73 @@ def _estimator_share(params: SimParams, n: int, steps: int = 40) -> dict:
         "estimator_share_of_step": task.timings["estimator"] / total,
         "estimator_ms_per_step": 1e3 * task.timings["estimator"] / (steps - 5),
     }
+
+
+def bench_train(
+    settings: tuple[tuple[int, int], ...] = ((32, 4096), (64, 8192)),
+    batches: int = 3,
+    params: SimParams | None = None,
+) -> dict:
+    """End-to-end PPO frames per second (collection + update) beside collection-only frames per
+    second with the same collector and policy, per (num_envs, frames_per_batch); medians over
+    `batches` batches after one warm-up batch."""
+    import tempfile
+    from pathlib import Path
+
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from writing_rl.train import Trainer, make_config
+
+    params = params or SimParams()
+    results = []
+    for num_envs, fpb in settings:
+        cfg = make_config(
+            num_envs=num_envs,
+            frames_per_batch=fpb,
+            evaluate=False,
+            total_frames=fpb * (batches + 1),
+            checkpoint_minutes=1e9,
+        )
+        with tempfile.TemporaryDirectory() as tmp:
+            trainer = Trainer.create(cfg, params, Path(tmp) / "run")
+            collector = Collector(
+                trainer.env,
+                trainer.actor,
+                frames_per_batch=fpb,
+                total_frames=-1,
+                exploration_type=ExplorationType.RANDOM,
+                auto_register_policy_transforms=False,
+            )
+            collect, update = [], []
+            it = iter(collector)
+            for k in range(batches + 1):
+                t0 = time.perf_counter()
+                batch = next(it)
+                t1 = time.perf_counter()
+                trainer._update(batch)
+                t2 = time.perf_counter()
+                if k > 0:
+                    collect.append(t1 - t0)
+                    update.append(t2 - t1)
+            collector.shutdown()
+        c, u = statistics.median(collect), statistics.median(update)
+        results.append(
+            {
+                "num_envs": num_envs,
+                "frames_per_batch": fpb,
+                "end_to_end_frames_per_s": fpb / (c + u),
+                "collect_only_frames_per_s": fpb / c,
+                "update_share": u / (c + u),
+            }
+        )
+    return {
+        "results": results,
+        "end_to_end_frames_per_s": results[0]["end_to_end_frames_per_s"],
+        "collect_only_frames_per_s": results[0]["collect_only_frames_per_s"],
+        "batches": batches,
+        "statistic": "median",
+        "threads": 1,
+        "torch": torch.__version__,
+    }

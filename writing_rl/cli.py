@@ -5,7 +5,11 @@ inhand bench sim [--json]                     raw physics vs the full step with 
 inhand bench env [--json] [--num-envs 1 12 64 256]   the TorchRL environment vs raw physics
 inhand strokes [--out PNG] [NAME ...]         plot target strokes (shapes, digits, text:...)
 inhand estimate [--json OUT] [--plot PNG]     the tactile estimator against ground truth
+inhand train [--run DIR] [--preset P] [--<setting> V ...] | --resume DIR   PPO (TorchRL)
+inhand evaluate [CKPT] [--json OUT]           a policy on Table I's shapes, digits and text
+inhand write TEXT [--checkpoint CKPT] --out PNG   the hand writes TEXT in simulation
 inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
+inhand bench train [--json]                   PPO frames/s end to end vs collection only
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.bench import bench_sim
 
         result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "train":
+        from writing_rl.bench import bench_train
+
+        result = bench_train(params=params)
     elif args.target == "estimator":
         from writing_rl.bench import bench_estimator
 
@@ -104,6 +112,94 @@ def _estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from dataclasses import fields
+
+    from writing_rl.params import load_params
+    from writing_rl.train import TrainConfig, make_config, train_main
+
+    if args.resume:
+        trainer = train_main(None, None, Path(args.resume), resume=True, progress=not args.quiet)
+    else:
+        overrides = {}
+        for f in fields(TrainConfig):
+            if f.name == "preset":
+                continue
+            value = getattr(args, f"set_{f.name}")
+            if value is not None:
+                overrides[f.name] = tuple(value) if f.name == "strokes" else value
+        config = make_config(args.preset, **overrides)
+        run = Path(args.run) if args.run else Path("runs") / f"train-{args.preset}"
+        trainer = train_main(config, load_params(args.params), run, progress=not args.quiet)
+    print(
+        json.dumps(
+            {"run": str(trainer.run_dir), "frames": trainer.frames, "iterations": trainer.iteration}
+        )
+    )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from writing_rl.evaluate import SHIPPED, evaluate_checkpoint, write_report
+
+    path = Path(args.checkpoint) if args.checkpoint else SHIPPED
+    report, runs = evaluate_checkpoint(path, text=args.text, progress=not args.quiet)
+    out = Path(args.json) if args.json else path.parent / "evaluate.json"
+    write_report(report, runs, out.with_suffix(""))
+    print(json.dumps(report["shapes"], indent=2))
+    print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}", file=sys.stderr)
+    return 0
+
+
+def _write(args: argparse.Namespace) -> int:
+    from writing_rl.evaluate import SHIPPED, load_policy, metrics, plot_runs, rollout
+
+    actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
+    run = rollout(
+        actor, params, config.pose_source, (f"text:{args.text}",), progress=not args.quiet
+    )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_runs({"text": run}, out)
+    print(json.dumps(metrics(run), indent=2))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _add_train_options(parser: argparse.ArgumentParser) -> None:
+    from dataclasses import MISSING, fields
+
+    from writing_rl.train import TrainConfig
+
+    for f in fields(TrainConfig):
+        if f.name == "preset":
+            continue
+        default = f.default if f.default is not MISSING else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        kind = type(default)
+        if kind is bool:
+            parser.add_argument(
+                flag,
+                dest=f"set_{f.name}",
+                type=lambda v: v.lower() in ("1", "true", "yes"),
+                default=None,
+                metavar="BOOL",
+                help=f"(default: {default})",
+            )
+        elif kind is tuple:
+            parser.add_argument(
+                flag,
+                dest=f"set_{f.name}",
+                nargs="+",
+                default=None,
+                help=f"(default: {' '.join(default)})",
+            )
+        else:
+            parser.add_argument(
+                flag, dest=f"set_{f.name}", type=kind, default=None, help=f"(default: {default})"
+            )
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="inhand", description="A three-finger hand that writes with a pen using touch alone."
@@ -122,7 +218,7 @@ def make_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_sim_demo)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
-    bench.add_argument("target", choices=["sim", "env", "estimator"])
+    bench.add_argument("target", choices=["sim", "env", "estimator", "train"])
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
@@ -150,6 +246,31 @@ def make_parser() -> argparse.ArgumentParser:
     estimate.add_argument("--quiet", action="store_true", help="no progress bar")
     estimate.set_defaults(func=_estimate)
 
+    train = sub.add_parser("train", help="PPO training (the main job)")
+    train.add_argument("--run", default=None, help="run folder (default: runs/train-PRESET)")
+    train.add_argument("--preset", default="default", help="default | paper")
+    train.add_argument("--resume", default=None, metavar="RUN", help="continue a killed run")
+    train.add_argument("--params", default=None, help="JSON parameter file")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_train_options(train)
+    train.set_defaults(func=_train)
+
+    evaluate = sub.add_parser("evaluate", help="a policy on Table I's shapes, digits, text")
+    evaluate.add_argument(
+        "checkpoint", nargs="?", default=None, help="(default: the shipped policy)"
+    )
+    evaluate.add_argument("--json", default=None, help="(default: beside the checkpoint)")
+    evaluate.add_argument("--text", default="hello 42")
+    evaluate.add_argument("--quiet", action="store_true")
+    evaluate.set_defaults(func=_evaluate)
+
+    write = sub.add_parser("write", help="the hand writes TEXT in simulation")
+    write.add_argument("text")
+    write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
+    write.add_argument("--out", default="runs/write.png")
+    write.add_argument("--quiet", action="store_true")
+    write.set_defaults(func=_write)
+
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
     strokes.add_argument(
         "names", nargs="*", help="shapes, digits 0-9 or text:<string> (default: shapes, digits)"
@@ -160,6 +281,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # stdout stays machine-readable
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -4,9 +4,10 @@ This is the environment's logic without any RL framework; `writing_rl.env` wraps
 TorchRL `EnvBase` and `writing_rl.gym_env` as a Gymnasium environment, so both behave alike.
 
 One `step` is one 50 Hz policy step (Sec. IV-B.1):
-1. the action a [N, 6] in [-1, 1] moves the six flexion joints' position commands by
-   a * `action_scale` rad (a desired displacement), kept within `max_offset` rad of the grasp's
-   commands and inside the joint ranges; the spread joints hold the grasp;
+1. the action a [N, 6] in [-1, 1] is the six flexion joints' desired displacement from the
+   grasp's commands, a * `action_scale` rad (or, with `action_mode="delta"`, an increment of
+   a * `delta_scale` rad per step), kept within `max_offset` rad of the grasp's commands and
+   inside the joint ranges; the spread joints hold the grasp;
 2. `HandSim.policy_step`: five 250 Hz control cycles, the wrist's compliant controller in each,
    sensors on the last substep;
 3. touch: true taxel forces -> the tactile signal model -> per-pad contact position and force;
@@ -56,7 +57,12 @@ class TaskConfig:
     lift_time: float = 0.3  # s at rest before a pen-up move
     lower_time: float = 0.6  # s at rest after it, while the wrist lowers the pen
     lift_height: float = 0.002  # m: the tip's target height during a pen-up move
-    action_scale: float = 0.02  # rad per policy step at |a| = 1
+    action_mode: str = "offset"
+    """`offset`: the action is the flexion joints' displacement from the grasp's commands,
+    a * `action_scale` rad; `delta`: the action moves the commands by a * `delta_scale` rad
+    per step (an integrating action)."""
+    action_scale: float = 0.5  # rad at |a| = 1 (offset mode)
+    delta_scale: float = 0.02  # rad per policy step at |a| = 1 (delta mode)
     max_offset: float = 0.5  # rad: flexion commands stay within this of the grasp's
     max_off_paper_time: float = 0.3  # s with the tip off the paper while writing: terminate
     drop_distance: float = 0.01  # m the grasp may slide along / across the pen: terminate
@@ -72,7 +78,18 @@ class TaskConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
-        for name in ("speed", "action_scale", "max_offset", "drop_distance", "touch_force"):
+        if self.action_mode not in ("offset", "delta"):
+            raise ParameterError(
+                f"task.action_mode = {self.action_mode!r}: expected 'offset' or 'delta'"
+            )
+        for name in (
+            "speed",
+            "action_scale",
+            "delta_scale",
+            "max_offset",
+            "drop_distance",
+            "touch_force",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"task.{name} = {v!r} must be > 0")
@@ -243,8 +260,9 @@ class WritingTask:
         rng = EnvRandom.from_seed(seed, self.num_envs)
         self.rng = self.sim.rng = self.sim.tactile.rng = rng
 
-    def reset(self, ids: np.ndarray | None = None) -> StepResult:
-        """Start new episodes in `ids` (None: all; an index array or an [N] bool mask).
+    def reset(self, ids: np.ndarray | None = None, strokes: np.ndarray | None = None) -> StepResult:
+        """Start new episodes in `ids` (None: all; an index array or an [N] bool mask), with
+        stroke indices `strokes` (one per id; default: drawn from each environment's stream).
 
         Returns every environment's result: fresh observations for `ids`, the last step's
         result, untouched, for the others (which are not advanced in any way).
@@ -255,7 +273,7 @@ class WritingTask:
         ids = ids.astype(np.int64)
         t0 = time.perf_counter()
         if len(ids):
-            self._reset_ids(ids)
+            self._reset_ids(ids, strokes)
         self.timings["reset"] += time.perf_counter() - t0
         fresh = self._observe(
             ids, np.zeros((len(ids), NUM_ACTIONS)), np.zeros(len(ids), bool), reset=True
@@ -267,10 +285,13 @@ class WritingTask:
         self._last = out
         return out
 
-    def _reset_ids(self, ids: np.ndarray) -> None:
+    def _reset_ids(self, ids: np.ndarray, strokes: np.ndarray | None = None) -> None:
         pool, sim = self.pool, self.sim
         variant = self.rng.integers(pool.size, ids)
-        stroke = self.rng.integers(len(self.stroke_names), ids)
+        if strokes is None:
+            stroke = self.rng.integers(len(self.stroke_names), ids)
+        else:
+            stroke = np.asarray(strokes, dtype=np.int64).reshape(len(ids))
         sim.assign_models(
             ids,
             [pool.models[k] for k in variant],
@@ -312,9 +333,11 @@ class WritingTask:
         flex = sim.index.flexion
         q = sim.finger_targets()
         grasp = self.q_grasp[:, flex]
-        q[:, flex] = np.clip(
-            q[:, flex] + cfg.action_scale * action, grasp - cfg.max_offset, grasp + cfg.max_offset
-        )
+        if cfg.action_mode == "offset":
+            target = grasp + cfg.action_scale * action
+        else:
+            target = q[:, flex] + cfg.delta_scale * action
+        q[:, flex] = np.clip(target, grasp - cfg.max_offset, grasp + cfg.max_offset)
         sim.set_finger_targets(q)
         # the wrist lifts / lowers the pen when the target's pen state differs from its own
         want_down = self._targets(self.t + 1)[:, 5] > 0.5

@@ -1,0 +1,157 @@
+"""PPO training: a tiny run writes its config, TensorBoard tags and a loadable checkpoint;
+resume continues the step counter; bad checkpoints are refused without running code."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from writing_rl.errors import InhandError
+from writing_rl.evaluate import load_policy, metrics, rollout
+from writing_rl.params import SimParams
+from writing_rl.train import Trainer, make_config
+
+TINY = dict(
+    num_envs=4,
+    frames_per_batch=64,
+    minibatch=32,
+    epochs=1,
+    pool_size=2,
+    evaluate=False,
+    checkpoint_minutes=60.0,
+)
+
+
+def _scalars(run: Path) -> dict[str, list]:
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("train") / "run"
+    trainer = Trainer.create(make_config(total_frames=128, **TINY), SimParams(), run)
+    trainer.train(progress=False)
+    assert trainer.frames == 128 and trainer.iteration == 2
+    return run
+
+
+def test_a_two_iteration_run_writes_config_events_and_a_checkpoint(tiny_run):
+    saved = json.loads((tiny_run / "config.json").read_text())
+    assert saved["train"]["num_envs"] == 4 and saved["git_revision"]
+    assert saved["params"]["hand"]["kp"][0] == 33.9
+    tags = _scalars(tiny_run)
+    for tag in (
+        "train/loss_objective",
+        "train/loss_critic",
+        "train/entropy",
+        "train/kl_approx",
+        "train/lr",
+        "reward/r_pos",
+        "reward/r_ext",
+        "track/x_err_mm",
+        "track/y_err_mm",
+        "contact/f_ext_mean",
+        "contact/f_ext_std",
+        "perf/frames_per_s",
+        "sim/unstable_count",
+    ):
+        assert tag in tags, tag
+    assert [s for s, _ in tags["track/x_err_mm"]] == [64, 128]  # global step = frames
+    checkpoints = sorted((tiny_run / "checkpoints").iterdir())
+    assert checkpoints
+    actor, config, params = load_policy(checkpoints[-1])
+    assert config.num_envs == 4
+    # the normalizer's statistics travel with the policy
+    assert float(actor.module[0].module[0].count) == 128
+
+
+def test_resume_continues_the_step_counter_and_restores_state(tiny_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["train"]["total_frames"] = 256
+    (run / "config.json").write_text(json.dumps(cfg))
+    trainer = Trainer.resume(run)
+    assert trainer.frames == 128 and trainer.iteration == 2
+    before = [p.clone() for p in trainer.actor.parameters()]
+    trainer.train(progress=False)
+    assert trainer.frames == 256
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before, trainer.actor.parameters(), strict=True)
+    )
+    steps = [s for s, _ in _scalars(run)["track/x_err_mm"]]
+    assert steps == [64, 128, 192, 256]  # continuous across the resume
+    with pytest.raises(InhandError, match="already holds a run"):
+        Trainer.create(make_config(total_frames=128, **TINY), SimParams(), run)
+
+
+def test_truncated_and_tampered_checkpoints_are_refused(tiny_run, tmp_path):
+    good = sorted((tiny_run / "checkpoints").iterdir())[-1]
+    (tmp_path / "config.json").write_text((tiny_run / "config.json").read_text())
+    truncated = tmp_path / "truncated.torchrl"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(InhandError, match="truncated.torchrl"):
+        load_policy(truncated)
+    with pytest.raises(InhandError, match="does not exist"):
+        load_policy(tmp_path / "missing.torchrl")
+
+
+class _Exploit:
+    """Unpickling this would create a marker file."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_a_pickled_object_is_never_executed(tiny_run, tmp_path):
+    (tmp_path / "config.json").write_text((tiny_run / "config.json").read_text())
+    marker = tmp_path / "pwned"
+    # 1. a pickle passed off as a checkpoint
+    evil = tmp_path / "evil.torchrl"
+    torch.save({"actor": _Exploit(marker)}, evil)
+    with pytest.raises(InhandError):
+        load_policy(evil)
+    # 2. a pickle smuggled into a real archive in place of a tensor payload
+    good = sorted((tiny_run / "checkpoints").iterdir())[-1]
+    smuggled = tmp_path / "smuggled.torchrl"
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(smuggled, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename.endswith("tensor_00000000.memmap"):
+                data = pickle.dumps(_Exploit(marker))
+            dst.writestr(item, data)
+    try:
+        load_policy(smuggled)
+    except InhandError:
+        pass
+    assert not marker.exists()
+
+
+def test_the_trained_policy_writes_a_stroke_deterministically(tiny_run):
+    actor, config, params = load_policy(sorted((tiny_run / "checkpoints").iterdir())[-1])
+    a = rollout(actor, params, config, ("line",))
+    b = rollout(actor, params, config, ("line",))
+    assert (a["tip"] == b["tip"]).all()  # mean action, seeded
+    m = metrics(a)["line"]
+    assert set(m) >= {
+        "x_err_mm",
+        "y_err_mm",
+        "rmse_mm",
+        "perimeter_m",
+        "f_ext_mean_N",
+        "f_ext_std_N",
+        "contact_fraction",
+    }

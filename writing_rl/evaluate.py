@@ -1,0 +1,189 @@
+"""`inhand evaluate` and `inhand write`: a policy writing strokes, measured like Table I.
+
+Each stroke runs in its own environment of one batch (nominal simulator, no randomization),
+with the policy's mean action, until the stroke ends or the episode terminates. Metrics, over
+the pen-down steps (Table I's definitions): `x_err_mm`, `y_err_mm` (mean absolute error of the
+pen tip against the target along x and y), `rmse_mm`, `perimeter_m` (the length the tip
+actually drew), `f_ext_mean_N`, `f_ext_std_N` (tip force), `contact_fraction` (pen-down steps
+with the tip on the paper), `completed` (the stroke reached its end).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
+
+from writing_rl.errors import InhandError
+from writing_rl.params import SimParams, params_from_dict
+from writing_rl.policy import make_networks
+from writing_rl.strokes import DIGITS, SHAPES
+from writing_rl.task import WritingTask
+
+TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
+    "circle_small": {"perimeter_m": 0.094, "x_err_mm": 0.087, "y_err_mm": 0.074},
+    "circle_big": {"perimeter_m": 0.126, "x_err_mm": 0.845, "y_err_mm": 0.515},
+    "line": {"perimeter_m": 0.004, "x_err_mm": 0.063, "y_err_mm": 1.726},
+    "heart": {"perimeter_m": 0.093, "x_err_mm": 0.613, "y_err_mm": 1.162},
+    "eight": {"perimeter_m": 0.122, "x_err_mm": 3.624, "y_err_mm": 3.039},
+    "spiral": {"perimeter_m": 0.631, "x_err_mm": 3.227, "y_err_mm": 3.247},
+}
+SHIPPED = Path(__file__).parent / "shipped" / "policy.torchrl"
+
+
+def load_policy(path: str | Path):
+    """The actor of a training checkpoint (weights only) and the run's configuration
+    (`config.json` beside the checkpoint or one folder up)."""
+    from torchrl.checkpoint import Checkpoint
+
+    from writing_rl.train import config_from_dict
+
+    path = Path(path)
+    if not path.exists():
+        raise InhandError(f"checkpoint {path} does not exist")
+    for folder in (path.parent, path.parent.parent):
+        if (folder / "config.json").exists():
+            saved = json.loads((folder / "config.json").read_text())
+            break
+    else:
+        raise InhandError(f"no config.json beside {path} or in its parent folder")
+    config = config_from_dict(saved["train"])
+    actor, critic, _ = make_networks(config.hidden, config.layers, config.init_scale)
+    try:
+        Checkpoint(actor=actor).load(path, components=["actor"])
+    except Exception as e:  # corrupt, truncated or tampered archives
+        raise InhandError(f"cannot load checkpoint {path}: {e}") from None
+    return actor, config, params_from_dict(saved["params"])
+
+
+def rollout(
+    actor,
+    params: SimParams,
+    config,
+    strokes: tuple[str, ...],
+    seed: int = 0,
+    progress: bool = False,
+) -> dict:
+    """Every stroke once, one environment each, with the training run's task settings
+    (`config`: a TrainConfig) but no randomization; per-step traces [N, T, ...]."""
+    cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    n = len(strokes)
+    task = WritingTask(params, cfg, n, seed=seed)
+    r = task.reset(strokes=np.arange(n))
+    steps = int(task.stroke_len.max()) - 1
+    active = np.ones(n, dtype=bool)
+    rec = {k: [] for k in ("tip", "target", "pen_down", "force", "active")}
+    for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
+        obs = torch.from_numpy(r.observation)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(TensorDict({"observation": obs}, [n]))["action"].numpy()
+        r = task.step(action)
+        now = task._targets(task.t)
+        rec["tip"].append(r.truth["tip_pos"].copy())
+        rec["target"].append(now[:, 0:2].copy())
+        rec["pen_down"].append(now[:, 4] > 0.5)
+        rec["force"].append(r.truth["tip_force"][:, 0].copy())
+        rec["active"].append(active.copy())
+        active &= ~(r.terminated | r.truncated)
+        if not active.any():
+            break
+    out = {k: np.stack(v, axis=1) for k, v in rec.items()}
+    out["completed"] = task.t >= task.stroke_len[task.stroke] - 1
+    out["strokes"] = strokes
+    out["touch_force"] = cfg.touch_force
+    return out
+
+
+def metrics(run: dict) -> dict[str, dict[str, float]]:
+    out = {}
+    for i, name in enumerate(run["strokes"]):
+        m = run["active"][i] & run["pen_down"][i]
+        tip, tg = run["tip"][i][m], run["target"][i][m]
+        err = (tip[:, :2] - tg) * 1000
+        both = m[1:] & m[:-1]
+        drawn = np.linalg.norm(np.diff(run["tip"][i][:, :2], axis=0), axis=1)[both].sum()
+        f = run["force"][i][m]
+        out[name] = {
+            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else float("nan"),
+            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else float("nan"),
+            "rmse_mm": float(np.sqrt((err**2).sum(1).mean())) if len(err) else float("nan"),
+            "perimeter_m": float(drawn),
+            "f_ext_mean_N": float(f.mean()) if len(f) else float("nan"),
+            "f_ext_std_N": float(f.std()) if len(f) else float("nan"),
+            "contact_fraction": float((f > run["touch_force"]).mean()) if len(f) else 0.0,
+            "completed": bool(run["completed"][i]),
+        }
+    return out
+
+
+def evaluate_checkpoint(path: str | Path, text: str = "hello 42", progress: bool = True):
+    """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`."""
+    actor, config, params = load_policy(path)
+    runs = {
+        "shapes": rollout(actor, params, config, tuple(SHAPES), progress=progress),
+        "digits": rollout(actor, params, config, DIGITS, progress=progress),
+        "text": rollout(actor, params, config, (f"text:{text}",), progress=progress),
+    }
+    report = {k: metrics(v) for k, v in runs.items()}
+    report["checkpoint"] = str(path)
+    report["table_i"] = TABLE_I
+    return report, runs
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        "| shape | x_err mm (ours) | x_err mm (paper) | y_err mm (ours) | y_err mm (paper) "
+        "| rmse mm | perimeter m | f_ext N | contact | completed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in report["shapes"].items():
+        p = TABLE_I.get(name, {})
+        lines.append(
+            f"| {name} | {m['x_err_mm']:.3f} | {p.get('x_err_mm', float('nan')):.3f} | "
+            f"{m['y_err_mm']:.3f} | {p.get('y_err_mm', float('nan')):.3f} | {m['rmse_mm']:.3f} | "
+            f"{m['perimeter_m']:.3f} | {m['f_ext_mean_N']:.2f} +- {m['f_ext_std_N']:.2f} | "
+            f"{m['contact_fraction']:.2f} | {m['completed']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_runs(runs: dict, path: str | Path, columns: int = 6) -> None:
+    """Fig. 5 style: target (red) and the tip's path (blue), pen-down steps, one panel each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(run, i) for run in runs.values() for i in range(len(run["strokes"]))]
+    cols = min(columns, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.6 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
+    for ax, (run, i) in zip(axes.flat, panels, strict=False):
+        down = run["pen_down"][i] & run["active"][i]
+        tg = np.where(down[:, None], run["target"][i], np.nan) * 1000
+        tip = np.where(down[:, None], run["tip"][i][:, :2], np.nan) * 1000
+        ax.plot(tg[:, 0], tg[:, 1], color="tab:red", lw=1.2)
+        ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(run["strokes"][i].removeprefix("text:"), fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(report: dict, runs: dict, prefix: str | Path) -> None:
+    """`prefix`.json, `prefix`.md (beside Table I) and `prefix`.png."""
+    prefix = Path(prefix)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    prefix.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    prefix.with_suffix(".md").write_text(markdown(report))
+    plot_runs(runs, prefix.with_suffix(".png"))

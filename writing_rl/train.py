@@ -1,0 +1,423 @@
+"""`inhand train`: PPO with TorchRL on the batched writing environment (Sec. IV-B.1, V-A).
+
+One in-process `Collector` over `WritingEnv` (N environments in one MuJoCo batch), `GAE`,
+`ClipPPOLoss`, a TanhNormal `ProbabilisticActor` and a separate value network
+(`writing_rl.policy`), observation normalization saved with the policy.
+
+The run folder `runs/<run>/` gets, before any work, `config.json` (the resolved `TrainConfig`,
+the simulator parameters and the git revision); then TensorBoard event files (`tb/`; the global
+step is environment frames, continuous across resumes), rotated checkpoints
+(`checkpoints/`, TorchRL archives, atomic, weights only: optimizer, step counter,
+normalization, global and per-environment random state included), and at the end
+`policy.torchrl` (the final checkpoint) and the evaluation (`evaluate.json`, `evaluate.md`,
+`evaluate.png`). `inhand train --resume runs/<run>` continues a killed run from its last
+checkpoint; SIGINT / SIGTERM finish the batch, save, and exit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import (
+    Checkpoint,
+    CheckpointRotation,
+    GlobalRNGState,
+    StopOnSignal,
+    resolve_checkpoint_path,
+)
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tqdm import tqdm
+
+from writing_rl.env import WritingEnv
+from writing_rl.errors import InhandError, ParameterError
+from writing_rl.params import SimParams, params_from_dict, params_to_dict
+from writing_rl.policy import make_networks
+from writing_rl.reward import TERMS
+from writing_rl.strokes import DEFAULT_SPEED, SHAPES
+from writing_rl.task import TaskConfig
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Every training setting; each is also a command-line option (`--num-envs 64`, ...)."""
+
+    preset: str = "default"
+    num_envs: int = 32
+    frames_per_batch: int = 4096
+    total_frames: int = 3_000_000
+    strokes: tuple[str, ...] = tuple(SHAPES)
+    """Trained strokes: all shapes (one policy, conditioned on the target), or one shape
+    (the paper's per-shape mode)."""
+    speed: float = DEFAULT_SPEED  # m/s along the strokes
+    action_mode: str = "delta"
+    randomize: float = 1.0
+    pool_size: int = 32
+    pose_source: str = "estimator"
+    lr: float = 3e-4
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    epochs: int = 4
+    minibatch: int = 1024
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 256
+    layers: int = 2
+    init_scale: float = 0.3
+    seed: int = 0
+    checkpoint_minutes: float = 5.0
+    keep_checkpoints: int = 3
+    evaluate: bool = True
+
+    def __post_init__(self) -> None:
+        positive = (
+            "num_envs",
+            "frames_per_batch",
+            "total_frames",
+            "epochs",
+            "minibatch",
+            "hidden",
+            "layers",
+            "lr",
+            "pool_size",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ParameterError(f"train.{name} = {getattr(self, name)!r} must be > 0")
+        if self.frames_per_batch % self.num_envs:
+            raise ParameterError(
+                f"train.frames_per_batch = {self.frames_per_batch} must be a multiple of "
+                f"train.num_envs = {self.num_envs}"
+            )
+        for name in ("gamma", "lmbda"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ParameterError(f"train.{name} = {getattr(self, name)!r}: allowed (0, 1]")
+        TaskConfig(strokes=self.strokes, pose_source=self.pose_source, pool_size=self.pool_size)
+
+    def task(self) -> TaskConfig:
+        return TaskConfig(
+            strokes=self.strokes,
+            randomize=self.randomize,
+            pool_size=self.pool_size,
+            pose_source=self.pose_source,
+        )
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    # the paper's setup: 12 environments, 8e6 frames, one policy per shape (here: the small
+    # circle; pass --strokes NAME for another), the estimator's observations, eq. 3's terms
+    "paper": {
+        "num_envs": 12,
+        "frames_per_batch": 12 * 256,
+        "total_frames": 8_000_000,
+        "strokes": ("circle_small",),
+    },
+}
+
+
+def make_config(preset: str = "default", **overrides: Any) -> TrainConfig:
+    if preset not in PRESETS:
+        raise ParameterError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    names = {f.name for f in fields(TrainConfig)}
+    unknown = set(values) - names
+    if unknown:
+        raise ParameterError(f"unknown training settings {sorted(unknown)}")
+    return TrainConfig(preset=preset, **values)
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    d["strokes"] = list(config.strokes)
+    return d
+
+
+def config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    d = dict(d)
+    d["strokes"] = tuple(d["strokes"])
+    return TrainConfig(**d)
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            timeout=10,
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            timeout=10,
+        ).stdout.strip()
+        return (
+            out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class _JSONState:
+    """A checkpoint component holding JSON-able values (step counter, numpy RNG states)."""
+
+    def __init__(self, get, set_):
+        self._get, self._set = get, set_
+
+    def state_dict(self) -> dict[str, str]:
+        return {"json": json.dumps(self._get())}
+
+    def load_state_dict(self, state: dict[str, str]) -> None:
+        self._set(json.loads(state["json"]))
+
+
+@dataclass
+class Trainer:
+    """Everything a run holds; built by `Trainer.create` or `Trainer.resume`."""
+
+    config: TrainConfig
+    params: SimParams
+    run_dir: Path
+    env: WritingEnv = field(init=False)
+    frames: int = 0
+    iteration: int = 0
+
+    def __post_init__(self) -> None:
+        c = self.config
+        torch.manual_seed(c.seed)
+        torch.set_num_threads(1)
+        self.env = WritingEnv(c.num_envs, self.params, c.task(), seed=c.seed)
+        self.actor, self.critic, self.norm = make_networks(c.hidden, c.layers, c.init_scale)
+        self.advantage = GAE(
+            gamma=c.gamma, lmbda=c.lmbda, value_network=self.critic, average_gae=True
+        )
+        self.loss = ClipPPOLoss(
+            self.actor,
+            self.critic,
+            clip_epsilon=c.clip_epsilon,
+            entropy_coeff=c.entropy_coeff,
+            critic_coeff=c.critic_coeff,
+            loss_critic_type="smooth_l1",
+        )
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(c.frames_per_batch),
+            sampler=SamplerWithoutReplacement(),
+            batch_size=c.minibatch,
+        )
+        self.rng_state = GlobalRNGState()
+        task = self.env.task
+
+        def env_rng_get():
+            return [g.bit_generator.state for g in task.rng.generators]
+
+        def env_rng_set(states):
+            for g, s in zip(task.rng.generators, states, strict=True):
+                g.bit_generator.state = s
+
+        def run_get():
+            return {"frames": self.frames, "iteration": self.iteration}
+
+        def run_set(d):
+            self.frames, self.iteration = int(d["frames"]), int(d["iteration"])
+
+        self.checkpoint = Checkpoint(
+            format="archive",
+            actor=self.actor,
+            critic=self.critic,
+            optim=self.optim,
+            rng=self.rng_state,
+            env_rng=_JSONState(env_rng_get, env_rng_set),
+            run=_JSONState(run_get, run_set),
+        )
+        self.rotation = CheckpointRotation(
+            self.run_dir / "checkpoints", keep_last=c.keep_checkpoints
+        )
+
+    # --- runs ------------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, config: TrainConfig, params: SimParams, run_dir: Path) -> Trainer:
+        run_dir = Path(run_dir)
+        if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
+            raise InhandError(f"{run_dir} already holds a run: resume it with --resume {run_dir}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(
+            json.dumps(
+                {
+                    "train": config_to_dict(config),
+                    "params": params_to_dict(params),
+                    "git_revision": git_revision(),
+                },
+                indent=2,
+            )
+        )
+        return cls(config, params, run_dir)
+
+    @classmethod
+    def resume(cls, run_dir: Path) -> Trainer:
+        run_dir = Path(run_dir)
+        cfg_path = run_dir / "config.json"
+        if not cfg_path.exists():
+            raise InhandError(f"{run_dir} is not a training run (no config.json)")
+        saved = json.loads(cfg_path.read_text())
+        trainer = cls(config_from_dict(saved["train"]), params_from_dict(saved["params"]), run_dir)
+        try:
+            path = resolve_checkpoint_path(run_dir / "checkpoints")
+        except FileNotFoundError:
+            raise InhandError(f"{run_dir} has no checkpoint to resume from") from None
+        trainer.load(path)
+        return trainer
+
+    def load(self, path: Path) -> None:
+        try:
+            self.checkpoint.load(path)
+        except Exception as e:  # torchrl's CheckpointError and torch's unpickling errors
+            raise InhandError(f"cannot load checkpoint {path}: {e}") from None
+
+    def save(self) -> Path:
+        return self.rotation.save(self.checkpoint, step=self.frames)
+
+    # --- training --------------------------------------------------------------------------
+
+    def train(self, progress: bool = True, max_iterations: int | None = None) -> dict:
+        """Train to `total_frames` (or `max_iterations` more batches); returns the last stats."""
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        c = self.config
+        logger = TensorboardLogger(exp_name="tb", log_dir=str(self.run_dir))
+        remaining = c.total_frames - self.frames
+        if remaining <= 0:
+            return {}
+        collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=c.frames_per_batch,
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+            auto_register_policy_transforms=False,
+        )
+        bar = tqdm(
+            total=c.total_frames,
+            initial=self.frames,
+            unit="frame",
+            disable=not progress,
+            desc="train",
+            dynamic_ncols=True,
+        )
+        last_save = time.monotonic()
+        stats: dict = {}
+        t_start = time.perf_counter()
+        try:
+            with StopOnSignal() as stop:
+                for batch in collector:
+                    t_batch = time.perf_counter()
+                    stats = self._update(batch)
+                    self.frames += batch.numel()
+                    self.iteration += 1
+                    stats["perf/frames_per_s"] = batch.numel() / max(
+                        time.perf_counter() - t_start, 1e-9
+                    )
+                    t_start = time.perf_counter()
+                    stats["perf/update_s"] = t_start - t_batch
+                    stats["sim/unstable_count"] = float(self.env.unstable_count)
+                    for k, v in stats.items():
+                        logger.log_scalar(k, v, step=self.frames)
+                    bar.update(batch.numel())
+                    bar.set_postfix(
+                        x_err_mm=f"{stats['track/x_err_mm']:.2f}",
+                        y_err_mm=f"{stats['track/y_err_mm']:.2f}",
+                    )
+                    done = self.frames >= c.total_frames or (
+                        max_iterations is not None and self.iteration >= max_iterations
+                    )
+                    due = time.monotonic() - last_save > 60 * c.checkpoint_minutes
+                    if done or due or stop.requested:
+                        self.save()
+                        last_save = time.monotonic()
+                    if done or stop.requested:
+                        break
+        finally:
+            collector.shutdown()
+            bar.close()
+            logger.experiment.flush()
+        return stats
+
+    def _update(self, batch: TensorDict) -> dict[str, float]:
+        c = self.config
+        self.norm.update(batch["observation"])
+        with torch.no_grad():
+            self.advantage(batch)
+        self.buffer.empty()
+        self.buffer.extend(batch.reshape(-1))
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(c.epochs):
+            for _ in range(max(1, c.frames_per_batch // c.minibatch)):
+                mb = self.buffer.sample()
+                out = self.loss(mb)
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                self.optim.zero_grad()
+                total.backward()
+                grad = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
+                self.optim.step()
+                for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx"):
+                    if k in out.keys():
+                        sums[k] = sums.get(k, 0.0) + float(out[k].detach().mean())
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad)
+                count += 1
+        stats = {f"train/{k}": v / count for k, v in sums.items()}
+        stats["train/lr"] = self.optim.param_groups[0]["lr"]
+        nxt = batch["next"]
+        for t in TERMS:
+            stats[f"reward/{t}"] = float(nxt["reward_terms", t].mean())
+        stats["reward/total"] = float(nxt["reward"].mean())
+        err = nxt["truth", "track_err"].abs() * 1000
+        stats["track/x_err_mm"] = float(err[..., 0].mean())
+        stats["track/y_err_mm"] = float(err[..., 1].mean())
+        f = nxt["truth", "tip_force"]
+        stats["contact/f_ext_mean"] = float(f.mean())
+        stats["contact/f_ext_std"] = float(f.std())
+        done = nxt["done"]
+        stats["episode/done_fraction"] = float(done.float().mean())
+        stats["episode/terminated"] = float(nxt["terminated"].float().sum())
+        return stats
+
+
+def train_main(
+    config: TrainConfig | None,
+    params: SimParams | None,
+    run_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+) -> Trainer:
+    """Create or resume a run, train it, evaluate it (if configured)."""
+    trainer = Trainer.resume(run_dir) if resume else Trainer.create(config, params, run_dir)
+    trainer.train(progress=progress)
+    final = trainer.run_dir / "policy.torchrl"
+    if trainer.frames >= trainer.config.total_frames:
+        trainer.checkpoint.save(final)
+        if trainer.config.evaluate:
+            from writing_rl.evaluate import evaluate_checkpoint, write_report
+
+            report, runs = evaluate_checkpoint(final, progress=progress)
+            write_report(report, runs, trainer.run_dir / "evaluate")
+    return trainer
