@@ -49,9 +49,10 @@ class RunningNorm(nn.Module):
 
 
 def make_networks(hidden: int = 256, layers: int = 2, init_scale: float = 0.3):
-    """(actor, critic, norm): a ProbabilisticActor (TanhNormal in [-1, 1]; its scale starts
-    near `init_scale`, so early exploration does not shake the pen out of the grasp), a
-    ValueOperator, and the RunningNorm both start with."""
+    """(actor, critic, norm): a ProbabilisticActor (TanhNormal in [-1, 1]; its head starts
+    near zero, so the first policy holds the grasp (mean action ~0) and explores with a scale
+    near `init_scale` instead of shaking the pen out of the hand), a ValueOperator, and the
+    RunningNorm both start with."""
     norm = RunningNorm(OBS_DIM)
     cells = [hidden] * layers
     actor_net = nn.Sequential(
@@ -64,6 +65,10 @@ def make_networks(hidden: int = 256, layers: int = 2, init_scale: float = 0.3):
         ),
         NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}"),
     )
+    head = actor_net[1][-1]  # the policy head starts near zero: mean action ~0, scale ~init
+    with torch.no_grad():
+        head.weight.mul_(0.01)
+        head.bias.zero_()
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],

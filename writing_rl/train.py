@@ -111,6 +111,8 @@ class TrainConfig:
     def task(self) -> TaskConfig:
         return TaskConfig(
             strokes=self.strokes,
+            speed=self.speed,
+            action_mode=self.action_mode,
             randomize=self.randomize,
             pool_size=self.pool_size,
             pose_source=self.pose_source,
@@ -282,8 +284,8 @@ class Trainer:
         trainer = cls(config_from_dict(saved["train"]), params_from_dict(saved["params"]), run_dir)
         try:
             path = resolve_checkpoint_path(run_dir / "checkpoints")
-        except FileNotFoundError:
-            raise InhandError(f"{run_dir} has no checkpoint to resume from") from None
+        except FileNotFoundError:  # killed before its first checkpoint: nothing to lose
+            return trainer
         trainer.load(path)
         return trainer
 
