@@ -10,6 +10,9 @@ inhand evaluate [CKPT] [--json OUT]           a policy on Table I's shapes, digi
 inhand write TEXT [--checkpoint CKPT] --out PNG   the hand writes TEXT in simulation
 inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
 inhand bench train [--json]                   PPO frames/s end to end vs collection only
+inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
+inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
+inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
 """
 
 from __future__ import annotations
@@ -45,6 +48,10 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.bench import bench_sim
 
         result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "calibrate":
+        from calibration.commands import bench_calibrate
+
+        result = bench_calibrate(params)
     elif args.target == "train":
         from writing_rl.bench import bench_train
 
@@ -166,6 +173,36 @@ def _write(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record_sim(args: argparse.Namespace) -> int:
+    from calibration.commands import record
+    from writing_rl.params import load_params
+
+    path = record(args.kind, args.out, load_params(args.params), args.signal, args.seed)
+    print(json.dumps({"recording": path}))
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from calibration.commands import calibrate_joints, calibrate_tactile
+    from writing_rl.params import load_params
+
+    params = load_params(args.params)
+    if args.kind == "tactile":
+        result = calibrate_tactile(args.recordings, args.out, params)
+    else:
+        result = calibrate_joints(
+            args.recordings,
+            args.out,
+            params,
+            args.grouping,
+            args.generations,
+            args.plot,
+            progress=not args.quiet,
+        )
+    print(json.dumps(result))
+    return 0
+
+
 def _add_train_options(parser: argparse.ArgumentParser) -> None:
     from dataclasses import MISSING, fields
 
@@ -218,7 +255,7 @@ def make_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_sim_demo)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
-    bench.add_argument("target", choices=["sim", "env", "estimator", "train"])
+    bench.add_argument("target", choices=["sim", "env", "estimator", "train", "calibrate"])
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
@@ -270,6 +307,27 @@ def make_parser() -> argparse.ArgumentParser:
     write.add_argument("--out", default="runs/write.png")
     write.add_argument("--quiet", action="store_true")
     write.set_defaults(func=_write)
+
+    rec = sub.add_parser("record-sim", help="a recording from the simulator")
+    rec.add_argument("kind", choices=["joint", "tactile"])
+    rec.add_argument("--out", required=True, help=".npz file")
+    rec.add_argument("--signal", default="step", choices=["step", "triangle", "sine", "chirp"])
+    rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.set_defaults(func=_record_sim)
+
+    cal = sub.add_parser("calibrate", help="fit the simulator to recordings")
+    cal.add_argument("kind", choices=["tactile", "joints"])
+    cal.add_argument("recordings", nargs="+")
+    cal.add_argument("--out", required=True, help="calibration file (JSON; merged if present)")
+    cal.add_argument("--params", default=None, help="the starting parameters")
+    cal.add_argument(
+        "--grouping", default="per_group", choices=["per_group", "per_joint", "shared"]
+    )
+    cal.add_argument("--generations", type=int, default=150, help="joints: CMA-ES generations")
+    cal.add_argument("--plot", default=None, help="joints: PNG of responses before and after")
+    cal.add_argument("--quiet", action="store_true")
+    cal.set_defaults(func=_calibrate)
 
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
     strokes.add_argument(

@@ -399,8 +399,16 @@ def params_from_dict(data: Mapping[str, Any]) -> SimParams:
     return SimParams(**kwargs)
 
 
+CALIBRATION_KIND = "inhand-calibration"
+CALIBRATION_VERSION = 1
+
+
 def load_params(path: str | Path | None) -> SimParams:
-    """Read a JSON parameter file (None: the defaults)."""
+    """Read a JSON parameter file or a calibration file (None: the defaults).
+
+    A calibration file (`inhand calibrate ...`) is JSON with `"kind": "inhand-calibration"`,
+    a `"version"`, the fitted simulator parameters under `"params"` (this file's nesting) and
+    the fits' details beside them; only `"params"` is applied."""
     if path is None:
         return SimParams()
     path = Path(path)
@@ -410,6 +418,13 @@ def load_params(path: str | Path | None) -> SimParams:
         raise ParameterError(f"{path}: parameter file not found") from None
     except json.JSONDecodeError as e:
         raise ParameterError(f"{path}: not valid JSON ({e})") from None
+    if isinstance(data, dict) and data.get("kind") == CALIBRATION_KIND:
+        if data.get("version") != CALIBRATION_VERSION:
+            raise ParameterError(
+                f"{path}: calibration file version {data.get('version')!r} is not supported "
+                f"(expected {CALIBRATION_VERSION})"
+            )
+        data = data.get("params", {})
     try:
         return params_from_dict(data)
     except ParameterError as e:

@@ -1,0 +1,136 @@
+"""The calibration commands' work, for `writing_rl.cli`: record-sim, calibrate, bench."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from calibration.files import write_calibration
+from calibration.joint_fit import fit_joints, plot_fit
+from calibration.record_sim import record_joint_response, record_tactile_press
+from calibration.recordings import JointResponse, RecordingError, TactilePress, load_recording
+from calibration.tactile_fit import fit_tactile
+from writing_rl.params import SimParams
+
+
+def _load_all(paths: list[str], kind: type) -> list:
+    recs = [load_recording(p) for p in paths]
+    for p, r in zip(paths, recs, strict=True):
+        if not isinstance(r, kind):
+            raise RecordingError(f"{p}: key 'kind': expected {kind.__name__}, got {r.kind}")
+    return recs
+
+
+def calibrate_tactile(paths: list[str], out: str, params: SimParams) -> dict:
+    recs = _load_all(paths, TactilePress)
+    fingers = {r.finger for r in recs}
+    if len(fingers) > 1:
+        raise RecordingError(
+            f"{paths}: presses of several fingertips {sorted(fingers)}: fit one fingertip per call"
+        )
+    fit = fit_tactile(recs, params.tactile.v_max)
+    bad = [k for k, f in enumerate(fit["flags"]) if f != "ok"]
+    curve = fit["curve"]
+    update = {
+        "tactile": {
+            "curve_a": curve["a"],
+            "curve_b": curve["b"],
+            "curve_c": max(curve["c"], 0.0),
+            "dead_taxels": sorted(set(params.tactile.dead_taxels) | set(bad)),
+        }
+    }
+    details = {
+        "finger": fingers.pop(),
+        "per_taxel": {
+            k: [None if np.isnan(v) else float(v) for v in fit[k]]
+            for k in ("a", "b", "c", "fit_error")
+        },
+        "flags": fit["flags"],
+        "mean_fit_error": fit["mean_fit_error"],
+        "converged_fraction": fit["converged_fraction"],
+        "dead_zone_samples": fit["dead_zone_samples"],
+    }
+    write_calibration(out, update, "tactile_fit", details, paths)
+    return {
+        "curve_a": curve["a"],
+        "curve_b": curve["b"],
+        "curve_c": curve["c"],
+        "fit_error": fit["mean_fit_error"],
+        "flagged_taxels": bad,
+        "out": out,
+    }
+
+
+def calibrate_joints(
+    paths: list[str],
+    out: str,
+    params: SimParams,
+    grouping: str,
+    generations: int,
+    plot: str | None,
+    progress: bool,
+) -> dict:
+    recs = _load_all(paths, JointResponse)
+    fit = fit_joints(
+        recs, params, grouping=grouping, max_generations=generations, progress=progress
+    )
+    update = {"hand": {"kp": fit["kp"], "kd": fit["kd"]}}
+    write_calibration(out, update, "joint_fit", fit, paths)
+    if plot:
+        plot_fit(recs, params, fit, plot)
+    return {
+        "kp": fit["kp"],
+        "kd": fit["kd"],
+        "groups": fit["groups"],
+        "fit_error": fit["fit_error"],
+        "rmse_before_rad": fit["rmse_before_rad"],
+        "out": out,
+    }
+
+
+def record(kind: str, out: str, params: SimParams, signal: str, seed: int) -> str:
+    if kind == "joint":
+        rec = record_joint_response(params, signal=signal, seed=seed)
+    else:
+        rec = record_tactile_press(params, seed=seed)
+    from calibration.recordings import save_recording
+
+    return str(save_recording(rec, out))
+
+
+def bench_calibrate(params: SimParams) -> dict:
+    """Wall time of each fit on simulated recordings, and CMA-ES's simulated seconds per wall
+    second beside the raw simulation limit (one rollout of the same batch, no fitting)."""
+    from calibration.joint_sim import JointReplay
+
+    press = record_tactile_press(params, seed=0)
+    t0 = time.perf_counter()
+    fit_tactile([press], params.tactile.v_max)
+    tactile_s = time.perf_counter() - t0
+    recs = [
+        record_joint_response(params, s, duration=2.0, seed=i)
+        for i, s in enumerate(("step", "sine"))
+    ]
+    joint = fit_joints(recs, params, max_generations=40, progress=False)
+    replay = JointReplay(params, 16)
+    kp = np.tile(np.asarray(params.hand.kp), (16, 1))
+    kd = np.tile(np.asarray(params.hand.kd), (16, 1))
+    t0 = time.perf_counter()
+    for r in recs:
+        replay.replay(r.q_cmd, r.q[0], kp, kd)
+    raw = time.perf_counter() - t0
+    sim_s = 16 * sum(r.t[-1] - r.t[0] for r in recs)
+    return {
+        "tactile_fit_s": tactile_s,
+        "tactile_taxels": 128,
+        "joint_fit_s": joint["wall_s"],
+        "joint_generations": joint["generations"],
+        "joint_simulated_s_per_wall_s": joint["simulated_s_per_wall_s"],
+        "raw_simulated_s_per_wall_s": sim_s / raw,
+        "popsize": 16,
+    }
+
+
+__all__ = ["Path", "bench_calibrate", "calibrate_joints", "calibrate_tactile", "record"]

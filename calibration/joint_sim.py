@@ -1,0 +1,76 @@
+"""The fingers in free air, replaying joint commands, for many gain sets in one batch.
+
+`JointReplay(params, n)` holds a `mujoco.batch.Batch` of n copies of the hand with per-
+simulation position gains and joint damping (`expand`ed model fields), the pen moved out of
+reach. `replay(q_cmd, q0, kp, kd)` runs every simulation through the same 250 Hz command
+sequence in one `Batch.rollout` call and returns the joint angles: row k is the state after k
+control cycles, so q[0] = q0 and q[k] follows commands 0 .. k-1 (recordings use the same
+convention). Unstable simulations (MuJoCo's warning counters) are reported, not absorbed.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from writing_rl.model import ModelIndex, make_model
+from writing_rl.params import SimParams
+
+
+class JointReplay:
+    def __init__(self, params: SimParams, num_sims: int, nthread: int = 1):
+        self.params = params
+        self.model = make_model(params)
+        self.index = ModelIndex.of(self.model)
+        self.num_sims = num_sims
+        self.batch = mujoco.batch.Batch(self.model, num_sims, nthread)
+        idx = self.index
+        self._gain = self.batch.expand("actuator_gainprm")
+        self._bias = self.batch.expand("actuator_biasprm")
+        self._damping = self.batch.expand("dof_damping")
+        self._finger_dof = self.model.jnt_dofadr[self.model.actuator_trnid[idx.finger_ctrl, 0]]
+        self.substeps = params.physics.substeps_per_control
+        self.qpos = self.batch.bind("qpos")
+        self.qvel = self.batch.bind("qvel")
+        self.ctrl = self.batch.bind("ctrl")
+        self.eq_active = self.batch.bind("eq_active")
+
+    def set_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
+        """Per-simulation gains [n, 8] (N m/rad) and joint damping [n, 8] (N m s/rad)."""
+        ctrl = self.index.finger_ctrl
+        self._gain[:, ctrl, 0] = kp
+        self._bias[:, ctrl, 1] = -kp
+        self._damping[:, self._finger_dof] = kd
+
+    def replay(self, q_cmd: np.ndarray, q0: np.ndarray, kp: np.ndarray, kd: np.ndarray):
+        """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] from q0 [8], and [n] bool
+        (True where the simulation went unstable)."""
+        idx, n = self.index, self.num_sims
+        self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)))
+        self.batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
+        qpos = self.qpos.copy()
+        qpos[:, idx.finger_qpos] = q0
+        qpos[:, idx.pen_qpos : idx.pen_qpos + 7] = [0.5, 0.0, 0.05, 1, 0, 0, 0]  # out of reach
+        self.qpos[:] = qpos
+        self.qvel[:] = 0.0
+        self.eq_active[:] = 0.0
+        ctrl = self.ctrl.copy()
+        ctrl[:, idx.finger_ctrl] = q0
+        ctrl[:, idx.wrist_ctrl] = 0.0
+        self.ctrl[:] = ctrl
+        self.batch.forward()
+        warnings_before = self.batch.warning[:, :, 1].sum(axis=1).copy()
+        steps = len(q_cmd) - 1
+        control = np.repeat(ctrl[:, None, :], steps * self.substeps, axis=1)
+        control[:, :, idx.finger_ctrl] = np.repeat(q_cmd[:-1], self.substeps, axis=0)[None]
+        out = self.batch.rollout(
+            steps * self.substeps,
+            control=control,
+            control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
+            record=("qpos",),
+        )
+        qpos_t = out["qpos"][:, self.substeps - 1 :: self.substeps, :][:, :, idx.finger_qpos]
+        q = np.concatenate([np.broadcast_to(q0, (n, 1, 8)), qpos_t], axis=1)
+        unstable = self.batch.warning[:, :, 1].sum(axis=1) > warnings_before
+        return q, unstable

@@ -1,0 +1,134 @@
+"""`inhand record-sim`: recordings from the simulator, in the real hand's formats, with a
+measurement model, so every fit is tested against known answers.
+
+- `joint_response`: the eight finger joints follow a 250 Hz excitation around the open hand
+  (step, triangle, sine, chirp; each joint phase-shifted), measured with Gaussian noise, encoder
+  quantization and dropouts (a dropped sample repeats the last one).
+- `tactile_press`: a calibration platform loads one fingertip evenly with a known force
+  profile (ramps up and down to `max_force`); each taxel's voltage follows its own curve
+  F = a b v / (1 - b v) + c (per-taxel gains around the configured curve), its dead zone (forces
+  at or below c read 0 V) and saturation, plus noise and quantization; chosen taxels can be
+  dead (always 0 V) or stuck (a constant voltage).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calibration.joint_sim import JointReplay
+from calibration.recordings import TAXELS, JointResponse, TactilePress
+from writing_rl.params import FINGER_JOINTS, SimParams
+from writing_rl.sim import open_hand_q
+from writing_rl.tactile import curve_voltage
+
+SIGNALS = ("step", "triangle", "sine", "chirp")
+
+
+def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
+    """A unit excitation in [-1, 1] at times t [T] (s)."""
+    phase = t / period
+    if signal == "step":
+        return np.where((phase % 1.0) < 0.5, 1.0, -1.0)
+    if signal == "triangle":
+        return 4.0 * np.abs((phase - 0.25) % 1.0 - 0.5) - 1.0
+    if signal == "sine":
+        return np.sin(2 * math.pi * phase)
+    if signal == "chirp":  # 0.5 Hz to 5 Hz over the recording
+        f0, f1, dur = 0.5, 5.0, max(float(t[-1]), 1e-9)
+        return np.sin(2 * math.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / dur))
+    raise ValueError(f"unknown signal {signal!r}: expected one of {SIGNALS}")
+
+
+def record_joint_response(
+    params: SimParams,
+    signal: str = "step",
+    duration: float = 4.0,
+    amplitude: float = 0.15,
+    noise_std: float = 0.002,
+    quantization: float = 0.001,
+    dropout: float = 0.01,
+    seed: int = 0,
+) -> JointResponse:
+    """The fingers' response to `signal` (amplitude in rad) with the gains in `params`."""
+    rate = params.physics.control_hz
+    t = np.arange(int(round(duration * rate)) + 1) / rate
+    q_open = open_hand_q(params, 0.25)
+    phase = np.arange(8) * 0.11  # s: joints not in lockstep
+    q_cmd = q_open + amplitude * np.stack([excitation(signal, t + p) for p in phase], axis=1)
+    replay = JointReplay(params, 1)
+    q, unstable = replay.replay(
+        q_cmd, q_open, np.asarray(params.hand.kp), np.asarray(params.hand.kd)
+    )
+    if unstable.any():
+        raise RuntimeError("the simulation went unstable while recording")
+    q = measure(q[0], noise_std, quantization, dropout, np.random.default_rng(seed))
+    meta = {
+        "source": "inhand record-sim",
+        "kp": list(params.hand.kp),
+        "kd": list(params.hand.kd),
+        "noise_std": noise_std,
+        "quantization": quantization,
+        "dropout": dropout,
+        "amplitude": amplitude,
+    }
+    return JointResponse(t, q_cmd, q, FINGER_JOINTS, float(rate), signal, meta)
+
+
+def measure(
+    q: np.ndarray, noise_std: float, quantization: float, dropout: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Noise, quantization, and dropouts (zero-order hold) on a [T, J] signal."""
+    out = q + noise_std * rng.standard_normal(q.shape)
+    if quantization > 0:
+        out = np.round(out / quantization) * quantization
+    drop = rng.random(len(out)) < dropout
+    drop[0] = False
+    for k in np.flatnonzero(drop):
+        out[k] = out[k - 1]
+    return out
+
+
+def record_tactile_press(
+    params: SimParams,
+    finger: str = "f1",
+    duration: float = 6.0,
+    rate_hz: float = 100.0,
+    max_force: float = 0.6,
+    presses: int = 3,
+    curve_spread: float = 0.05,
+    noise_std: float = 0.002,
+    quantization: float = 0.0005,
+    dead: tuple[int, ...] = (),
+    stuck: tuple[int, ...] = (),
+    seed: int = 0,
+) -> TactilePress:
+    """Voltages [T, 128] of one fingertip under an even, known force profile (N per taxel)."""
+    rng = np.random.default_rng(seed)
+    tp = params.tactile
+    t = np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
+    profile = max_force * (0.5 - 0.5 * np.cos(2 * math.pi * presses * t / duration))
+    force = np.repeat(profile[:, None], TAXELS, axis=1)
+    a = tp.curve_a * (1 + curve_spread * rng.standard_normal(TAXELS))
+    b = tp.curve_b * (1 + curve_spread * rng.standard_normal(TAXELS))
+    c = tp.curve_c * (1 + curve_spread * rng.standard_normal(TAXELS))
+    v = curve_voltage(force, a, b, c)
+    v = np.minimum(v + noise_std * rng.standard_normal(v.shape), tp.v_max)
+    v = np.where(force > c, np.maximum(v, 0.0), 0.0)
+    if quantization > 0:
+        v = np.round(v / quantization) * quantization
+    v[:, list(dead)] = 0.0
+    for k in stuck:
+        v[:, k] = 0.37 * tp.v_max
+    meta = {
+        "source": "inhand record-sim",
+        "curve_a": a.tolist(),
+        "curve_b": b.tolist(),
+        "curve_c": c.tolist(),
+        "dead": list(dead),
+        "stuck": list(stuck),
+        "noise_std": noise_std,
+        "quantization": quantization,
+    }
+    return TactilePress(t, force, v, rate_hz, finger, meta)

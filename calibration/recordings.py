@@ -1,0 +1,151 @@
+"""Recordings that calibration and the gap workflow read: one `.npz` per recording.
+
+Formats (DESIGN.md; the simulator writes the same, `calibration.record_sim`):
+
+- joint response, `kind="joint_response"`: `t` [T] s, strictly increasing; `q_cmd` [T, J] rad
+  (commanded); `q` [T, J] rad (measured); `joint_names` [J]; `rate_hz` (250); `signal`
+  ("step", "triangle", "sine", "chirp", ...); optional `meta` (a JSON string).
+- tactile press, `kind="tactile_press"`: `t` [T] s; `force` [T, 128] N (the calibration
+  platform's normal force on each taxel); `voltage` [T, 128] V (one fingertip, the array's own
+  order); `rate_hz`; `finger`; optional `meta`.
+
+`load_recording` validates everything and raises `RecordingError` naming the file, the key and
+what was expected: a missing key, a wrong shape, NaN or infinite values (with their count;
+they never reach a fit), time that does not increase, a rate that does not match `t`.
+
+Writing one from your own logs::
+
+    import numpy as np
+    np.savez("press_f1.npz", kind="tactile_press", t=t, force=force, voltage=voltage,
+             rate_hz=250.0, finger="f1")
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from writing_rl.errors import InhandError
+
+TAXELS = 128
+
+
+class RecordingError(InhandError, ValueError):
+    """A recording that cannot be used, with the file and key it concerns."""
+
+
+@dataclass(frozen=True)
+class JointResponse:
+    t: np.ndarray
+    q_cmd: np.ndarray
+    q: np.ndarray
+    joint_names: tuple[str, ...]
+    rate_hz: float
+    signal: str
+    meta: dict = field(default_factory=dict)
+    kind: str = "joint_response"
+
+
+@dataclass(frozen=True)
+class TactilePress:
+    t: np.ndarray
+    force: np.ndarray
+    voltage: np.ndarray
+    rate_hz: float
+    finger: str
+    meta: dict = field(default_factory=dict)
+    kind: str = "tactile_press"
+
+
+REQUIRED = {
+    "joint_response": ("t", "q_cmd", "q", "joint_names", "rate_hz", "signal"),
+    "tactile_press": ("t", "force", "voltage", "rate_hz", "finger"),
+}
+
+
+def _fail(path: Path, key: str, expected: str, got: str) -> None:
+    raise RecordingError(f"{path}: key {key!r}: expected {expected}, got {got}")
+
+
+def _finite(path: Path, key: str, a: np.ndarray) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        _fail(path, key, "finite values", f"{int(bad.sum())} NaN or infinite of {a.size}")
+
+
+def _time(path: Path, t: np.ndarray, rate_hz: float) -> None:
+    if t.ndim != 1 or len(t) < 2:
+        _fail(path, "t", "a 1-D array of at least 2 samples", f"shape {t.shape}")
+    _finite(path, "t", t)
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        i = int(np.flatnonzero(dt <= 0)[0])
+        _fail(path, "t", "strictly increasing time", f"t[{i + 1}] = {t[i + 1]} <= t[{i}] = {t[i]}")
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        _fail(path, "rate_hz", "a positive rate", repr(rate_hz))
+    measured = 1.0 / float(np.median(dt))
+    if abs(measured - rate_hz) > 0.01 * rate_hz:
+        _fail(path, "rate_hz", f"the rate of t ({measured:.4g} Hz)", f"{rate_hz:.4g} Hz")
+
+
+def load_recording(path: str | Path) -> JointResponse | TactilePress:
+    """Load and validate one recording (either kind)."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(f"{path}: recording not found")
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except (OSError, ValueError) as e:
+        raise RecordingError(f"{path}: not a readable .npz recording ({e})") from None
+    if "kind" not in data:
+        _fail(path, "kind", f"one of {sorted(REQUIRED)}", "no such key")
+    kind = str(data["kind"])
+    if kind not in REQUIRED:
+        _fail(path, "kind", f"one of {sorted(REQUIRED)}", repr(kind))
+    for key in REQUIRED[kind]:
+        if key not in data:
+            _fail(path, key, f"a {kind} key", "no such key")
+    meta = {}
+    if "meta" in data:
+        try:
+            meta = json.loads(str(data["meta"]))
+        except json.JSONDecodeError:
+            _fail(path, "meta", "a JSON string", "invalid JSON")
+    t = np.asarray(data["t"], dtype=float)
+    rate = float(data["rate_hz"])
+    _time(path, t, rate)
+    if kind == "joint_response":
+        names = tuple(str(n) for n in np.atleast_1d(data["joint_names"]))
+        q_cmd, q = (np.asarray(data[k], dtype=float) for k in ("q_cmd", "q"))
+        for key, a in (("q_cmd", q_cmd), ("q", q)):
+            if a.shape != (len(t), len(names)):
+                _fail(path, key, f"shape ({len(t)}, {len(names)}) (T, J)", f"shape {a.shape}")
+            _finite(path, key, a)
+        return JointResponse(t, q_cmd, q, names, rate, str(data["signal"]), meta)
+    force, voltage = (np.asarray(data[k], dtype=float) for k in ("force", "voltage"))
+    for key, a in (("force", force), ("voltage", voltage)):
+        if a.shape != (len(t), TAXELS):
+            _fail(path, key, f"shape ({len(t)}, {TAXELS}) (T, taxels)", f"shape {a.shape}")
+        _finite(path, key, a)
+    return TactilePress(t, force, voltage, rate, str(data["finger"]), meta)
+
+
+def save_recording(rec: JointResponse | TactilePress, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    common = dict(kind=rec.kind, t=rec.t, rate_hz=rec.rate_hz, meta=json.dumps(rec.meta))
+    if isinstance(rec, JointResponse):
+        np.savez(
+            path,
+            q_cmd=rec.q_cmd,
+            q=rec.q,
+            joint_names=np.array(rec.joint_names),
+            signal=rec.signal,
+            **common,
+        )
+    else:
+        np.savez(path, force=rec.force, voltage=rec.voltage, finger=rec.finger, **common)
+    return path
