@@ -109,7 +109,10 @@ class PenParams(_Validated):
     tip_radius: float = _p(0.0012, 2e-4, 0.005, "m")
     tip_length: float = _p(0.012, 1e-3, 0.05, "m")
     pad_friction: float = _p(1.0, 0.05, 3.0, "", randomize=0.25)
-    tip_friction: float = _p(0.3, 0.0, 3.0, "", randomize=0.5)
+    tip_friction: float = _p(0.1, 0.0, 3.0, "", randomize=0.5)
+    """Pen tip on paper (a ballpoint rolls: ~0.1). At 0.3 the tip sticks and finger motion only
+    tilts the pen: a 3 mm circle of the grasp point moved the tip 0.6 x 1.4 mm, at 0.1 it
+    swept 19 x 14 mm (the pen pivots in the grasp, as in handwriting)."""
     grasp_height: float = _p(0.06, 0.02, 0.25, "m", randomize=0.15)
     """Distance from the tip point up the pen axis to the grasp (fingertip contact) height."""
 
