@@ -90,9 +90,20 @@ def calibrate_joints(
     }
 
 
-def record(kind: str, out: str, params: SimParams, signal: str, seed: int) -> str:
+def record(
+    kind: str,
+    out: str,
+    params: SimParams,
+    signal: str,
+    seed: int,
+    effects: dict | None = None,
+    ar1: float = 0.0,
+) -> str:
     if kind == "joint":
-        rec = record_joint_response(params, signal=signal, seed=seed)
+        try:
+            rec = record_joint_response(params, signal=signal, seed=seed, effects=effects, ar1=ar1)
+        except ValueError as e:
+            raise RecordingError(str(e)) from None
     else:
         rec = record_tactile_press(params, seed=seed)
     from calibration.recordings import save_recording

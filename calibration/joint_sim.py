@@ -29,6 +29,9 @@ class JointReplay:
         self._gain = self.batch.expand("actuator_gainprm")
         self._bias = self.batch.expand("actuator_biasprm")
         self._damping = self.batch.expand("dof_damping")
+        self._frictionloss = self.batch.expand("dof_frictionloss")
+        self._forcerange = self.batch.expand("actuator_forcerange")
+        self._forcerange0 = self._forcerange.copy()
         self._finger_dof = self.model.jnt_dofadr[self.model.actuator_trnid[idx.finger_ctrl, 0]]
         self.substeps = params.physics.substeps_per_control
         self.qpos = self.batch.bind("qpos")
@@ -36,18 +39,39 @@ class JointReplay:
         self.ctrl = self.batch.bind("ctrl")
         self.eq_active = self.batch.bind("eq_active")
 
-    def set_gains(self, kp: np.ndarray, kd: np.ndarray) -> None:
-        """Per-simulation gains [n, 8] (N m/rad) and joint damping [n, 8] (N m s/rad)."""
+    def set_gains(self, kp: np.ndarray, kd: np.ndarray, hooks: dict | None = None) -> None:
+        """Per-simulation gains [n, 8] (N m/rad), joint damping [n, 8] (N m s/rad) and the
+        in-simulation effects (`hooks`: `frictionloss`, `damping` (extra), `force_limit`,
+        each [n] or a number, shared by the finger joints)."""
+        hooks = hooks or {}
+        n = self.num_sims
+        col = lambda v: np.broadcast_to(np.asarray(v, dtype=float), (n,))[:, None]  # noqa: E731
         ctrl = self.index.finger_ctrl
         self._gain[:, ctrl, 0] = kp
         self._bias[:, ctrl, 1] = -kp
-        self._damping[:, self._finger_dof] = kd
+        self._damping[:, self._finger_dof] = kd + col(hooks.get("damping", 0.0))
+        self._frictionloss[:, self._finger_dof] = col(hooks.get("frictionloss", 0.0))
+        limit = hooks.get("force_limit")
+        self._forcerange[:] = self._forcerange0
+        if limit is not None:
+            self._forcerange[:, ctrl, 0] = -col(limit)
+            self._forcerange[:, ctrl, 1] = col(limit)
 
-    def replay(self, q_cmd: np.ndarray, q0: np.ndarray, kp: np.ndarray, kd: np.ndarray):
-        """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] from q0 [8], and [n] bool
-        (True where the simulation went unstable)."""
+    def replay(
+        self,
+        q_cmd: np.ndarray,
+        q0: np.ndarray,
+        kp: np.ndarray,
+        kd: np.ndarray,
+        hooks: dict | None = None,
+    ):
+        """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] (or one per simulation,
+        [n, T, 8]) from q0 [8], and [n] bool (True where the simulation went unstable).
+        `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint)."""
         idx, n = self.index, self.num_sims
-        self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)))
+        hooks = hooks or {}
+        self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)), hooks)
+        q_cmd = np.broadcast_to(q_cmd, (n, *q_cmd.shape[-2:]))
         self.batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos = self.qpos.copy()
         qpos[:, idx.finger_qpos] = q0
@@ -59,11 +83,16 @@ class JointReplay:
         ctrl[:, idx.finger_ctrl] = q0
         ctrl[:, idx.wrist_ctrl] = 0.0
         self.ctrl[:] = ctrl
+        applied = self.batch.bind("qfrc_applied")
+        torque = np.broadcast_to(np.asarray(hooks.get("applied_torque", 0.0), float), (n,))
+        rows = np.zeros_like(applied)
+        rows[:, self._finger_dof] = torque[:, None]
+        applied[:] = rows
         self.batch.forward()
         warnings_before = self.batch.warning[:, :, 1].sum(axis=1).copy()
-        steps = len(q_cmd) - 1
+        steps = q_cmd.shape[1] - 1
         control = np.repeat(ctrl[:, None, :], steps * self.substeps, axis=1)
-        control[:, :, idx.finger_ctrl] = np.repeat(q_cmd[:-1], self.substeps, axis=0)[None]
+        control[:, :, idx.finger_ctrl] = np.repeat(q_cmd[:, :-1], self.substeps, axis=1)
         out = self.batch.rollout(
             steps * self.substeps,
             control=control,

@@ -17,6 +17,13 @@ import math
 
 import numpy as np
 
+from calibration.effects import (
+    OUT_OF_LIBRARY,
+    effective_command,
+    load_library,
+    measurement_bias,
+    model_hooks,
+)
 from calibration.joint_sim import JointReplay
 from calibration.recordings import TAXELS, JointResponse, TactilePress
 from writing_rl.params import FINGER_JOINTS, SimParams
@@ -50,20 +57,38 @@ def record_joint_response(
     quantization: float = 0.001,
     dropout: float = 0.01,
     seed: int = 0,
+    effects: dict[str, float] | None = None,
+    ar1: float = 0.0,
 ) -> JointResponse:
-    """The fingers' response to `signal` (amplitude in rad) with the gains in `params`."""
+    """The fingers' response to `signal` (amplitude in rad) with the gains in `params`, plus
+    hidden `effects` (library names, or `calibration.effects.OUT_OF_LIBRARY`, with values) and
+    measurement noise coloured as AR(1) with coefficient `ar1` (0: white)."""
     rate = params.physics.control_hz
     t = np.arange(int(round(duration * rate)) + 1) / rate
     q_open = open_hand_q(params, 0.25)
     phase = np.arange(8) * 0.11  # s: joints not in lockstep
     q_cmd = q_open + amplitude * np.stack([excitation(signal, t + p) for p in phase], axis=1)
+    effects = effects or {}
+    library = load_library()
+    for name in effects:
+        if name not in library and name not in OUT_OF_LIBRARY:
+            raise ValueError(
+                f"unknown effect {name!r}: expected one of "
+                f"{sorted(library) + sorted(OUT_OF_LIBRARY)}"
+            )
     replay = JointReplay(params, 1)
+    driven = effective_command(q_cmd, effects, library, rate)
     q, unstable = replay.replay(
-        q_cmd, q_open, np.asarray(params.hand.kp), np.asarray(params.hand.kd)
+        driven,
+        q_open,
+        np.asarray(params.hand.kp),
+        np.asarray(params.hand.kd),
+        model_hooks(effects, library),
     )
     if unstable.any():
         raise RuntimeError("the simulation went unstable while recording")
-    q = measure(q[0], noise_std, quantization, dropout, np.random.default_rng(seed))
+    q = q[0] + measurement_bias(effects, library)
+    q = measure(q, noise_std, quantization, dropout, np.random.default_rng(seed), ar1)
     meta = {
         "source": "inhand record-sim",
         "kp": list(params.hand.kp),
@@ -72,15 +97,30 @@ def record_joint_response(
         "quantization": quantization,
         "dropout": dropout,
         "amplitude": amplitude,
+        "ar1": ar1,
+        "effects": effects,
     }
     return JointResponse(t, q_cmd, q, FINGER_JOINTS, float(rate), signal, meta)
 
 
 def measure(
-    q: np.ndarray, noise_std: float, quantization: float, dropout: float, rng: np.random.Generator
+    q: np.ndarray,
+    noise_std: float,
+    quantization: float,
+    dropout: float,
+    rng: np.random.Generator,
+    ar1: float = 0.0,
 ) -> np.ndarray:
-    """Noise, quantization, and dropouts (zero-order hold) on a [T, J] signal."""
-    out = q + noise_std * rng.standard_normal(q.shape)
+    """Noise (white, or AR(1) coloured with the same variance), quantization, and dropouts
+    (zero-order hold) on a [T, J] signal."""
+    white = rng.standard_normal(q.shape)
+    if ar1 > 0:
+        coloured = np.empty_like(white)
+        coloured[0] = white[0]
+        for k in range(1, len(white)):
+            coloured[k] = ar1 * coloured[k - 1] + math.sqrt(1 - ar1**2) * white[k]
+        white = coloured
+    out = q + noise_std * white
     if quantization > 0:
         out = np.round(out / quantization) * quantization
     drop = rng.random(len(out)) < dropout

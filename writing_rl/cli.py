@@ -13,6 +13,8 @@ inhand bench train [--json]                   PPO frames/s end to end vs collect
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
+inhand gap REC... --out DIR                   name the effect the simulator is missing
+inhand gap-benchmark [--seeds N] [--json]     the gap workflow's test protocol
 """
 
 from __future__ import annotations
@@ -177,7 +179,16 @@ def _record_sim(args: argparse.Namespace) -> int:
     from calibration.commands import record
     from writing_rl.params import load_params
 
-    path = record(args.kind, args.out, load_params(args.params), args.signal, args.seed)
+    effects = {}
+    for item in args.effect or []:
+        name, _, value = item.partition("=")
+        try:
+            effects[name] = float(value)
+        except ValueError:
+            raise InhandError(f"--effect {item!r}: expected NAME=VALUE") from None
+    path = record(
+        args.kind, args.out, load_params(args.params), args.signal, args.seed, effects, args.ar1
+    )
     print(json.dumps({"recording": path}))
     return 0
 
@@ -200,6 +211,29 @@ def _calibrate(args: argparse.Namespace) -> int:
             progress=not args.quiet,
         )
     print(json.dumps(result))
+    return 0
+
+
+def _gap(args: argparse.Namespace) -> int:
+    from calibration.commands import _load_all
+    from calibration.gap import run_gap, write_report
+    from calibration.recordings import JointResponse
+    from writing_rl.params import load_params
+
+    params = load_params(args.params)
+    recs = _load_all(args.recordings, JointResponse)
+    report = run_gap(recs, params, max_effects=args.max_effects, progress=not args.quiet)
+    write_report(report, args.out, params)
+    report.pop("_traces", None)
+    print(json.dumps({k: report[k] for k in ("effects", "rejected", "gap", "unexplained")}))
+    return 0
+
+
+def _gap_benchmark(args: argparse.Namespace) -> int:
+    from calibration.gap_benchmark import benchmark
+
+    result = benchmark(args.seeds, args.scenarios, progress=not args.json)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
 
@@ -314,6 +348,13 @@ def make_parser() -> argparse.ArgumentParser:
     rec.add_argument("--signal", default="step", choices=["step", "triangle", "sine", "chirp"])
     rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
     rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument(
+        "--effect",
+        action="append",
+        metavar="NAME=VALUE",
+        help="joint: add a hidden library effect (repeatable)",
+    )
+    rec.add_argument("--ar1", type=float, default=0.0, help="joint: AR(1) coloured noise")
     rec.set_defaults(func=_record_sim)
 
     cal = sub.add_parser("calibrate", help="fit the simulator to recordings")
@@ -328,6 +369,20 @@ def make_parser() -> argparse.ArgumentParser:
     cal.add_argument("--plot", default=None, help="joints: PNG of responses before and after")
     cal.add_argument("--quiet", action="store_true")
     cal.set_defaults(func=_calibrate)
+
+    gap = sub.add_parser("gap", help="find the effect the simulator is missing")
+    gap.add_argument("recordings", nargs="+", help="joint-response .npz (the last is held out)")
+    gap.add_argument("--out", required=True, help="folder for report.json, report.md, PNGs")
+    gap.add_argument("--params", default=None, help="the current model (a calibration file)")
+    gap.add_argument("--max-effects", type=int, default=3)
+    gap.add_argument("--quiet", action="store_true")
+    gap.set_defaults(func=_gap)
+
+    gapb = sub.add_parser("gap-benchmark", help="the gap workflow's test protocol")
+    gapb.add_argument("--seeds", type=int, default=5)
+    gapb.add_argument("--scenarios", nargs="+", default=None)
+    gapb.add_argument("--json", action="store_true")
+    gapb.set_defaults(func=_gap_benchmark)
 
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
     strokes.add_argument(

@@ -1,0 +1,270 @@
+"""The candidate-effect library of the gap workflow, as data, and how each effect enters the
+joint simulation (`calibration.joint_sim`) or the measurement.
+
+Each entry: `name`, `subsystem`, `params` (name, unit, null value, physical bounds), `hook`
+(how it enters: a MuJoCo model field, the command signal, the measured signal, or an applied
+torque), `detectors` (the diagnostics that point to it), `confounds` (effects it is confused
+with) and `experiment` (the excitation that tells them apart). `load_library` validates it:
+unique names, null inside the bounds, known hooks and detectors, confounds that exist.
+
+Effects apply to every finger joint with one shared value (a hand-level parameter); the
+nominal per-group gains are refitted with them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+HOOKS = (
+    "frictionloss",
+    "damping",
+    "command_delay",
+    "command_lag",
+    "command_backlash",
+    "force_limit",
+    "measure_bias",
+    "applied_torque",
+    "command_gain",
+)
+DETECTORS = (
+    "reversal_jump",
+    "sign_velocity_map",
+    "xcorr_lag",
+    "phase_slope",
+    "amplitude_dependence",
+    "bias",
+    "posture_map",
+    "velocity_correlation",
+)
+
+
+@dataclass(frozen=True)
+class EffectParam:
+    name: str
+    unit: str
+    null: float
+    lo: float
+    hi: float
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    subsystem: str
+    param: EffectParam
+    hook: str
+    detectors: tuple[str, ...]
+    confounds: tuple[str, ...]
+    experiment: str
+    description: str
+
+
+LIBRARY_DATA = [
+    {
+        "name": "coulomb_friction",
+        "subsystem": "joints",
+        "hook": "frictionloss",
+        "param": {"name": "Fc", "unit": "N m", "null": 0.0, "lo": 0.0, "hi": 0.5},
+        "detectors": ["reversal_jump", "sign_velocity_map"],
+        "confounds": ["backlash"],
+        "experiment": "triangles at three speeds: friction is a force, backlash an angle",
+        "description": "joint friction opposing motion, -Fc sign(qdot)",
+    },
+    {
+        "name": "viscous_friction",
+        "subsystem": "joints",
+        "hook": "damping",
+        "param": {"name": "b", "unit": "N m s/rad", "null": 0.0, "lo": 0.0, "hi": 5.0},
+        "detectors": ["velocity_correlation"],
+        "confounds": [],
+        "experiment": "sines at several frequencies (aliased with the servo's Kd)",
+        "description": "extra joint damping -b qdot",
+    },
+    {
+        "name": "command_delay",
+        "subsystem": "joints",
+        "hook": "command_delay",
+        "param": {"name": "tau", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.05},
+        "detectors": ["xcorr_lag", "phase_slope"],
+        "confounds": ["servo_lag"],
+        "experiment": "a chirp to 20 Hz: a delay's phase grows linearly, a lag's gain rolls off",
+        "description": "transport delay of the position command",
+    },
+    {
+        "name": "servo_lag",
+        "subsystem": "joints",
+        "hook": "command_lag",
+        "param": {"name": "T", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.1},
+        "detectors": ["phase_slope", "amplitude_dependence"],
+        "confounds": ["command_delay"],
+        "experiment": "a chirp to 20 Hz: a delay's phase grows linearly, a lag's gain rolls off",
+        "description": "a first-order low-pass on the position command",
+    },
+    {
+        "name": "backlash",
+        "subsystem": "joints",
+        "hook": "command_backlash",
+        "param": {"name": "width", "unit": "rad", "null": 0.0, "lo": 0.0, "hi": 0.1},
+        "detectors": ["reversal_jump", "sign_velocity_map"],
+        "confounds": ["coulomb_friction"],
+        "experiment": "triangles at three speeds: friction is a force, backlash an angle",
+        "description": "a dead band of the given width between command and joint",
+    },
+    {
+        "name": "torque_saturation",
+        "subsystem": "joints",
+        "hook": "force_limit",
+        "param": {"name": "tau_max", "unit": "N m", "null": 2.0, "lo": 0.05, "hi": 2.0},
+        "detectors": ["amplitude_dependence"],
+        "confounds": [],
+        "experiment": "steps of increasing amplitude",
+        "description": "the servo's torque limit (the model's is the null value)",
+    },
+    {
+        "name": "encoder_bias",
+        "subsystem": "joints",
+        "hook": "measure_bias",
+        "param": {"name": "bias", "unit": "rad", "null": 0.0, "lo": -0.1, "hi": 0.1},
+        "detectors": ["bias"],
+        "confounds": ["gravity_load"],
+        "experiment": "slow sweeps across the range: a load varies with posture, a bias does not",
+        "description": "a constant offset of the measured angle",
+    },
+    {
+        "name": "gravity_load",
+        "subsystem": "joints",
+        "hook": "applied_torque",
+        "param": {"name": "tau_g", "unit": "N m", "null": 0.0, "lo": -0.5, "hi": 0.5},
+        "detectors": ["bias", "posture_map"],
+        "confounds": ["encoder_bias"],
+        "experiment": "slow sweeps across the range: a load varies with posture, a bias does not",
+        "description": "a constant load torque on every joint (spring, cable, gravity)",
+    },
+]
+
+# effects that can be injected into simulated data but are NOT in the library: the workflow
+# must report them as unexplained structure, never as a clean fit
+OUT_OF_LIBRARY = {
+    "command_gain": {
+        "hook": "command_gain",
+        "null": 1.0,
+        "description": "the servo tracks gain x command (a miscalibrated zero)",
+    },
+}
+
+
+class LibraryError(ValueError):
+    pass
+
+
+def load_library(data: list[dict] | None = None) -> dict[str, Effect]:
+    """The validated library, by name."""
+    data = LIBRARY_DATA if data is None else data
+    out: dict[str, Effect] = {}
+    for i, e in enumerate(data):
+        where = f"effect library entry {i} ({e.get('name', '?')})"
+        for key in (
+            "name",
+            "subsystem",
+            "hook",
+            "param",
+            "detectors",
+            "confounds",
+            "experiment",
+            "description",
+        ):
+            if key not in e:
+                raise LibraryError(f"{where}: missing key {key!r}")
+        if e["name"] in out:
+            raise LibraryError(f"{where}: duplicate name")
+        if e["hook"] not in HOOKS:
+            raise LibraryError(f"{where}: unknown hook {e['hook']!r}: expected one of {HOOKS}")
+        bad = set(e["detectors"]) - set(DETECTORS)
+        if bad:
+            raise LibraryError(f"{where}: unknown detectors {sorted(bad)}")
+        p = EffectParam(**e["param"])
+        if not (p.lo <= p.null <= p.hi) or not p.lo < p.hi:
+            raise LibraryError(f"{where}: null {p.null} must lie in [lo, hi] = [{p.lo}, {p.hi}]")
+        out[e["name"]] = Effect(
+            e["name"],
+            e["subsystem"],
+            p,
+            e["hook"],
+            tuple(e["detectors"]),
+            tuple(e["confounds"]),
+            e["experiment"],
+            e["description"],
+        )
+    for eff in out.values():
+        missing = set(eff.confounds) - set(out)
+        if missing:
+            raise LibraryError(f"effect {eff.name}: confounds unknown effects {sorted(missing)}")
+    return out
+
+
+# --- applying effects -------------------------------------------------------------------------
+
+
+def shift_command(q_cmd: np.ndarray, tau: float, rate_hz: float) -> np.ndarray:
+    """Delay a command [T, J] by tau seconds (linear interpolation; the first sample holds)."""
+    if tau <= 0:
+        return q_cmd
+    t = np.arange(len(q_cmd)) / rate_hz
+    return np.stack([np.interp(t - tau, t, q_cmd[:, j]) for j in range(q_cmd.shape[1])], 1)
+
+
+def lag_command(q_cmd: np.ndarray, time_constant: float, rate_hz: float) -> np.ndarray:
+    """A first-order low-pass of the command (exact discretization, starts settled)."""
+    if time_constant <= 0:
+        return q_cmd
+    a = 1.0 - math.exp(-1.0 / (rate_hz * time_constant))
+    out = np.empty_like(q_cmd)
+    out[0] = q_cmd[0]
+    for k in range(1, len(q_cmd)):
+        out[k] = out[k - 1] + a * (q_cmd[k] - out[k - 1])
+    return out
+
+
+def backlash_command(q_cmd: np.ndarray, width: float) -> np.ndarray:
+    """A dead band (play) of total `width` between the command and what drives the joint."""
+    if width <= 0:
+        return q_cmd
+    half = 0.5 * width
+    out = np.empty_like(q_cmd)
+    out[0] = q_cmd[0]
+    for k in range(1, len(q_cmd)):
+        out[k] = np.clip(out[k - 1], q_cmd[k] - half, q_cmd[k] + half)
+    return out
+
+
+def effective_command(
+    q_cmd: np.ndarray, effects: dict[str, float], library: dict[str, Effect], rate_hz: float
+) -> np.ndarray:
+    """The command after the command-signal effects, in a fixed order (delay, lag, play)."""
+    q = q_cmd
+    hooks = {
+        library[n].hook if n in library else OUT_OF_LIBRARY[n]["hook"]: v
+        for n, v in effects.items()
+    }
+    if "command_gain" in hooks:
+        q = q[0] + hooks["command_gain"] * (q - q[0])
+    q = shift_command(q, hooks.get("command_delay", 0.0), rate_hz)
+    q = lag_command(q, hooks.get("command_lag", 0.0), rate_hz)
+    return backlash_command(q, hooks.get("command_backlash", 0.0))
+
+
+def model_hooks(effects: dict[str, float], library: dict[str, Effect]) -> dict[str, float]:
+    """The effects that act inside the simulation, by hook."""
+    return {
+        library[n].hook: v
+        for n, v in effects.items()
+        if n in library
+        and library[n].hook in ("frictionloss", "damping", "force_limit", "applied_torque")
+    }
+
+
+def measurement_bias(effects: dict[str, float], library: dict[str, Effect]) -> float:
+    return sum(v for n, v in effects.items() if n in library and library[n].hook == "measure_bias")

@@ -1,0 +1,451 @@
+"""`inhand gap`: where simulation and measurement disagree, which effect is missing, and
+how much the gap shrinks once it is added (joint-response recordings).
+
+1. Replay the recordings with the current model (MuJoCo's warning counters checked: a blown-up
+   simulation is a finding, reported, not a residual) and refit its per-group gains: the
+   nominal model.
+2. Diagnose the residuals: bias, whiteness (lag-1 autocorrelation, Ljung-Box Q), the
+   command-velocity -> residual cross-correlation (its peak lag), the residual conditioned on
+   the sign of the joint velocity; before and after.
+3. For every library effect (`calibration.effects`), fit it jointly with the gains (Levenberg-
+   Marquardt on finite-difference Jacobians, every column one simulation of one batch; a
+   multi-start over the effect's bounds), and score it: BIC on the effective sample size
+   (n_eff = n (1 - rho1) / (1 + rho1) from the residual's lag-1 autocorrelation), a 95%
+   interval from the Gauss-Newton covariance inflated by n / n_eff, and the RMSE on held-out
+   recordings.
+4. Accept greedily, one effect per round, while the best candidate passes every gate: dBIC <=
+   -10, its interval excludes the null value, held-out RMSE improves by >= 10%, not at a bound.
+   A confounded runner-up within dBIC 6 makes the effect `ambiguous`, with the experiment
+   that tells them apart.
+5. Report what remains: if the final held-out RMSE stays above 1.25x the noise floor (estimated
+   from first differences of the residual), the gap is `unexplained` (with its share of the
+   residual variance); it is never presented as a named effect.
+
+Recordings are split by file: the first ones fit, the last one is held out (at least two).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from calibration.effects import (
+    Effect,
+    effective_command,
+    load_library,
+    measurement_bias,
+    model_hooks,
+)
+from calibration.joint_fit import GROUPINGS
+from calibration.joint_sim import JointReplay
+from calibration.recordings import JointResponse
+from estimation.lm import LMConfig, solve
+from writing_rl.params import SimParams
+
+GROUPS = GROUPINGS["per_group"]
+
+
+@dataclass
+class Model:
+    """Per-group log gains and the named effects' values."""
+
+    log_kp: np.ndarray  # [3]
+    log_kd: np.ndarray  # [3]
+    effects: dict[str, float]
+
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        kp, kd = np.empty(8), np.empty(8)
+        for g, joints in enumerate(GROUPS):
+            kp[joints], kd[joints] = math.exp(self.log_kp[g]), math.exp(self.log_kd[g])
+        return kp, kd
+
+
+class Simulator:
+    """Replays recordings for many models at once (one batch, one rollout per recording)."""
+
+    def __init__(self, params: SimParams, library: dict[str, Effect]):
+        self.params = params
+        self._replays: dict[int, JointReplay] = {}
+        self.library = library
+        self.rate = params.physics.control_hz
+        self.unstable = 0
+
+    def run(self, recs: list[JointResponse], models: list[Model]) -> list[np.ndarray]:
+        """Simulated measurements [n_models, T, 8] per recording."""
+        n = len(models)
+        if n not in self._replays:
+            self._replays[n] = JointReplay(self.params, n)
+        replay = self._replays[n]
+        kp = np.stack([m.gains()[0] for m in models])
+        kd = np.stack([m.gains()[1] for m in models])
+        hooks: dict[str, np.ndarray] = {}
+        for key in ("frictionloss", "damping", "force_limit", "applied_torque"):
+            vals = [model_hooks(m.effects, self.library).get(key) for m in models]
+            if any(v is not None for v in vals):
+                default = 2.0 if key == "force_limit" else 0.0
+                hooks[key] = np.array([default if v is None else v for v in vals])
+        out = []
+        for r in recs:
+            cmd = np.stack(
+                [effective_command(r.q_cmd, m.effects, self.library, self.rate) for m in models]
+            )
+            q, unstable = replay.replay(cmd, r.q[0], kp, kd, hooks)
+            self.unstable += int(unstable.sum())
+            bias = np.array([measurement_bias(m.effects, self.library) for m in models])
+            q = q + bias[:, None, None]
+            out.append(q)
+        return out
+
+
+def _residual(recs, sims_for_model):
+    return np.concatenate(
+        [(s - r.q)[1:].ravel() for r, s in zip(recs, sims_for_model, strict=True)]
+    )
+
+
+def _pack(model: Model, names: list[str]) -> np.ndarray:
+    return np.concatenate([model.log_kp, model.log_kd, [model.effects[n] for n in names]])
+
+
+def _unpack(x: np.ndarray, names: list[str], fixed: dict[str, float]) -> Model:
+    effects = dict(fixed)
+    effects.update({n: float(v) for n, v in zip(names, x[6:], strict=True)})
+    return Model(np.asarray(x[0:3]), np.asarray(x[3:6]), effects)
+
+
+def fit(
+    sim: Simulator,
+    recs: list[JointResponse],
+    start: Model,
+    free: list[str],
+    library: dict[str, Effect],
+    iterations: int = 8,
+) -> tuple[Model, dict]:
+    """Refit the gains and the effects in `free` (the others in start.effects stay fixed)."""
+    fixed = {k: v for k, v in start.effects.items() if k not in free}
+    x0 = _pack(start, free)
+    p = len(x0)
+    lo = np.concatenate([np.full(6, -np.inf), [library[n].param.lo for n in free]])
+    hi = np.concatenate([np.full(6, np.inf), [library[n].param.hi for n in free]])
+    steps = np.concatenate(
+        [np.full(6, 1e-3), [1e-3 * (library[n].param.hi - library[n].param.lo) for n in free]]
+    )
+
+    def models_for(xs: np.ndarray) -> list[Model]:
+        return [_unpack(np.clip(x, lo, hi), free, fixed) for x in xs]
+
+    def fun(x: torch.Tensor) -> torch.Tensor:
+        sims = sim.run(recs, models_for(x.numpy()))
+        return torch.from_numpy(_residual(recs, [s[0] for s in sims]))[None]
+
+    def jac(x: torch.Tensor) -> torch.Tensor:
+        base = x.numpy()[0]
+        xs = [base] + [base + steps[i] * np.eye(p)[i] for i in range(p)]
+        sims = sim.run(recs, models_for(np.stack(xs)))
+        r = [_residual(recs, [s[k] for s in sims]) for k in range(p + 1)]
+        cols = [(r[i + 1] - r[0]) / steps[i] for i in range(p)]
+        return torch.from_numpy(np.stack(cols, axis=1))[None]
+
+    res = solve(fun, torch.from_numpy(x0)[None], jac, LMConfig(max_iter=iterations, tol=1e-10))
+    x = np.clip(res.x.numpy()[0], lo, hi)
+    model = _unpack(x, free, fixed)
+    r = fun(torch.from_numpy(x)[None]).numpy()[0]
+    j = jac(torch.from_numpy(x)[None]).numpy()[0]
+    at_bound = [
+        n
+        for i, n in enumerate(free)
+        if min(abs(x[6 + i] - lo[6 + i]), abs(x[6 + i] - hi[6 + i])) < 2 * steps[6 + i]
+    ]
+    return model, {"residual": r, "jacobian": j, "sse": float(r @ r), "at_bound": at_bound}
+
+
+def multistart(sim: Simulator, recs, base: Model, name: str, library) -> Model:
+    """The best of a few values across the effect's bounds (one batch) as the fit's start."""
+    p = library[name].param
+    grid = [v for v in np.linspace(p.lo, p.hi, 6) if abs(v - p.null) > 1e-12][:5]
+    models = [Model(base.log_kp, base.log_kd, {**base.effects, name: float(v)}) for v in grid]
+    sims = sim.run(recs, models)
+    sse = [float(np.sum(_residual(recs, [s[k] for s in sims]) ** 2)) for k in range(len(grid))]
+    return models[int(np.argmin(sse))]
+
+
+# --- diagnostics ------------------------------------------------------------------------------
+
+
+def diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict[str, float]:
+    """Residual statistics pooled over recordings and joints (sims: [T, 8] per recording)."""
+    res = [(s - r.q)[1:] for r, s in zip(recs, sims, strict=True)]
+    vel = [np.gradient(r.q_cmd, axis=0)[1:] for r in recs]
+    r_all = np.concatenate(res)
+    flat = r_all - r_all.mean(0)
+    rho1 = float((flat[1:] * flat[:-1]).sum() / max((flat**2).sum(), 1e-30))
+    n = len(flat)
+    acf = [float((flat[k:] * flat[:-k]).sum() / max((flat**2).sum(), 1e-30)) for k in range(1, 11)]
+    q_lb = float(n * (n + 2) * sum(a**2 / (n - k) for k, a in enumerate(acf, start=1)))
+    lags = list(range(-10, 11))
+    xc = []
+    v_all = np.concatenate(vel)
+    for k in lags:
+        a = v_all[max(0, -k) : len(v_all) - max(0, k)]
+        b = r_all[max(0, k) : len(r_all) - max(0, -k)]
+        xc.append(float(np.mean([np.corrcoef(a[:, j], b[:, j])[0, 1] for j in range(8)])))
+    moving = np.abs(v_all) > 1e-4
+    pos = r_all[moving & (v_all > 0)].mean() if (moving & (v_all > 0)).any() else 0.0
+    neg = r_all[moving & (v_all < 0)].mean() if (moving & (v_all < 0)).any() else 0.0
+    return {
+        "rmse_rad": float(np.sqrt((r_all**2).mean())),
+        "bias_rad": float(r_all.mean()),
+        "lag1_autocorrelation": rho1,
+        "ljung_box_q10": q_lb,
+        "xcorr_peak_lag": int(lags[int(np.argmax(np.abs(xc)))]),
+        "xcorr_peak": float(xc[int(np.argmax(np.abs(xc)))]),
+        "sign_velocity_difference_rad": float(pos - neg),
+        "noise_floor_rad": float(np.sqrt(np.mean(np.diff(r_all, axis=0) ** 2) / 2)),
+    }
+
+
+# --- the workflow -----------------------------------------------------------------------------
+
+
+def run_gap(
+    recs: list[JointResponse],
+    params: SimParams,
+    max_effects: int = 3,
+    library: dict[str, Effect] | None = None,
+    progress: bool = True,
+) -> dict:
+    from tqdm import tqdm
+
+    library = load_library() if library is None else library
+    if len(recs) < 2:
+        raise ValueError("the gap workflow needs at least two recordings (one is held out)")
+    fit_recs, held = recs[:-1], recs[-1:]
+    names = list(library)
+    sim = Simulator(params, library)
+    given = Model(
+        np.log([np.mean(np.asarray(params.hand.kp)[g]) for g in GROUPS]),
+        np.log([np.mean(np.asarray(params.hand.kd)[g]) for g in GROUPS]),
+        {},
+    )
+    before_held = sim.run(held, [given])[0][0]
+    before_fit = [s[0] for s in sim.run(fit_recs, [given])]
+    diag_before = diagnostics(fit_recs + held, before_fit + [before_held])
+    current, info = fit(sim, fit_recs, given, [], library)
+    r0 = info["residual"]
+    n = len(r0)
+    rho = float(np.corrcoef(r0[1:], r0[:-1])[0, 1])
+    n_eff = max(10.0, n * (1 - rho) / (1 + rho))
+
+    def bic(sse: float, k: int) -> float:
+        return n_eff * math.log(sse / n) + k * math.log(n_eff)
+
+    def held_rmse(model: Model) -> float:
+        s = sim.run(held, [model])[0][0]
+        return float(np.sqrt(np.mean((s - held[0].q)[1:] ** 2)))
+
+    accepted, rejected = [], []
+    base_bic, base_held = bic(info["sse"], 6), held_rmse(current)
+    bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)
+    for _ in range(max_effects):
+        candidates = []
+        for name in [n for n in names if n not in current.effects]:
+            start = multistart(sim, fit_recs, current, name, library)
+            model, fi = fit(sim, fit_recs, start, [name], library)
+            k = 6 + len(current.effects) + 1
+            d_bic = bic(fi["sse"], k) - base_bic
+            j = fi["jacobian"]
+            s2 = fi["sse"] / max(n - k, 1)
+            try:
+                cov = np.linalg.inv(j.T @ j) * s2 * (n / n_eff)
+                half = 1.96 * math.sqrt(max(cov[-1, -1], 0.0))
+            except np.linalg.LinAlgError:
+                half = math.inf
+            value = model.effects[name]
+            p = library[name].param
+            h = held_rmse(model)
+            gates = {
+                "delta_bic": d_bic <= -10,
+                "interval_excludes_null": abs(value - p.null) > half,
+                "held_out_improves_10pct": h <= 0.9 * base_held,
+                "not_at_bound": name not in fi["at_bound"],
+            }
+            candidates.append(
+                {
+                    "name": name,
+                    "model": model,
+                    "sse": fi["sse"],
+                    "dbic": d_bic,
+                    "value": value,
+                    "ci": [value - half, value + half],
+                    "held_rmse": h,
+                    "gates": gates,
+                    "k": k,
+                }
+            )
+            bar.update(1)
+        passing = sorted(
+            [c for c in candidates if all(c["gates"].values())], key=lambda c: c["dbic"]
+        )
+        for c in candidates:
+            if c not in passing[:1]:
+                failed = [g for g, ok in c["gates"].items() if not ok]
+                rejected.append(
+                    {
+                        "name": c["name"],
+                        "round": len(accepted) + 1,
+                        "reason": ", ".join(failed)
+                        if failed
+                        else "passed, but a better candidate was accepted this round",
+                        "delta_bic": c["dbic"],
+                        "value": c["value"],
+                        "held_out_rmse_rad": c["held_rmse"],
+                    }
+                )
+        if not passing:
+            break
+        best = passing[0]
+        eff = library[best["name"]]
+        status, competing = "accepted", None
+        for other in passing[1:]:
+            if other["dbic"] - best["dbic"] < 6 and (
+                other["name"] in eff.confounds or best["name"] in library[other["name"]].confounds
+            ):
+                status, competing = "ambiguous", other["name"]
+        accepted.append(
+            {
+                "name": best["name"],
+                "subsystem": eff.subsystem,
+                "description": eff.description,
+                "params": {
+                    eff.param.name: {
+                        "value": best["value"],
+                        "unit": eff.param.unit,
+                        "ci95": best["ci"],
+                    }
+                },
+                "evidence": {
+                    "delta_bic": best["dbic"],
+                    "held_out_rmse_before_rad": base_held,
+                    "held_out_rmse_after_rad": best["held_rmse"],
+                    "n_eff": n_eff,
+                    "detectors": list(eff.detectors),
+                },
+                "status": status,
+                **({"competing": competing, "experiment": eff.experiment} if competing else {}),
+            }
+        )
+        current = best["model"]
+        base_bic, base_held = bic(best["sse"], best["k"]), best["held_rmse"]
+    bar.close()
+    after_held = sim.run(held, [current])[0][0]
+    after_fit = [s[0] for s in sim.run(fit_recs, [current])]
+    diag_after = diagnostics(fit_recs + held, after_fit + [after_held])
+    kp, kd = current.gains()
+    gap = {}
+    for j, joint in enumerate(held[0].joint_names):
+        b = float(np.sqrt(np.mean((before_held - held[0].q)[1:, j] ** 2)))
+        a = float(np.sqrt(np.mean((after_held - held[0].q)[1:, j] ** 2)))
+        noise = float(np.sqrt(np.mean(np.diff((after_held - held[0].q)[1:, j]) ** 2) / 2))
+        gap[joint] = {
+            "held_out_rmse_before_rad": b,
+            "held_out_rmse_after_rad": a,
+            "shrink": b / max(a, 1e-12),
+            "noise_floor_rad": noise,
+        }
+    floor = diag_after["noise_floor_rad"]
+    final = diag_after["rmse_rad"]
+    unexplained_share = max(0.0, 1.0 - (floor / max(final, 1e-12)) ** 2)
+    return {
+        "effects": accepted,
+        "rejected": rejected,
+        "gap": gap,
+        "unexplained": {
+            "structure_remains": bool(final > 1.25 * floor),
+            "residual_variance_share": unexplained_share,
+            "rmse_rad": final,
+            "noise_floor_rad": floor,
+            "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
+        },
+        "diagnostics": {"before": diag_before, "after": diag_after},
+        "fitted": {"kp": kp.tolist(), "kd": kd.tolist(), "effects": dict(current.effects)},
+        "unstable_simulations": sim.unstable,
+        "recordings": {"fit": len(fit_recs), "held_out": 1},
+        "_traces": {
+            "before": before_held,
+            "after": after_held,
+            "measured": held[0].q,
+            "t": held[0].t,
+        },
+    }
+
+
+def write_report(report: dict, out: str | Path, params: SimParams) -> None:
+    """DIR/report.json, DIR/report.md, DIR/residuals.png and DIR/calibration.json."""
+    from calibration.files import write_calibration
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    traces = report.pop("_traces")
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    lines = [
+        "# Gap report",
+        "",
+        "| effect | status | parameter | value | 95% CI | dBIC | "
+        "held-out RMSE before -> after (mrad) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for e in report["effects"]:
+        ((pname, p),) = e["params"].items()
+        ev = e["evidence"]
+        lines.append(
+            f"| {e['name']} | {e['status']} | {pname} ({p['unit']}) | "
+            f"{p['value']:.4g} | [{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | "
+            f"{ev['delta_bic']:.1f} | {1e3 * ev['held_out_rmse_before_rad']:.2f} -> "
+            f"{1e3 * ev['held_out_rmse_after_rad']:.2f} |"
+        )
+    u = report["unexplained"]
+    lines += [
+        "",
+        f"Unexplained structure remains: {u['structure_remains']} "
+        f"(residual {1e3 * u['rmse_rad']:.2f} mrad, noise floor "
+        f"{1e3 * u['noise_floor_rad']:.2f} mrad, "
+        f"{100 * u['residual_variance_share']:.0f}% of the residual variance above it).",
+        "",
+        "Rejected: " + ", ".join(f"{r['name']} ({r['reason']})" for r in report["rejected"]),
+    ]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    _plot(traces, out / "residuals.png")
+    fitted = report["fitted"]
+    write_calibration(
+        out / "calibration.json",
+        {"hand": {"kp": fitted["kp"], "kd": fitted["kd"]}},
+        "gap_effects",
+        {"effects": fitted["effects"], "note": "effects enter calibration.joint_sim replays"},
+        [],
+    )
+    report["_traces"] = traces
+
+
+def _plot(traces: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = traces["t"]
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
+    for ax, key in zip(axes, ("before", "after"), strict=True):
+        r = (traces[key] - traces["measured"]) * 1000
+        for j in range(3):
+            ax.plot(t, r[:, j], lw=0.8)
+        ax.set_ylabel("residual / mrad")
+        ax.set_title(f"held-out residual (sim - measured), {key} the named effects", fontsize=9)
+    axes[-1].set_xlabel("t / s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
