@@ -433,3 +433,69 @@ def bench_train(
         "threads": 1,
         "torch": torch.__version__,
     }
+
+
+def bench_controller(
+    params: SimParams | None = None, calls: int = 300, checkpoint: str | None = None
+) -> dict:
+    """Per-call latency of the whole controller step (estimator, observation, policy, action
+    mapping) with each backend, one CPU thread, on frames recorded from a simulated episode;
+    beside the 20 ms budget of a 50 Hz loop."""
+    import tempfile
+
+    import torch
+
+    from writing_rl.controller import Controller
+    from writing_rl.evaluate import SHIPPED
+    from writing_rl.export import BACKENDS, export
+    from writing_rl.task import TaskConfig, WritingTask
+
+    torch.set_num_threads(1)
+    task = WritingTask(
+        params, TaskConfig(pool_size=1, randomize=0.0, strokes=("circle_small",)), 1, seed=0
+    )
+    task.reset()
+    frames = []
+    rng = np.random.default_rng(0)
+    idx = task.sim.index
+    for _ in range(60):
+        task.step(rng.uniform(-0.05, 0.05, (1, 6)))
+        frames.append(
+            (
+                task.last_measured[0].copy(),
+                task.sim.finger_qpos()[0].copy(),
+                task.sim.qpos[0, idx.wrist_qpos].copy(),
+                float(task.sim.qvel[0, idx.wrist_qvel[2]]),
+                task._targets(task.t)[0, :5],
+            )
+        )
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        export(checkpoint or SHIPPED, tmp)
+        for backend in BACKENDS:
+            ctrl = Controller(tmp, backend)
+            ctrl.reset(task.q_grasp[0], task.origin[0], task.axis0[0])
+            times = []
+            for k in range(calls + 20):
+                f = frames[k % len(frames)]
+                t0 = time.perf_counter()
+                ctrl.step(*f)
+                if k >= 20:
+                    times.append(time.perf_counter() - t0)
+            ms = np.array(times) * 1e3
+            results.append(
+                {
+                    "backend": backend,
+                    "median_ms": float(np.median(ms)),
+                    "p99_ms": float(np.percentile(ms, 99)),
+                    "calls": calls,
+                }
+            )
+            t_pol = []
+            obs = ctrl.observe(*frames[0])
+            for _ in range(200):
+                t0 = time.perf_counter()
+                ctrl.runner(obs.astype(np.float32))
+                t_pol.append(time.perf_counter() - t0)
+            results[-1]["policy_only_median_ms"] = float(np.median(t_pol) * 1e3)
+    return {"results": results, "budget_ms": 20.0, "threads": 1, "statistic": "median"}

@@ -14,6 +14,9 @@ inhand record-sim joint|tactile --out FILE    a recording from the simulator (kn
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
 inhand gap REC... --out DIR                   name the effect the simulator is missing
+inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
+inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
+inhand bench controller [--json]              per-step latency of each backend
 inhand gap-benchmark [--seeds N] [--json]     the gap workflow's test protocol
 """
 
@@ -50,6 +53,10 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.bench import bench_sim
 
         result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "controller":
+        from writing_rl.bench import bench_controller
+
+        result = bench_controller(params)
     elif args.target == "calibrate":
         from calibration.commands import bench_calibrate
 
@@ -237,6 +244,22 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from writing_rl.evaluate import SHIPPED
+    from writing_rl.export import export
+
+    manifest = export(Path(args.checkpoint) if args.checkpoint else SHIPPED, args.out)
+    print(json.dumps(manifest))
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from writing_rl.controller import replay
+
+    print(json.dumps(replay(args.export_dir, args.stroke, args.backend), indent=2))
+    return 0
+
+
 def _add_train_options(parser: argparse.ArgumentParser) -> None:
     from dataclasses import MISSING, fields
 
@@ -289,7 +312,9 @@ def make_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_sim_demo)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
-    bench.add_argument("target", choices=["sim", "env", "estimator", "train", "calibrate"])
+    bench.add_argument(
+        "target", choices=["sim", "env", "estimator", "train", "calibrate", "controller"]
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
@@ -369,6 +394,17 @@ def make_parser() -> argparse.ArgumentParser:
     cal.add_argument("--plot", default=None, help="joints: PNG of responses before and after")
     cal.add_argument("--quiet", action="store_true")
     cal.set_defaults(func=_calibrate)
+
+    exp = sub.add_parser("export", help="the policy as ONNX and TorchScript, with a manifest")
+    exp.add_argument("checkpoint", nargs="?", default=None, help="(default: the shipped one)")
+    exp.add_argument("--out", required=True)
+    exp.set_defaults(func=_export)
+
+    rep = sub.add_parser("replay", help="the exported controller in closed loop in simulation")
+    rep.add_argument("export_dir")
+    rep.add_argument("--stroke", default="circle_small")
+    rep.add_argument("--backend", default="onnx", choices=["onnx", "torchscript", "eager"])
+    rep.set_defaults(func=_replay)
 
     gap = sub.add_parser("gap", help="find the effect the simulator is missing")
     gap.add_argument("recordings", nargs="+", help="joint-response .npz (the last is held out)")

@@ -40,17 +40,18 @@ def estimator_config(params: SimParams, formulation: str = "default", **kw) -> E
 class HandKinematics:
     """Fused FK of the simulator's hand, from its own MJCF, with its taxel layout."""
 
-    def __init__(self, sim: HandSim):
-        xml = make_spec(sim.params).to_xml()
+    def __init__(self, params: SimParams):
+        from writing_rl.model import ModelIndex, make_model, taxel_frames_body
+
+        xml = make_spec(params).to_xml()
         chain = build_chain(xml, root="hand")
         self.fk = FusedHandFK(chain, FINGER_JOINTS, tuple(f"{f}_distal" for f in FINGERS))
-        pos, normal = sim.taxel_frames_body()
+        model = make_model(params)
+        pos, normal = taxel_frames_body(model, ModelIndex.of(model))
         self.taxel_pos = torch.from_numpy(pos)
         self.taxel_normal = torch.from_numpy(normal)
-        model = sim.model
         # the wrist stages are pure translations along x, y, z from the first stage's origin
         self.stage_origin = torch.from_numpy(model.body("wrist_x_stage").pos.copy())
-        self.wrist_qpos = sim.index.wrist_qpos
 
     def links(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fingertip link origins [n, 3, 3] (m, world) and rotations [n, 3, 3, 3]."""
@@ -68,31 +69,64 @@ class HandKinematics:
 class EstimatorSource:
     """A `PoseSource` backed by the tactile estimator."""
 
-    def __init__(self, sim: HandSim, formulation: str = "default", **config):
+    def __init__(
+        self,
+        sim: HandSim | None,
+        formulation: str = "default",
+        *,
+        params: SimParams | None = None,
+        num_envs: int | None = None,
+        **config,
+    ):
+        """For a simulator (`sim`), or stand-alone (`params`, `num_envs`: the controller)."""
+        params = sim.params if sim is not None else params
+        num_envs = sim.num_envs if sim is not None else num_envs
         self.name = f"estimator:{formulation}"
-        self.kin = HandKinematics(sim)
-        self.estimator = Estimator(
-            estimator_config(sim.params, formulation, **config), sim.num_envs
-        )
+        self.kin = HandKinematics(params)
+        self.estimator = Estimator(estimator_config(params, formulation, **config), num_envs)
         self.last: Estimate | None = None
-        self.layout_pos, self.layout_normal = sim.taxel_frames_body()
+        self.layout_pos, self.layout_normal = (
+            self.kin.taxel_pos.numpy(),
+            self.kin.taxel_normal.numpy(),
+        )
 
-    def reset(self, sim: HandSim, ids: np.ndarray) -> None:
+    def reset(self, sim: HandSim | None, ids: np.ndarray, f_desired: float = 0.5) -> None:
         n = len(ids)
         axis = torch.tensor([0.0, 0.0, 1.0]).expand(n, 3)  # the known initial pose: upright
         tip = torch.zeros(n, 3)  # at the world origin, where the grasp put the pen
-        self.estimator.reset(
-            torch.from_numpy(np.asarray(ids)), axis, tip, sim.params.wrist.f_desired
-        )
+        f0 = sim.params.wrist.f_desired if sim is not None else f_desired
+        self.estimator.reset(torch.from_numpy(np.asarray(ids)), axis, tip, f0)
 
     def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
         idx = sim.index
+        est = self.estimate_from(
+            measured_taxels,
+            sim.finger_qpos()[ids],
+            sim.qpos[ids][:, idx.wrist_qpos],
+            sim.wrist.air_load[ids] - sim.wrist_load()[ids],
+            ids,
+            sim.params,
+        )
+        return PoseEstimate(
+            pen_axis=est.axis.numpy(), tip_pos=est.tip.numpy(), tip_force=est.tip_force.numpy()
+        )
+
+    def estimate_from(
+        self,
+        measured_taxels: np.ndarray,
+        q: np.ndarray,
+        wrist_q: np.ndarray,
+        f_meas: np.ndarray,
+        ids: np.ndarray,
+        params: SimParams,
+    ) -> Estimate:
+        """The estimate from raw inputs: taxel forces [n, 3, T] (N), joint angles [n, 8],
+        wrist stage positions [n, 3] and the wrist-load force measurement [n] (N)."""
         # the contact reduction is linear in the taxel frames: do it in each fingertip's link
         # frame (the layout), then move the three results to the world with kinematics
         in_contact, pos_link, force_link = contact_features(
-            measured_taxels, self.layout_pos, self.layout_normal, sim.params.tactile
+            measured_taxels, self.layout_pos, self.layout_normal, params.tactile
         )
-        q, wrist_q = sim.finger_qpos()[ids], sim.qpos[ids][:, idx.wrist_qpos]
         link_pos, link_rot = self.kin.links(q, wrist_q)
         pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
         force = (link_rot @ force_link[..., None])[..., 0]
@@ -105,11 +139,11 @@ class EstimatorSource:
                 for v in (in_contact, pos, force, direction)
             )
         )
-        f_meas = sim.wrist.air_load[ids] - sim.wrist_load()[ids]
         est = self.estimator.step_contacts(
-            meas, torch.from_numpy(f_meas), torch.from_numpy(np.asarray(ids))
+            meas,
+            torch.from_numpy(np.asarray(f_meas, dtype=float)),
+            torch.from_numpy(np.asarray(ids)),
         )
         self.last = est
-        return PoseEstimate(
-            pen_axis=est.axis.numpy(), tip_pos=est.tip.numpy(), tip_force=est.tip_force.numpy()
-        )
+        self.last_contacts = (in_contact, pos, force)
+        return est

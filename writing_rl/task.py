@@ -130,6 +130,46 @@ OBS_SOURCE_KEYS = ("pen_axis_rel", "ext_pos", "ext_force", "target_err")
 """Observation parts that come from the `PoseSource` (privileged now, estimated later)."""
 
 
+def assemble_observation(
+    in_contact: np.ndarray,
+    contact_pos: np.ndarray,
+    contact_force: np.ndarray,
+    pen_axis: np.ndarray,
+    tip_pos: np.ndarray,
+    f_ext: np.ndarray,
+    axis0: np.ndarray,
+    origin: np.ndarray,
+    q: np.ndarray,
+    q_lo: np.ndarray,
+    q_hi: np.ndarray,
+    target: np.ndarray,
+    prev_action: np.ndarray,
+) -> np.ndarray:
+    """The policy observation [n, OBS_DIM] (float64) in `OBSERVATION_LAYOUT` order, from the
+    touch features (in contact [n, 3], positions and forces [n, 3, 3], world), the pose
+    source's axis [n, 3], tip [n, 3] and f_ext [n], the episode's start axis and origin, the
+    joint angles [n, 8] with their ranges, the target [n, >= 5] (pos, vel, pen down) and the
+    previous action [n, 6]. Shared by the environment and the real-time controller."""
+    n = len(q)
+    contact_rel = np.where(in_contact[..., None], contact_pos - origin[:, None, :], 0.0)
+    ext_pos = tip_pos - origin
+    parts = {
+        "contact_pos": contact_rel.reshape(n, 9),
+        "contact_force": contact_force.reshape(n, 9),
+        "in_contact": in_contact.astype(float),
+        "pen_axis_rel": pen_axis - axis0,
+        "ext_pos": ext_pos,
+        "ext_force": np.asarray(f_ext, dtype=float).reshape(n, 1),
+        "finger_q": 2.0 * (q - q_lo) / (q_hi - q_lo) - 1.0,
+        "target_pos": target[:, 0:2],
+        "target_vel": target[:, 2:4],
+        "pen_down": target[:, 4:5],
+        "target_err": target[:, 0:2] - ext_pos[:, 0:2],
+        "prev_action": prev_action,
+    }
+    return np.concatenate([parts[k] for k in OBSERVATION_LAYOUT], axis=1)
+
+
 def observation_slices() -> dict[str, slice]:
     out, i = {}, 0
     for name, width in OBSERVATION_LAYOUT.items():
@@ -362,7 +402,7 @@ class WritingTask:
         self, ids: np.ndarray, action: np.ndarray, unstable: np.ndarray, reset: bool
     ) -> StepResult:
         """Observation, truth, reward and done flags of environments `ids` ([n, ...])."""
-        cfg, sim, n = self.config, self.sim, len(ids)
+        cfg, sim = self.config, self.sim
         t0 = time.perf_counter()
         measured = sim.tactile.measure(sim.taxel_forces()[ids], ids)
         # contact features in each fingertip's frame, then to the world (they are linear)
@@ -384,25 +424,23 @@ class WritingTask:
         target = self._targets(t + 1, stroke)  # what the next step should reach
         now = self._targets(t, stroke)
         o = self.origin[ids]
-        contact_rel = np.where(in_contact[..., None], contact_pos - o[:, None, :], 0.0)
-        ext_pos = est.tip_pos - o
+        self.last_measured = measured
         q = sim.finger_qpos()[ids]
-        q_norm = 2.0 * (q - self._q_lo) / (self._q_hi - self._q_lo) - 1.0
-        parts = {
-            "contact_pos": contact_rel.reshape(n, 9),
-            "contact_force": contact_force.reshape(n, 9),
-            "in_contact": in_contact.astype(float),
-            "pen_axis_rel": est.pen_axis - self.axis0[ids],
-            "ext_pos": ext_pos,
-            "ext_force": f_ext[:, None],
-            "finger_q": q_norm,
-            "target_pos": target[:, 0:2],
-            "target_vel": target[:, 2:4],
-            "pen_down": target[:, 4:5],
-            "target_err": target[:, 0:2] - ext_pos[:, 0:2],
-            "prev_action": action,
-        }
-        observation = np.concatenate([parts[k] for k in OBSERVATION_LAYOUT], axis=1)
+        observation = assemble_observation(
+            in_contact,
+            contact_pos,
+            contact_force,
+            est.pen_axis,
+            est.tip_pos,
+            f_ext,
+            self.axis0[ids],
+            o,
+            q,
+            self._q_lo,
+            self._q_hi,
+            target,
+            action,
+        )
 
         tip, axis = sim.pen_pose()
         tip_rel, axis = tip[ids] - o, axis[ids]
