@@ -430,9 +430,11 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import logging
+    import os
 
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # stdout stays machine-readable
+    # torchrl logs to stdout at INFO on import: keep stdout machine-readable (JSON)
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)
