@@ -155,3 +155,31 @@ def test_the_trained_policy_writes_a_stroke_deterministically(tiny_run):
         "f_ext_std_N",
         "contact_fraction",
     }
+
+
+def test_a_short_run_on_a_trivial_target_improves_the_return(tmp_path):
+    # hold the tip still (a 0.1 mm/s target); offset actions make early exploration shake the
+    # pen loose, so the return per episode (reward per step / episodes ending per step) is low
+    cfg = make_config(
+        num_envs=16,
+        frames_per_batch=1024,
+        minibatch=256,
+        epochs=4,
+        pool_size=2,
+        evaluate=False,
+        total_frames=10 * 1024,
+        strokes=("line",),
+        speed=1e-4,
+        pose_source="privileged",
+        randomize=0.0,
+        lr=3e-3,
+        action_mode="offset",
+        checkpoint_minutes=60.0,
+    )
+    trainer = Trainer.create(cfg, SimParams(), tmp_path / "run")
+    trainer.train(progress=False)
+    tags = _scalars(tmp_path / "run")
+    reward = [v for _, v in tags["reward/total"]]
+    done = [v for _, v in tags["episode/done_fraction"]]
+    ret = [r / max(d, 1e-6) for r, d in zip(reward, done, strict=True)]
+    assert sum(ret[-3:]) / 3 > 1.5 * sum(ret[:2]) / 2
