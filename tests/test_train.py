@@ -183,3 +183,14 @@ def test_a_short_run_on_a_trivial_target_improves_the_return(tmp_path):
     done = [v for _, v in tags["episode/done_fraction"]]
     ret = [r / max(d, 1e-6) for r, d in zip(reward, done, strict=True)]
     assert sum(ret[-3:]) / 3 > 1.5 * sum(ret[:2]) / 2
+
+
+def test_the_shipped_policy_loads_and_writes(tmp_path):
+    from writing_rl.cli import main
+    from writing_rl.evaluate import SHIPPED
+
+    actor, config, params = load_policy(SHIPPED)
+    assert config.num_envs >= 1
+    out = tmp_path / "one.png"
+    assert main(["write", "1", "--out", str(out), "--quiet"]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
