@@ -171,9 +171,7 @@ def _write(args: argparse.Namespace) -> int:
     from writing_rl.evaluate import SHIPPED, load_policy, metrics, plot_runs, rollout
 
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
-    run = rollout(
-        actor, params, config.pose_source, (f"text:{args.text}",), progress=not args.quiet
-    )
+    run = rollout(actor, params, config, (f"text:{args.text}",), progress=not args.quiet)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_runs({"text": run}, out)
