@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -142,6 +141,3 @@ def bench_calibrate(params: SimParams) -> dict:
         "raw_simulated_s_per_wall_s": sim_s / raw,
         "popsize": 16,
     }
-
-
-__all__ = ["Path", "bench_calibrate", "calibrate_joints", "calibrate_tactile", "record"]

@@ -21,10 +21,7 @@ from pathlib import Path
 from writing_rl.params import (
     CALIBRATION_KIND,
     CALIBRATION_VERSION,
-    SimParams,
-    load_params,
     params_from_dict,
-    params_to_dict,
 )
 
 
@@ -54,10 +51,3 @@ def write_calibration(
     tmp.write_text(json.dumps(doc, indent=2))
     tmp.replace(path)  # atomic
     return doc
-
-
-def calibrated_params(path: str | Path) -> SimParams:
-    return load_params(path)
-
-
-__all__ = ["calibrated_params", "params_to_dict", "write_calibration"]

@@ -20,7 +20,7 @@ from torch import nn
 
 from writing_rl.errors import InhandError
 from writing_rl.params import params_to_dict
-from writing_rl.task import OBS_DIM, OBSERVATION_LAYOUT, observation_slices
+from writing_rl.task import OBS_DIM, observation_slices
 
 BACKENDS = ("eager", "torchscript", "onnx")
 
@@ -178,4 +178,4 @@ class PolicyRunner:
             return self._module(torch.from_numpy(obs)).numpy()
 
 
-__all__ = ["BACKENDS", "MeanPolicy", "OBSERVATION_LAYOUT", "PolicyRunner", "export"]
+__all__ = ["BACKENDS", "MeanPolicy", "PolicyRunner", "export"]
