@@ -72,7 +72,7 @@ class TrainConfig:
     clip_epsilon: float = 0.2
     epochs: int = 4
     minibatch: int = 1024
-    entropy_coeff: float = 1e-3
+    entropy_coeff: float = 0.01
     critic_coeff: float = 0.5
     max_grad_norm: float = 0.5
     hidden: int = 256
