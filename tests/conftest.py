@@ -24,3 +24,15 @@ def grasped(params: SimParams) -> HandSim:
 
 def first_row(a: np.ndarray) -> np.ndarray:
     return np.asarray(a)[0]
+
+
+TINY_TRAIN = dict(
+    num_envs=4,
+    frames_per_batch=64,
+    minibatch=32,
+    epochs=1,
+    pool_size=2,
+    evaluate=False,
+    checkpoint_minutes=60.0,
+)
+"""A training configuration small enough for tests (two iterations are 128 frames)."""

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_TRAIN
 
 from writing_rl.controller import Controller, replay
 from writing_rl.errors import InhandError
@@ -22,15 +23,7 @@ from writing_rl.train import Trainer, make_config
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("export")
-    cfg = make_config(
-        num_envs=4,
-        frames_per_batch=64,
-        minibatch=32,
-        epochs=1,
-        pool_size=2,
-        evaluate=False,
-        total_frames=64,
-    )
+    cfg = make_config(**{**TINY_TRAIN, "total_frames": 64})
     trainer = Trainer.create(cfg, SimParams(), root / "run")
     trainer.train(progress=False)
     ckpt = sorted((root / "run" / "checkpoints").iterdir())[-1]

@@ -10,22 +10,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from writing_rl.errors import InhandError
 from writing_rl.evaluate import load_policy, metrics, rollout
 from writing_rl.params import SimParams
 from writing_rl.train import Trainer, make_config
-
-TINY = dict(
-    num_envs=4,
-    frames_per_batch=64,
-    minibatch=32,
-    epochs=1,
-    pool_size=2,
-    evaluate=False,
-    checkpoint_minutes=60.0,
-)
 
 
 def _scalars(run: Path) -> dict[str, list]:
@@ -37,7 +28,7 @@ def _scalars(run: Path) -> dict[str, list]:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("train") / "run"
-    trainer = Trainer.create(make_config(total_frames=128, **TINY), SimParams(), run)
+    trainer = Trainer.create(make_config(total_frames=128, **TINY_TRAIN), SimParams(), run)
     trainer.train(progress=False)
     assert trainer.frames == 128 and trainer.iteration == 2
     return run
@@ -92,7 +83,7 @@ def test_resume_continues_the_step_counter_and_restores_state(tiny_run, tmp_path
     steps = [s for s, _ in _scalars(run)["track/x_err_mm"]]
     assert steps == [64, 128, 192, 256]  # continuous across the resume
     with pytest.raises(InhandError, match="already holds a run"):
-        Trainer.create(make_config(total_frames=128, **TINY), SimParams(), run)
+        Trainer.create(make_config(total_frames=128, **TINY_TRAIN), SimParams(), run)
 
 
 def test_truncated_and_tampered_checkpoints_are_refused(tiny_run, tmp_path):
