@@ -17,14 +17,18 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import numba
+import numpy as np
 import torch
 
+from estimation import compiled, paper
 from estimation import default as dflt
-from estimation import paper
-from estimation.lm import LMConfig, Status
+from estimation.lm import LMConfig, LMResult, Status
 from estimation.measurements import ContactMeasurement, contact_measurement
 
 FORMULATIONS = ("default", "paper")
+BACKENDS = ("auto", "torch", "compiled")
+PARALLEL_MIN_ENVS = 64  # fewer environments than this: one thread (a launch costs more)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,6 +41,11 @@ class EstimatorConfig:
     taxel_threshold: float = 0.01  # N
     contact_threshold: float = 0.05  # N
     window: int = 1  # steps solved jointly (default formulation); the state before is held
+    backend: str = "auto"
+    """`torch` (the reference), `compiled` (`estimation.compiled`: the default formulation with
+    a window of 1, float64, the same results to 1e-9, ~100x less overhead) or `auto` (compiled
+    where it applies). Steps with `check_jacobian` always take the torch path."""
+    threads: int = 1  # the compiled path's threads (numba), from PARALLEL_MIN_ENVS environments
     lm: LMConfig = field(
         default_factory=lambda: LMConfig(max_iter=4, loss="cauchy", loss_scale=3.0, tol=1e-8)
     )
@@ -50,6 +59,19 @@ class EstimatorConfig:
             raise ValueError(f"window = {self.window} must be >= 1")
         if self.formulation == "paper" and self.window != 1:
             raise ValueError("the paper formulation is solved one step at a time (window = 1)")
+        if self.threads < 1:
+            raise ValueError(f"threads = {self.threads} must be >= 1")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend = {self.backend!r}: expected one of {BACKENDS}")
+        if self.backend == "compiled" and not self.compiled_applies:
+            raise ValueError(
+                "backend = 'compiled' runs the default formulation with window = 1 only "
+                f"(got formulation {self.formulation!r}, window {self.window})"
+            )
+
+    @property
+    def compiled_applies(self) -> bool:
+        return self.formulation == "default" and self.window == 1
 
 
 @dataclass(frozen=True)
@@ -93,6 +115,17 @@ class Estimator:
         self.x_before = z(b, dflt.STATE)
         self.paper_x = z(b, paper.STATE)
         self.last_result = None
+        self.compiled = (
+            config.backend != "torch" and config.compiled_applies and dtype == torch.float64
+        )
+        if config.backend == "compiled" and not self.compiled:
+            raise ValueError("backend = 'compiled' needs dtype float64")
+        if self.compiled:  # numpy views of the state (shared memory, updated in place)
+            names = ("contact_pos", "contact_force", "tip_force", "first", "axis_prior",
+                     "x_before", "win_x", "win_a", "win_n", "win_g", "win_first", "axis",
+                     "tip")  # fmt: skip
+            self._np = {name: getattr(self, name).numpy() for name in names}
+            self._sigmas = compiled.sigma_vector(config.sigmas_default)
 
     def reset(
         self,
@@ -132,6 +165,9 @@ class Estimator:
         world positions and outward normals [n, 3, T, 3] (from kinematics), and for the default
         formulation the wrist-load force measurement [n] (N; None: the paper's balance)."""
         c = self.config
+        if self.compiled and not check_jacobian:
+            return self._step_compiled_taxels(taxel_force, taxel_pos, taxel_normal,
+                                              ext_force_measured, ids)  # fmt: skip
         ids = torch.arange(self.num_envs) if ids is None else torch.as_tensor(ids, dtype=torch.long)
         cast = lambda t: t.to(self.dtype)  # noqa: E731
         taxel_force, taxel_pos, taxel_normal = map(cast, (taxel_force, taxel_pos, taxel_normal))
@@ -170,6 +206,8 @@ class Estimator:
         (e.g. in each fingertip's frame, then moved to the world by kinematics: the reduction
         is linear in the taxel frames). `bad` [n, 3]: fingertips whose inputs were not finite."""
         c = self.config
+        if self.compiled and not check_jacobian:
+            return self._step_compiled(meas, ext_force_measured, ids, bad)
         ids = torch.arange(self.num_envs) if ids is None else torch.as_tensor(ids, dtype=torch.long)
         if bad is None:
             bad = ~(torch.isfinite(meas.position).all(-1) & torch.isfinite(meas.force).all(-1))
@@ -209,6 +247,94 @@ class Estimator:
             )
             out = dataclasses.replace(out, status=status)
         return out
+
+    # --- the compiled path (estimation.compiled) ---------------------------------------------
+
+    def _ids(self, ids) -> np.ndarray:
+        if ids is None:
+            return np.arange(self.num_envs, dtype=np.int64)
+        return np.ascontiguousarray(np.asarray(ids), dtype=np.int64)
+
+    def _threads(self, n: int) -> int:
+        """Threads for n environments (1 below PARALLEL_MIN_ENVS); sets numba's count."""
+        threads = min(self.config.threads, numba.config.NUMBA_NUM_THREADS)
+        if threads <= 1 or n < PARALLEL_MIN_ENVS:
+            return 1
+        numba.set_num_threads(threads)
+        return threads
+
+    def _step_compiled_taxels(self, taxel_force, taxel_pos, taxel_normal, f_meas, ids):
+        c = self.config
+        arrays = [_as_f64(t) for t in (taxel_force, taxel_pos, taxel_normal)]
+        n = arrays[0].shape[0]
+        in_contact = np.empty((n, 3), dtype=np.bool_)
+        bad = np.empty((n, 3), dtype=np.bool_)
+        position, force, direction = (np.empty((n, 3, 3)) for _ in range(3))
+        outputs = (in_contact, position, force, direction, bad)
+        threads = self._threads(n)
+        if threads > 1:
+            compiled.measure_parallel(threads, *arrays, c.taxel_threshold, c.contact_threshold,
+                                      *outputs)  # fmt: skip
+        else:
+            compiled.measure(*arrays, c.taxel_threshold, c.contact_threshold, *outputs)
+        return self._run_compiled(self._ids(ids), in_contact, position, force, direction, bad,
+                                  f_meas)  # fmt: skip
+
+    def _step_compiled(self, meas: ContactMeasurement, f_meas, ids, bad) -> Estimate:
+        ids_np = self._ids(ids)
+        n = len(ids_np)
+        bad_np = np.zeros((n, 3), dtype=np.bool_) if bad is None else _as_bool(bad)
+        return self._run_compiled(ids_np, _as_bool(meas.in_contact), _as_f64(meas.position),
+                                  _as_f64(meas.force), _as_f64(meas.direction), bad_np,
+                                  f_meas)  # fmt: skip
+
+    def _run_compiled(self, ids, in_contact, position, force, direction, bad, f_meas):
+        c, lm = self.config, self.config.lm
+        n = len(ids)
+        has_f = f_meas is not None
+        f_np = _as_f64(f_meas).reshape(n) if has_f else np.zeros(n)
+        st = self._np
+        out_axis, out_tip, out_x = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 5))
+        out_force, out_cost, out_lam = np.empty(n), np.empty(n), np.empty(n)
+        out_pos, out_fint = np.empty((n, 3, 3)), np.empty((n, 3, 3))
+        out_gate = np.empty((n, 3), dtype=np.bool_)
+        out_held = np.empty(n, dtype=np.bool_)
+        out_status, out_iters, out_lm_status = (np.empty(n, dtype=np.int64) for _ in range(3))
+        args = (
+            ids, in_contact, position, force, direction, bad, f_np, has_f,
+            st["contact_pos"], st["contact_force"], st["tip_force"], st["first"],
+            st["axis_prior"], st["x_before"], st["win_x"], st["win_a"], st["win_n"],
+            st["win_g"], st["win_first"], st["axis"], st["tip"],
+            self._sigmas, c.pen_radius, c.contact_offset, c.plane_height, c.pen_mass,
+            paper.GRAVITY, compiled.LOSSES[lm.loss], lm.loss_scale, lm.max_iter, lm.tol,
+            lm.lambda0, lm.up, lm.down, lm.lambda_max, lm.max_rejects,
+            out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
+            out_held, out_x, out_cost, out_lam, out_lm_status,
+        )  # fmt: skip
+        threads = self._threads(n)
+        if threads > 1:
+            compiled.default_step_parallel(threads, *args)
+        else:
+            compiled.default_step(*args)
+        t = torch.from_numpy
+        iterations = t(out_iters)
+        self.last_result = LMResult(
+            x=t(out_x), cost=t(out_cost), status=t(out_lm_status), iterations=iterations,
+            damping=t(out_lam),
+        )  # fmt: skip
+        return Estimate(
+            axis=t(out_axis),
+            tip=t(out_tip),
+            tip_force=t(out_force),
+            contact_pos=t(out_pos),
+            contact_force=t(out_fint),
+            in_contact=t(out_gate),
+            status=t(out_status),
+            iterations=iterations,
+            held=t(out_held),
+        )
+
+    # --- the torch path ----------------------------------------------------------------------
 
     def _step_default(self, ids, meas, g, first, prev_pos, prev_force, f_meas, check):
         c, s = self.config, self.config.sigmas_default
@@ -305,3 +431,13 @@ class Estimator:
             iterations=result.iterations,
             held=held,
         )
+
+
+def _as_f64(t) -> np.ndarray:
+    a = t.detach().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _as_bool(t) -> np.ndarray:
+    a = t.detach().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
+    return np.ascontiguousarray(a, dtype=np.bool_)

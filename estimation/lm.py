@@ -194,7 +194,9 @@ def solve(
         r = torch.where(accept[:, None], r_new, r)
         converged = active & ((accept & (rel_decrease < c.tol)) | small_step | (cost_new == 0))
         cost = torch.where(accept, cost_new, cost)
-        lam = torch.where(accept, lam / c.down, (lam * c.up).clamp_max(c.lambda_max))
+        lam = torch.where(
+            accept, lam / c.down, torch.where(active, (lam * c.up).clamp_max(c.lambda_max), lam)
+        )
         rejects = torch.where(accept, torch.zeros_like(rejects), rejects + active.to(torch.int64))
         status[converged] = Status.CONVERGED
         status[active & ~converged & (rejects >= c.max_rejects)] = Status.NO_IMPROVEMENT

@@ -9,7 +9,7 @@ import torch
 
 from estimation import default as dflt
 from estimation import paper, synthetic
-from estimation.estimator import Estimator, EstimatorConfig
+from estimation.estimator import PARALLEL_MIN_ENVS, Estimator, EstimatorConfig
 from estimation.lm import LMConfig, Status, jacobian_error, robust_weights, solve
 
 D = torch.float64
@@ -204,3 +204,69 @@ def test_the_paper_formulation_runs_as_written_and_shows_its_known_bias():
     assert torch.isfinite(out.axis).all()
     assert tilt > 5.0  # tens of degrees of triangle tilt, pulled part-way by the prior
     assert torch.isfinite(out.tip_force).all()
+
+
+# --- the compiled backend against the torch reference ---------------------------------------
+
+
+def _sequence(b: int, steps: int):
+    """A tilting pen with noise, contact losses, a taxel spike, NaN and inf inputs, a bad
+    force measurement and steps for a subset of environments: (ids, force, pos, normal, f)."""
+    gen = torch.Generator().manual_seed(3)
+    phase = torch.rand(b, generator=gen, dtype=D) * 6.28
+    for k in range(steps):
+        ang = 0.05 * math.sin(0.1 * k)
+        axis = torch.stack(
+            [ang * torch.cos(phase), ang * torch.sin(phase), torch.ones(b, dtype=D)], -1
+        )
+        force, pos, normal = synthetic_pen(axis, 0.001 * torch.ones(b, 2, dtype=D))
+        force = force + 0.01 * torch.randn(force.shape, generator=gen, dtype=D)
+        f = torch.full((b,), 0.5, dtype=D) + 0.02 * torch.randn(b, generator=gen, dtype=D)
+        if 4 <= k < 8:
+            force[:2, 1] = 0.0  # one finger off
+        if k in (10, 11):
+            force[3] = 0.0  # every finger off: the estimate holds
+        if k == 12:
+            force[4, 0, 0] += 30.0  # a spike (the robust loss)
+        if k == 13:
+            force[5, 0, 1] = math.nan
+            pos[6, 2, 0, 1] = math.inf
+            f[7] = math.nan
+        ids = torch.arange(b) if k % 5 else torch.tensor([0, 2, 5])
+        yield ids, force[ids], pos[ids], normal[ids], f[ids]
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "huber", "squared"])
+@pytest.mark.parametrize("with_force", [True, False])
+def test_the_compiled_backend_equals_the_torch_reference(loss, with_force):
+    b = PARALLEL_MIN_ENVS + 6  # two threads split the full steps
+    lm = LMConfig(max_iter=4, loss=loss, loss_scale=3.0, tol=1e-8)
+    est = {}
+    for backend, threads in (("torch", 1), ("compiled", 1), ("compiled", 2)):
+        e = Estimator(EstimatorConfig(backend=backend, threads=threads, lm=lm), b)
+        e.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]] * b, dtype=D), torch.zeros(b, 3))
+        assert e.compiled == (backend == "compiled")
+        est[(backend, threads)] = e
+    statuses = set()
+    for ids, force, pos, normal, f in _sequence(b, 20):
+        outs = [e.step(force, pos, normal, f if with_force else None, ids) for e in est.values()]
+        ref = outs[0]
+        statuses |= set(ref.status.tolist())
+        for out in outs[1:]:
+            for name in ("axis", "tip", "tip_force", "contact_pos", "contact_force"):
+                torch.testing.assert_close(
+                    getattr(out, name), getattr(ref, name), rtol=0, atol=1e-9, msg=name
+                )
+            for name in ("in_contact", "status", "iterations", "held"):
+                assert torch.equal(getattr(out, name), getattr(ref, name)), name
+    assert {Status.NON_FINITE, Status.NO_IMPROVEMENT} <= statuses  # the edge cases happened
+
+
+def test_the_compiled_backend_is_refused_where_it_does_not_apply():
+    with pytest.raises(ValueError, match="window = 1 only"):
+        EstimatorConfig(backend="compiled", window=3)
+    with pytest.raises(ValueError, match="window = 1 only"):
+        EstimatorConfig(backend="compiled", formulation="paper")
+    with pytest.raises(ValueError, match="backend"):
+        EstimatorConfig(backend="gpu")
+    assert not Estimator(EstimatorConfig(window=3), 2).compiled  # auto: the torch path

@@ -242,77 +242,36 @@ def bench_estimator(
     scipy_problems: int = 32,
     env_share_envs: int = 64,
     params: SimParams | None = None,
+    threads: int = 2,
 ) -> dict:
     """Per-step latency of the estimator (default formulation) on a synthetic writing sequence
-    (a pen tilting slowly, 128 taxels per fingertip), beside scipy's `least_squares(method="lm")`
-    on the same per-step geometric problem, one environment per call (measured on
-    min(B, `scipy_problems`) environments, scaled to B); FK timing at B = 1024; and the
-    estimator's share of the environment step at N = `env_share_envs`."""
-    import math
+    (a pen tilting slowly, 128 taxels per fingertip in the world frame), beside scipy's
+    `least_squares(method="lm")` on the same per-step geometric problem, one environment per
+    call (measured on min(B, `scipy_problems`) environments, scaled to B).
 
+    `results`: the default backend (compiled) on one thread, the whole `step` from world-frame
+    taxels. Beside it: `contacts_us_per_env` (`step_contacts`, from the per-fingertip
+    reductions: what the environment and the controller call), the torch reference backend
+    (`results_torch`), `threads` numba threads (`results_threads`), and `memory_floor`: the
+    time to read the step's world-frame taxel inputs once (a numpy sum over the same bytes), the
+    physical limit of any estimator that takes them. Also FK timing at B = 1024 and the
+    estimator's share of the environment step at N = `env_share_envs`."""
     import scipy
     import torch
-    from scipy.optimize import least_squares
-
-    from estimation.default import DefaultSigmas
-    from estimation.estimator import Estimator, EstimatorConfig
-    from estimation.synthetic import synthetic_pen
 
     torch.set_num_threads(1)
-    sig = DefaultSigmas()
-    results = []
-    for b in batches:
-        est = Estimator(EstimatorConfig(), b)
-        est.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]]).expand(b, 3), torch.zeros(b, 3))
-        gen = torch.Generator().manual_seed(0)
-        phase = torch.rand(b, generator=gen, dtype=torch.float64) * 6.28
-        times = []
-        for k in range(steps + 5):
-            ang = 0.02 * math.sin(0.05 * k)
-            axis = torch.stack(
-                [
-                    ang * torch.cos(phase),
-                    ang * torch.sin(phase),
-                    torch.ones(b, dtype=torch.float64),
-                ],
-                -1,
-            )
-            force, pos, normal = synthetic_pen(axis, torch.zeros(b, 2, dtype=torch.float64))
-            force = force + 0.01 * torch.randn(force.shape, generator=gen, dtype=torch.float64)
-            force, pos, normal = (_pad_taxels(t) for t in (force, pos, normal))
-            f_ext = torch.full((b,), 0.5, dtype=torch.float64)
-            t0 = time.perf_counter()
-            est.step(force, pos, normal, f_ext)
-            if k >= 5:
-                times.append(time.perf_counter() - t0)
-        times_ms = np.array(times) * 1e3
-        # scipy on the same per-step problems (the last step's), one environment per call
-        result = est.last_result
-        x_prev = est.x_before.numpy()
-        a = est.win_a[:, -1].numpy()
-        n = est.win_n[:, -1].numpy()
-        m = min(b, scipy_problems)
-        sp = []
-        for i in range(m):
-            fun, jac = _scipy_geometry_problem(a[i], n[i], x_prev[i], sig)
-            x0 = x_prev[i].copy()
-            t0 = time.perf_counter()
-            least_squares(fun, x0, jac=jac, method="lm")
-            sp.append(time.perf_counter() - t0)
-        median = float(np.median(times_ms))
-        results.append(
-            {
-                "batch": b,
-                "median_ms": median,
-                "p99_ms": float(np.percentile(times_ms, 99)),
-                "per_env_us": 1000.0 * median / b,
-                "scipy_median_ms": float(np.median(sp)) * 1e3 * b,
-                "scipy_per_problem_ms": float(np.median(sp)) * 1e3,
-                "lm_iterations_median": float(result.iterations.double().median()),
-            }
-        )
+    results = [_bench_estimator_batch(b, steps, scipy_problems) for b in batches]
+    results_torch = [
+        _bench_estimator_batch(b, steps, 0, backend="torch") for b in batches if b != 12
+    ]
+    results_threads = [
+        _bench_estimator_batch(b, steps, 0, threads=threads) for b in batches if b >= 256
+    ]
     return {
         "results": results,
+        "results_torch": results_torch,
+        "results_threads": results_threads,
+        "memory_floor": _memory_floor(max(batches)),
         "fk": _bench_fk(),
         "env_share": _estimator_share(params or SimParams(), env_share_envs),
         "steps": steps,
@@ -321,6 +280,117 @@ def bench_estimator(
         "statistic": "median",
         "scipy": scipy.__version__,
         "torch": torch.__version__,
+    }
+
+
+def _synthetic_steps(b: int, steps: int):
+    """A pen tilting slowly (phase per environment), noisy taxels padded to 128 per fingertip:
+    [(force [b, 3, T], pos, normal [b, 3, T, 3], f_ext [b])] * steps, float64."""
+    import math
+
+    import torch
+
+    from estimation.synthetic import synthetic_pen
+
+    gen = torch.Generator().manual_seed(0)
+    phase = torch.rand(b, generator=gen, dtype=torch.float64) * 6.28
+    out = []
+    for k in range(steps):
+        ang = 0.02 * math.sin(0.05 * k)
+        axis = torch.stack(
+            [ang * torch.cos(phase), ang * torch.sin(phase), torch.ones(b, dtype=torch.float64)],
+            -1,
+        )
+        force, pos, normal = synthetic_pen(axis, torch.zeros(b, 2, dtype=torch.float64))
+        force = force + 0.01 * torch.randn(force.shape, generator=gen, dtype=torch.float64)
+        force, pos, normal = (_pad_taxels(t) for t in (force, pos, normal))
+        out.append((force, pos, normal, torch.full((b,), 0.5, dtype=torch.float64)))
+    return out
+
+
+def _bench_estimator_batch(
+    b: int, steps: int, scipy_problems: int, backend: str = "auto", threads: int = 1
+) -> dict:
+    import torch
+    from scipy.optimize import least_squares
+
+    from estimation.default import DefaultSigmas
+    from estimation.estimator import Estimator, EstimatorConfig
+    from estimation.measurements import contact_measurement
+
+    sig = DefaultSigmas()
+    est = Estimator(EstimatorConfig(backend=backend, threads=threads), b)
+    est.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]]).expand(b, 3), torch.zeros(b, 3))
+    warm = 5
+    # at most 25 steps of inputs are held at once (at B = 1024 a step's taxels are 22 MB)
+    times, times_contacts = [], []
+    done = 0
+    while done < steps + warm:
+        chunk = _synthetic_steps(b, min(25, steps + warm - done))
+        for force, pos, normal, f_ext in chunk:
+            t0 = time.perf_counter()
+            est.step(force, pos, normal, f_ext)
+            if done >= warm:
+                times.append(time.perf_counter() - t0)
+            done += 1
+    # step_contacts on the same sequence's last step, repeated (the reductions precomputed)
+    meas = contact_measurement(force, pos, normal, 0.01, 0.05)
+    for k in range(steps // 2 + warm):
+        t0 = time.perf_counter()
+        est.step_contacts(meas, f_ext)
+        if k >= warm:
+            times_contacts.append(time.perf_counter() - t0)
+    times_ms = np.array(times) * 1e3
+    median = float(np.median(times_ms))
+    row = {
+        "batch": b,
+        "backend": "compiled" if est.compiled else "torch",
+        "threads": threads,
+        "median_ms": median,
+        "p99_ms": float(np.percentile(times_ms, 99)),
+        "per_env_us": 1000.0 * median / b,
+        "contacts_us_per_env": 1e6 * float(np.median(times_contacts)) / b,
+        "lm_iterations_median": float(est.last_result.iterations.double().median()),
+    }
+    if scipy_problems:
+        # scipy on the same per-step problems (the last step's), one environment per call
+        x_prev = est.x_before.numpy()
+        a = est.win_a[:, -1].numpy()
+        n = est.win_n[:, -1].numpy()
+        sp = []
+        for i in range(min(b, scipy_problems)):
+            fun, jac = _scipy_geometry_problem(a[i], n[i], x_prev[i], sig)
+            x0 = x_prev[i].copy()
+            t0 = time.perf_counter()
+            least_squares(fun, x0, jac=jac, method="lm")
+            sp.append(time.perf_counter() - t0)
+        row["scipy_median_ms"] = float(np.median(sp)) * 1e3 * b
+        row["scipy_per_problem_ms"] = float(np.median(sp)) * 1e3
+    return row
+
+
+def _memory_floor(b: int, steps: int = 12) -> dict:
+    """Reading one step's world-frame taxel inputs for b environments (force [b, 3, 128],
+    positions and normals [b, 3, 128, 3], float64) once, as the estimator does: each step's
+    arrays are new (not in cache); a numpy sum over the same bytes, median over `steps`."""
+    rng = np.random.default_rng(0)
+    inputs = [
+        (rng.random((b, 3, 128)), rng.random((b, 3, 128, 3)), rng.random((b, 3, 128, 3)))
+        for _ in range(steps)
+    ]
+    times = []
+    for force, pos, normal in inputs:
+        t0 = time.perf_counter()
+        force.sum() + pos.sum() + normal.sum()
+        times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    nbytes = sum(x.nbytes for x in inputs[0])
+    return {
+        "batch": b,
+        "bytes_per_env": nbytes // b,
+        "read_ms": 1e3 * t,
+        "read_us_per_env": 1e6 * t / b,
+        "bandwidth_GB_per_s": nbytes / t / 1e9,
     }
 
 

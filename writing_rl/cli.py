@@ -135,7 +135,25 @@ def _train(args: argparse.Namespace) -> int:
     from writing_rl.train import TrainConfig, make_config, train_main
 
     if args.resume:
-        trainer = train_main(None, None, Path(args.resume), resume=True, progress=not args.quiet)
+        given = [
+            f.name
+            for f in fields(TrainConfig)
+            if f.name not in ("preset", "total_frames")
+            and getattr(args, f"set_{f.name}") is not None
+        ]
+        if given or args.params:
+            raise InhandError(
+                f"--resume continues a run with its saved settings; only --total-frames may "
+                f"change (to extend it), not {', '.join(given) or '--params'}"
+            )
+        trainer = train_main(
+            None,
+            None,
+            Path(args.resume),
+            resume=True,
+            progress=not args.quiet,
+            total_frames=args.set_total_frames,
+        )
     else:
         overrides = {}
         for f in fields(TrainConfig):
@@ -343,7 +361,12 @@ def make_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="PPO training (the main job)")
     train.add_argument("--run", default=None, help="run folder (default: runs/train-PRESET)")
     train.add_argument("--preset", default="default", help="default | paper")
-    train.add_argument("--resume", default=None, metavar="RUN", help="continue a killed run")
+    train.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN",
+        help="continue a killed run (with --total-frames: train a finished one on)",
+    )
     train.add_argument("--params", default=None, help="JSON parameter file")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_train_options(train)

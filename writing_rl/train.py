@@ -275,12 +275,27 @@ class Trainer:
         return cls(config, params, run_dir)
 
     @classmethod
-    def resume(cls, run_dir: Path) -> Trainer:
+    def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
+        """Continue `run_dir` from its last checkpoint; `total_frames` extends its budget (a
+        finished run trains on), recorded in its config.json under `extended`."""
         run_dir = Path(run_dir)
         cfg_path = run_dir / "config.json"
         if not cfg_path.exists():
             raise InhandError(f"{run_dir} is not a training run (no config.json)")
         saved = json.loads(cfg_path.read_text())
+        if total_frames is not None and total_frames != saved["train"]["total_frames"]:
+            if total_frames < saved["train"]["total_frames"]:
+                raise InhandError(
+                    f"--total-frames {total_frames} is below the run's budget "
+                    f"{saved['train']['total_frames']}: a resume can only extend it"
+                )
+            saved.setdefault("extended", []).append(
+                {"from": saved["train"]["total_frames"], "to": total_frames}
+            )
+            saved["train"]["total_frames"] = total_frames
+            tmp = cfg_path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(saved, indent=2))
+            tmp.replace(cfg_path)
         trainer = cls(config_from_dict(saved["train"]), params_from_dict(saved["params"]), run_dir)
         try:
             path = resolve_checkpoint_path(run_dir / "checkpoints")
@@ -410,9 +425,14 @@ def train_main(
     run_dir: Path,
     resume: bool = False,
     progress: bool = True,
+    total_frames: int | None = None,
 ) -> Trainer:
-    """Create or resume a run, train it, evaluate it (if configured)."""
-    trainer = Trainer.resume(run_dir) if resume else Trainer.create(config, params, run_dir)
+    """Create or resume a run (a resume may extend the budget to `total_frames`), train it,
+    evaluate it (if configured)."""
+    if resume:
+        trainer = Trainer.resume(run_dir, total_frames)
+    else:
+        trainer = Trainer.create(config, params, run_dir)
     trainer.train(progress=progress)
     final = trainer.run_dir / "policy.torchrl"
     if trainer.frames >= trainer.config.total_frames:
