@@ -50,6 +50,7 @@ class HandKinematics:
         pos, normal = taxel_frames_body(model, ModelIndex.of(model))
         self.taxel_pos = torch.from_numpy(pos)
         self.taxel_normal = torch.from_numpy(normal)
+        self.layout_pos, self.layout_normal = pos, normal
         # the wrist stages are pure translations along x, y, z from the first stage's origin
         self.stage_origin = torch.from_numpy(model.body("wrist_x_stage").pos.copy())
 
@@ -58,6 +59,22 @@ class HandKinematics:
         base = self.stage_origin + torch.from_numpy(wrist_q)
         pos, rot = self.fk.forward(torch.from_numpy(q), base)
         return pos.numpy(), rot.numpy()
+
+    def contacts(
+        self, measured_taxels: np.ndarray, q: np.ndarray, wrist_q: np.ndarray, tactile
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Touch features in the world frame from measured taxel forces [n, 3, T] (N), joint
+        angles [n, 8] and the wrist's stage positions [n, 3]: in contact [n, 3], pressure-
+        weighted contact positions [n, 3, 3] (m, zeros where none) and forces [n, 3, 3] (N).
+        The reduction is linear in the taxel frames: it runs in each fingertip's link frame
+        (the layout), and kinematics moves the three results to the world."""
+        in_contact, pos_link, force_link = contact_features(
+            measured_taxels, self.layout_pos, self.layout_normal, tactile
+        )
+        link_pos, link_rot = self.links(q, wrist_q)
+        pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
+        force = (link_rot @ force_link[..., None])[..., 0]
+        return in_contact, np.where(in_contact[..., None], pos, 0.0), force
 
     def taxels(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """World taxel positions and normals [n, 3, T, 3] from joint angles [n, 8] and the
@@ -76,19 +93,17 @@ class EstimatorSource:
         *,
         params: SimParams | None = None,
         num_envs: int | None = None,
+        kin: HandKinematics | None = None,
         **config,
     ):
-        """For a simulator (`sim`), or stand-alone (`params`, `num_envs`: the controller)."""
+        """For a simulator (`sim`), or stand-alone (`params`, `num_envs`: the controller);
+        `kin` shares a `HandKinematics` of the same hand."""
         params = sim.params if sim is not None else params
         num_envs = sim.num_envs if sim is not None else num_envs
         self.name = f"estimator:{formulation}"
-        self.kin = HandKinematics(params)
+        self.kin = HandKinematics(params) if kin is None else kin
         self.estimator = Estimator(estimator_config(params, formulation, **config), num_envs)
         self.last: Estimate | None = None
-        self.layout_pos, self.layout_normal = (
-            self.kin.taxel_pos.numpy(),
-            self.kin.taxel_normal.numpy(),
-        )
 
     def reset(self, sim: HandSim | None, ids: np.ndarray, f_desired: float = 0.5) -> None:
         n = len(ids)
@@ -97,7 +112,13 @@ class EstimatorSource:
         f0 = sim.params.wrist.f_desired if sim is not None else f_desired
         self.estimator.reset(torch.from_numpy(np.asarray(ids)), axis, tip, f0)
 
-    def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
+    def estimate(
+        self,
+        sim: HandSim,
+        measured_taxels: np.ndarray,
+        ids: np.ndarray,
+        contacts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> PoseEstimate:
         idx = sim.index
         est = self.estimate_from(
             measured_taxels,
@@ -106,6 +127,7 @@ class EstimatorSource:
             sim.wrist.air_load[ids] - sim.wrist_load()[ids],
             ids,
             sim.params,
+            contacts,
         )
         return PoseEstimate(
             pen_axis=est.axis.numpy(), tip_pos=est.tip.numpy(), tip_force=est.tip_force.numpy()
@@ -119,18 +141,14 @@ class EstimatorSource:
         f_meas: np.ndarray,
         ids: np.ndarray,
         params: SimParams,
+        contacts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> Estimate:
         """The estimate from raw inputs: taxel forces [n, 3, T] (N), joint angles [n, 8],
-        wrist stage positions [n, 3] and the wrist-load force measurement [n] (N)."""
-        # the contact reduction is linear in the taxel frames: do it in each fingertip's link
-        # frame (the layout), then move the three results to the world with kinematics
-        in_contact, pos_link, force_link = contact_features(
-            measured_taxels, self.layout_pos, self.layout_normal, params.tactile
-        )
-        link_pos, link_rot = self.kin.links(q, wrist_q)
-        pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
-        force = (link_rot @ force_link[..., None])[..., 0]
-        pos = np.where(in_contact[..., None], pos, 0.0)
+        wrist stage positions [n, 3] and the wrist-load force measurement [n] (N); `contacts`:
+        `HandKinematics.contacts` of the same inputs, if already computed."""
+        if contacts is None:
+            contacts = self.kin.contacts(measured_taxels, q, wrist_q, params.tactile)
+        in_contact, pos, force = contacts
         norm = np.linalg.norm(force, axis=-1, keepdims=True)
         direction = np.where(norm > 0, force / np.maximum(norm, 1e-12), 0.0)
         meas = ContactMeasurement(

@@ -35,10 +35,13 @@ class PoseSource(Protocol):
 
     def reset(self, sim: HandSim, ids: np.ndarray) -> None: ...
 
-    def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
+    def estimate(
+        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, contacts=None
+    ) -> PoseEstimate:
         """The estimate for environments `ids` after a step or reset ([n, ...] arrays), from
         their measured taxel forces [n, 3, T] (N) and the simulator's proprioception (joint
-        angles, wrist height). Only those environments' state advances."""
+        angles, wrist height); `contacts`: the touch features the environment already computed
+        from them (`HandKinematics.contacts`). Only those environments' state advances."""
         ...
 
 
@@ -50,6 +53,8 @@ class PrivilegedSource:
     def reset(self, sim: HandSim, ids: np.ndarray) -> None:
         pass
 
-    def estimate(self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray) -> PoseEstimate:
+    def estimate(
+        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, contacts=None
+    ) -> PoseEstimate:
         tip, axis = sim.pen_pose()
         return PoseEstimate(pen_axis=axis[ids], tip_pos=tip[ids], tip_force=sim.tip_force()[ids])

@@ -41,7 +41,6 @@ from writing_rl.rng import EnvRandom
 from writing_rl.sim import HandSim
 from writing_rl.sources import PoseSource, PrivilegedSource
 from writing_rl.strokes import DEFAULT_SPEED, SHAPES, make_stroke, sample_stroke
-from writing_rl.tactile import contact_features
 
 NUM_ACTIONS = 6
 POSE_SOURCES = ("estimator", "estimator:paper", "privileged")
@@ -243,6 +242,11 @@ class WritingTask:
             self.params, num_envs, seed=seed, nthread=nthread, force_source=lambda sim: self._f_ext
         )
         self.rng = self.sim.rng
+        from writing_rl.estimator_source import HandKinematics
+
+        # touch features reach the world frame through kinematics on the measured joint
+        # angles (as on the real hand), never through the simulator's body poses
+        self.kin = HandKinematics(self.params)
         self.source = self._make_source(cfg.pose_source) if source is None else source
         trajs = [
             sample_stroke(
@@ -291,7 +295,7 @@ class WritingTask:
             return PrivilegedSource()
         from writing_rl.estimator_source import EstimatorSource
 
-        return EstimatorSource(self.sim, name.partition(":")[2] or "default")
+        return EstimatorSource(self.sim, name.partition(":")[2] or "default", kin=self.kin)
 
     # --- episodes --------------------------------------------------------------------------
 
@@ -405,18 +409,15 @@ class WritingTask:
         cfg, sim = self.config, self.sim
         t0 = time.perf_counter()
         measured = sim.tactile.measure(sim.taxel_forces()[ids], ids)
-        # contact features in each fingertip's frame, then to the world (they are linear)
-        in_contact, pos_b, force_b = contact_features(
-            measured, *sim.taxel_frames_body(), self.params.tactile
+        q = sim.finger_qpos()[ids]
+        contacts = self.kin.contacts(
+            measured, q, sim.qpos[ids][:, sim.index.wrist_qpos], self.params.tactile
         )
-        link_pos, link_rot = sim.distal_pose()
-        link_pos, link_rot = link_pos[ids], link_rot[ids]
-        contact_pos = (link_rot @ pos_b[..., None])[..., 0] + link_pos
-        contact_force = (link_rot @ force_b[..., None])[..., 0]
+        in_contact, contact_pos, contact_force = contacts
         t1 = time.perf_counter()
         self.timings["touch"] += t1 - t0
         t_est = time.perf_counter()
-        est = self.source.estimate(sim, measured, ids)
+        est = self.source.estimate(sim, measured, ids, contacts)
         self.timings["estimator"] += time.perf_counter() - t_est
         f_ext = np.asarray(est.tip_force, dtype=float)
         self._f_ext[ids] = f_ext
@@ -425,7 +426,6 @@ class WritingTask:
         now = self._targets(t, stroke)
         o = self.origin[ids]
         self.last_measured = measured
-        q = sim.finger_qpos()[ids]
         observation = assemble_observation(
             in_contact,
             contact_pos,
