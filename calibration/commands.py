@@ -97,14 +97,27 @@ def record(
     seed: int,
     effects: dict | None = None,
     ar1: float = 0.0,
+    pattern: str = "even",
+    sensor_seed: int = 0,
 ) -> str:
-    if kind == "joint":
-        try:
+    try:
+        if kind == "joint":
             rec = record_joint_response(params, signal=signal, seed=seed, effects=effects, ar1=ar1)
-        except ValueError as e:
-            raise RecordingError(str(e)) from None
-    else:
-        rec = record_tactile_press(params, seed=seed)
+        else:
+            gap = pattern == "gap"
+            rec = record_tactile_press(
+                params,
+                seed=seed,
+                effects=effects,
+                ar1=ar1,
+                pattern=pattern,
+                sensor_seed=sensor_seed,
+                # the gap protocol: one curve for the fingertip (its spread is an effect),
+                # four presses with holds
+                **({"curve_spread": 0.0, "presses": 4, "duration": 8.8} if gap else {}),
+            )
+    except ValueError as e:
+        raise RecordingError(str(e)) from None
     from calibration.recordings import save_recording
 
     return str(save_recording(rec, out))

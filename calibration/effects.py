@@ -7,8 +7,9 @@ torque), `detectors` (the diagnostics that point to it), `confounds` (effects it
 with) and `experiment` (the excitation that tells them apart). `load_library` validates it:
 unique names, null inside the bounds, known hooks and detectors, confounds that exist.
 
-Effects apply to every finger joint with one shared value (a hand-level parameter); the
-nominal per-group gains are refitted with them.
+Joint effects apply to every finger joint with one shared value (a hand-level parameter); the
+nominal per-group gains are refitted with them. Taxel effects apply to every taxel of a
+fingertip (`calibration.taxel_model`); the shared taxel curve is refitted with them.
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ HOOKS = (
     "measure_bias",
     "applied_torque",
     "command_gain",
+    # taxels (calibration.taxel_model)
+    "taxel_gain",
+    "neighbour_coupling",
+    "force_creep",
+    "force_play",
+    "force_deadband",
+    "voltage_clip",
+    "voltage_drift",
 )
 DETECTORS = (
     "reversal_jump",
@@ -38,6 +47,12 @@ DETECTORS = (
     "bias",
     "posture_map",
     "velocity_correlation",
+    "load_unload_map",
+    "hold_drift",
+    "per_taxel_scale",
+    "neighbour_correlation",
+    "high_force_residual",
+    "low_force_residual",
 )
 
 
@@ -145,15 +160,96 @@ LIBRARY_DATA = [
     },
 ]
 
+LIBRARY_DATA += [
+    {
+        "name": "taxel_hysteresis",
+        "subsystem": "taxels",
+        "hook": "force_play",
+        "param": {"name": "H", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.2},
+        "detectors": ["load_unload_map"],
+        "confounds": ["taxel_creep"],
+        "experiment": "presses with long holds: creep drifts during a hold, hysteresis does not",
+        "description": "a play operator on each taxel's force: loading reads low, unloading high",
+    },
+    {
+        "name": "taxel_creep",
+        "subsystem": "taxels",
+        "hook": "force_creep",
+        "param": {"name": "kappa", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.5},
+        "detectors": ["hold_drift", "load_unload_map"],
+        "confounds": ["taxel_hysteresis"],
+        "experiment": "presses with long holds: creep drifts during a hold, hysteresis does not",
+        "description": "a share kappa of a load arrives with a 1 s first-order lag",
+    },
+    {
+        "name": "taxel_gain_spread",
+        "subsystem": "taxels",
+        "hook": "taxel_gain",
+        "param": {"name": "sigma", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.5},
+        "detectors": ["per_taxel_scale"],
+        "confounds": ["taxel_crosstalk"],
+        "experiment": "patch presses: crosstalk lights the unloaded neighbours, a gain does not",
+        "description": "per-taxel gains g_k (sigma: their spread), one fitted per taxel",
+    },
+    {
+        "name": "taxel_crosstalk",
+        "subsystem": "taxels",
+        "hook": "neighbour_coupling",
+        "param": {"name": "chi", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.3},
+        "detectors": ["neighbour_correlation"],
+        "confounds": ["taxel_gain_spread"],
+        "experiment": "patch presses: crosstalk lights the unloaded neighbours, a gain does not",
+        "description": "a taxel reads a share chi of its 4-neighbours' mean force",
+    },
+    {
+        "name": "taxel_saturation",
+        "subsystem": "taxels",
+        "hook": "voltage_clip",
+        "param": {"name": "v_sat", "unit": "V", "null": 3.3, "lo": 0.5, "hi": 3.3},
+        "detectors": ["high_force_residual"],
+        "confounds": [],
+        "experiment": "presses to the full force range",
+        "description": "the readout saturates below the ADC's full scale",
+    },
+    {
+        "name": "taxel_dead_zone",
+        "subsystem": "taxels",
+        "hook": "force_deadband",
+        "param": {"name": "delta", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.2},
+        "detectors": ["low_force_residual"],
+        "confounds": [],
+        "experiment": "slow light presses near the threshold",
+        "description": "forces up to c + delta read zero (the curve's own dead zone is c)",
+    },
+]
+
 # effects that can be injected into simulated data but are NOT in the library: the workflow
 # must report them as unexplained structure, never as a clean fit
 OUT_OF_LIBRARY = {
     "command_gain": {
         "hook": "command_gain",
+        "subsystem": "joints",
         "null": 1.0,
         "description": "the servo tracks gain x command (a miscalibrated zero)",
     },
+    "taxel_drift": {
+        "hook": "voltage_drift",
+        "subsystem": "taxels",
+        "null": 0.0,
+        "description": "every taxel's voltage drifts at this rate (V/s; a thermal drift)",
+    },
 }
+
+
+def subsystem_of(name: str, library: dict[str, Effect]) -> str:
+    """`joints` or `taxels`, for a library or out-of-library effect name."""
+    if name in library:
+        return library[name].subsystem
+    if name in OUT_OF_LIBRARY:
+        return OUT_OF_LIBRARY[name]["subsystem"]
+    raise KeyError(
+        f"unknown effect {name!r}: expected one of {sorted(library) + sorted(OUT_OF_LIBRARY)}"
+    )
 
 
 class LibraryError(ValueError):

@@ -43,7 +43,8 @@ from calibration.effects import (
 )
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
-from calibration.recordings import JointResponse
+from calibration.recordings import JointResponse, TactilePress
+from calibration.selection import judge_round
 from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
 
@@ -213,19 +214,64 @@ def diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict[str, 
 
 
 def run_gap(
+    recs: list[JointResponse | TactilePress],
+    params: SimParams,
+    max_effects: int = 3,
+    library: dict[str, Effect] | None = None,
+    progress: bool = True,
+) -> dict:
+    """The gap workflow on joint-response recordings, tactile-press recordings, or both (each
+    subsystem on its own recordings, at least two of its kind: the last is held out), merged
+    into one report: `effects`, `rejected`, `gap` (per channel), `unexplained` (any subsystem;
+    each under `subsystems`), `diagnostics` and `fitted` per subsystem."""
+    from calibration.tactile_gap import run_tactile_gap
+
+    library = load_library() if library is None else library
+    joints = [r for r in recs if isinstance(r, JointResponse)]
+    taxels = [r for r in recs if isinstance(r, TactilePress)]
+    parts = {}
+    if joints:
+        parts["joints"] = run_joint_gap(joints, params, max_effects, library, progress)
+    if taxels:
+        parts["taxels"] = run_tactile_gap(taxels, params, library, max_effects, progress)
+    if not parts:
+        raise ValueError("the gap workflow needs joint-response or tactile-press recordings")
+    unexplained = {k: p["unexplained"] for k, p in parts.items()}
+    return {
+        "effects": [e for p in parts.values() for e in p["effects"]],
+        "rejected": [r for p in parts.values() for r in p["rejected"]],
+        "gap": {ch: g for p in parts.values() for ch, g in p["gap"].items()},
+        "unexplained": {
+            "structure_remains": any(u["structure_remains"] for u in unexplained.values()),
+            "residual_variance_share": max(
+                u["residual_variance_share"] for u in unexplained.values()
+            ),
+            "subsystems": unexplained,
+        },
+        "diagnostics": {k: p["diagnostics"] for k, p in parts.items()},
+        "fitted": {k: p["fitted"] for k, p in parts.items()},
+        "recordings": {k: p["recordings"] for k, p in parts.items()},
+        **({"unstable_simulations": parts["joints"]["unstable_simulations"]} if joints else {}),
+        **({"taxel_flags": parts["taxels"]["taxel_flags"]} if taxels else {}),
+        "_traces": {k: p["_traces"] for k, p in parts.items()},
+    }
+
+
+def run_joint_gap(
     recs: list[JointResponse],
     params: SimParams,
     max_effects: int = 3,
     library: dict[str, Effect] | None = None,
     progress: bool = True,
 ) -> dict:
+    """The joint half of `run_gap`."""
     from tqdm import tqdm
 
     library = load_library() if library is None else library
     if len(recs) < 2:
-        raise ValueError("the gap workflow needs at least two recordings (one is held out)")
+        raise ValueError("the gap workflow needs at least two joint recordings (one is held out)")
     fit_recs, held = recs[:-1], recs[-1:]
-    names = list(library)
+    names = [n for n in library if library[n].subsystem == "joints"]
     sim = Simulator(params, library)
     given = Model(
         np.log([np.mean(np.asarray(params.hand.kp)[g]) for g in GROUPS]),
@@ -285,60 +331,17 @@ def run_gap(
                     "held_rmse": h,
                     "gates": gates,
                     "k": k,
+                    "n_eff": n_eff,
                 }
             )
             bar.update(1)
-        passing = sorted(
-            [c for c in candidates if all(c["gates"].values())], key=lambda c: c["dbic"]
+        best, entry, rejected_now = judge_round(
+            candidates, library, len(accepted) + 1, "rad", base_held
         )
-        for c in candidates:
-            if c not in passing[:1]:
-                failed = [g for g, ok in c["gates"].items() if not ok]
-                rejected.append(
-                    {
-                        "name": c["name"],
-                        "round": len(accepted) + 1,
-                        "reason": ", ".join(failed)
-                        if failed
-                        else "passed, but a better candidate was accepted this round",
-                        "delta_bic": c["dbic"],
-                        "value": c["value"],
-                        "held_out_rmse_rad": c["held_rmse"],
-                    }
-                )
-        if not passing:
+        rejected += rejected_now
+        if best is None:
             break
-        best = passing[0]
-        eff = library[best["name"]]
-        status, competing = "accepted", None
-        for other in passing[1:]:
-            if other["dbic"] - best["dbic"] < 6 and (
-                other["name"] in eff.confounds or best["name"] in library[other["name"]].confounds
-            ):
-                status, competing = "ambiguous", other["name"]
-        accepted.append(
-            {
-                "name": best["name"],
-                "subsystem": eff.subsystem,
-                "description": eff.description,
-                "params": {
-                    eff.param.name: {
-                        "value": best["value"],
-                        "unit": eff.param.unit,
-                        "ci95": best["ci"],
-                    }
-                },
-                "evidence": {
-                    "delta_bic": best["dbic"],
-                    "held_out_rmse_before_rad": base_held,
-                    "held_out_rmse_after_rad": best["held_rmse"],
-                    "n_eff": n_eff,
-                    "detectors": list(eff.detectors),
-                },
-                "status": status,
-                **({"competing": competing, "experiment": eff.experiment} if competing else {}),
-            }
-        )
+        accepted.append(entry)
         current = best["model"]
         base_bic, base_held = bic(best["sse"], best["k"]), best["held_rmse"]
     bar.close()
@@ -385,53 +388,86 @@ def run_gap(
 
 
 def write_report(report: dict, out: str | Path, params: SimParams) -> None:
-    """DIR/report.json, DIR/report.md, DIR/residuals.png and DIR/calibration.json."""
+    """DIR/report.json, DIR/report.md, DIR/residuals_<subsystem>.png and DIR/calibration.json
+    (the refitted gains and taxel curve, and the named taxel effects as the tactile model's
+    parameters: the simulator loads them with `--params DIR/calibration.json`)."""
     from calibration.files import write_calibration
+    from calibration.taxel_model import EFFECT_FIELDS
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     traces = report.pop("_traces")
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    lines = [
-        "# Gap report",
-        "",
-        "| effect | status | parameter | value | 95% CI | dBIC | "
-        "held-out RMSE before -> after (mrad) |",
-        "|---|---|---|---|---|---|---|",
+    scale = {"joints": (1e3, "mrad", "rad"), "taxels": (1e3, "mV", "V")}
+    lines = ["# Gap report", ""]
+    lines += [
+        "| subsystem | effect | status | parameter | value | 95% CI | dBIC | "
+        "held-out RMSE before -> after |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for e in report["effects"]:
         ((pname, p),) = e["params"].items()
         ev = e["evidence"]
+        k, unit, si = scale[e["subsystem"]]
         lines.append(
-            f"| {e['name']} | {e['status']} | {pname} ({p['unit']}) | "
-            f"{p['value']:.4g} | [{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | "
-            f"{ev['delta_bic']:.1f} | {1e3 * ev['held_out_rmse_before_rad']:.2f} -> "
-            f"{1e3 * ev['held_out_rmse_after_rad']:.2f} |"
+            f"| {e['subsystem']} | {e['name']} | {e['status']}"
+            + (f" (vs {e['competing']}: {e['experiment']})" if "competing" in e else "")
+            + f" | {pname} ({p['unit']}) | {p['value']:.4g} | "
+            f"[{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | {ev['delta_bic']:.1f} | "
+            f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
+            f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
         )
-    u = report["unexplained"]
+    lines += ["", "| channel | held-out RMSE before | after | shrink | noise floor |"]
+    lines += ["|---|---|---|---|---|"]
+    for ch, g in report["gap"].items():
+        si = "rad" if "held_out_rmse_before_rad" in g else "V"
+        unit = "mrad" if si == "rad" else "mV"
+        lines.append(
+            f"| {ch} | {1e3 * g[f'held_out_rmse_before_{si}']:.3f} {unit} | "
+            f"{1e3 * g[f'held_out_rmse_after_{si}']:.3f} {unit} | {g['shrink']:.1f}x | "
+            f"{1e3 * g[f'noise_floor_{si}']:.3f} {unit} |"
+        )
+    lines.append("")
+    for name, u in report["unexplained"]["subsystems"].items():
+        si = "rad" if name == "joints" else "V"
+        unit = "mrad" if si == "rad" else "mV"
+        test = (
+            f"common-mode ratio {u['common_mode_ratio']:.2f}"
+            if "common_mode_ratio" in u
+            else f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit}"
+        )
+        lines.append(
+            f"{name}: unexplained structure remains: {u['structure_remains']} (residual "
+            f"{1e3 * u[f'rmse_{si}']:.3f} {unit}, {test}, "
+            f"{100 * u['residual_variance_share']:.0f}% of the residual variance unexplained)."
+        )
     lines += [
-        "",
-        f"Unexplained structure remains: {u['structure_remains']} "
-        f"(residual {1e3 * u['rmse_rad']:.2f} mrad, noise floor "
-        f"{1e3 * u['noise_floor_rad']:.2f} mrad, "
-        f"{100 * u['residual_variance_share']:.0f}% of the residual variance above it).",
         "",
         "Rejected: " + ", ".join(f"{r['name']} ({r['reason']})" for r in report["rejected"]),
     ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
-    _plot(traces, out / "residuals.png")
+    for name, tr in traces.items():
+        _plot(tr, out / f"residuals_{name}.png", name)
+    update: dict = {}
+    details: dict = {"note": "fitted by inhand gap"}
     fitted = report["fitted"]
-    write_calibration(
-        out / "calibration.json",
-        {"hand": {"kp": fitted["kp"], "kd": fitted["kd"]}},
-        "gap_effects",
-        {"effects": fitted["effects"], "note": "effects enter calibration.joint_sim replays"},
-        [],
-    )
+    if "joints" in fitted:
+        j = fitted["joints"]
+        update["hand"] = {"kp": j["kp"], "kd": j["kd"]}
+        details["joint_effects"] = j["effects"]
+        details["joint_note"] = "joint effects enter calibration.joint_sim replays"
+    if "taxels" in fitted:
+        t = dict(fitted["taxels"])
+        tactile = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}
+        for name, value in t.items():
+            tactile[EFFECT_FIELDS[name]] = value
+        update["tactile"] = tactile
+        details["taxel_effects"] = t
+    write_calibration(out / "calibration.json", update, "gap_effects", details, [])
     report["_traces"] = traces
 
 
-def _plot(traces: dict, path: Path) -> None:
+def _plot(traces: dict, path: Path, subsystem: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -441,10 +477,18 @@ def _plot(traces: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
     for ax, key in zip(axes, ("before", "after"), strict=True):
         r = (traces[key] - traces["measured"]) * 1000
-        for j in range(3):
-            ax.plot(t, r[:, j], lw=0.8)
-        ax.set_ylabel("residual / mrad")
-        ax.set_title(f"held-out residual (sim - measured), {key} the named effects", fontsize=9)
+        if subsystem == "joints":
+            for j in range(3):
+                ax.plot(t, r[:, j], lw=0.8)
+            ax.set_ylabel("residual / mrad")
+        else:  # taxels: the spread over taxels and their mean
+            ax.fill_between(t, r.min(axis=1), r.max(axis=1), color="0.8", lw=0)
+            ax.plot(t, r.mean(axis=1), lw=0.8, color="C0")
+            ax.set_ylabel("residual / mV")
+        ax.set_title(
+            f"{subsystem}: held-out residual (sim - measured), {key} the named effects",
+            fontsize=9,
+        )
     axes[-1].set_xlabel("t / s")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -1,10 +1,14 @@
 """`inhand gap-benchmark`: the gap workflow's test protocol over many seeds.
 
-Per seed the truth is the nominal hand with its per-group gains perturbed by up to 10% (so
-the workflow must refit them), plus the scenario's hidden effect; three recordings (step,
-chirp, triangle; 1.5 s each, 2 mrad noise, 1 mrad encoder rounding, 1% dropouts). Scenarios:
-each library effect alone at a strong magnitude; no-effect controls with white and with
-coloured (AR(1), rho = 0.9) noise; an effect outside the library (a command gain of 0.8).
+Joints: per seed the truth is the nominal hand with its per-group gains perturbed by up to
+10% (so the workflow must refit them), plus the scenario's hidden effects; three recordings
+(step, chirp, triangle; 1.5 s each, 2 mrad noise, 1 mrad encoder rounding, 1% dropouts).
+Taxels: the fingertip's shared curve perturbed by up to 10%, three press recordings
+(`run_taxel_case`). Scenarios, for both subsystems: each library effect alone, strong and
+weak; pairs, including the confusable ones (delay with servo lag, Coulomb with backlash,
+hysteresis with creep, gain spread with crosstalk); no-effect controls with white and with
+coloured (AR(1), rho = 0.9) noise; an effect outside the library (a command gain of 0.8; a
+taxel voltage drift of 5 mV/s).
 
 Per scenario: `detection_rate` (the hidden effect is named, accepted or ambiguous),
 `false_positive_rate` (any other effect named), `param_rel_err_median`, `ci_coverage` (the
@@ -17,8 +21,9 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
+from calibration.effects import load_library, subsystem_of
 from calibration.gap import run_gap
-from calibration.record_sim import record_joint_response
+from calibration.record_sim import record_joint_response, record_tactile_press
 from writing_rl.params import SimParams
 
 STRONG = {
@@ -30,18 +35,61 @@ STRONG = {
     "torque_saturation": 0.3,
     "encoder_bias": 0.02,
     "gravity_load": 0.1,
+    "taxel_hysteresis": 0.04,
+    "taxel_creep": 0.2,
+    "taxel_gain_spread": 0.08,
+    "taxel_crosstalk": 0.1,
+    "taxel_saturation": 1.8,
+    "taxel_dead_zone": 0.05,
+}
+WEAK = {
+    "coulomb_friction": 0.03,
+    "viscous_friction": 0.3,
+    "command_delay": 0.01,
+    "servo_lag": 0.015,
+    "backlash": 0.015,
+    "torque_saturation": 0.6,
+    "encoder_bias": 0.005,
+    "gravity_load": 0.03,
+    "taxel_hysteresis": 0.01,
+    "taxel_creep": 0.05,
+    "taxel_gain_spread": 0.02,
+    "taxel_crosstalk": 0.03,
+    "taxel_saturation": 2.05,
+    "taxel_dead_zone": 0.015,
+}
+PAIRS = {
+    "delay_and_lag": {"command_delay": 0.03, "servo_lag": 0.04},
+    "coulomb_and_backlash": {"coulomb_friction": 0.1, "backlash": 0.04},
+    "taxel_hysteresis_and_creep": {"taxel_hysteresis": 0.04, "taxel_creep": 0.2},
+    "taxel_gain_spread_and_crosstalk": {"taxel_gain_spread": 0.08, "taxel_crosstalk": 0.1},
 }
 
 
 def scenarios() -> dict[str, dict]:
-    out = {f"{name}_strong": {"effects": {name: v}, "ar1": 0.0} for name, v in STRONG.items()}
-    out["control_white"] = {"effects": {}, "ar1": 0.0}
-    out["control_coloured"] = {"effects": {}, "ar1": 0.9}
-    out["out_of_library"] = {"effects": {"command_gain": 0.8}, "ar1": 0.0}
+    """Scenario name -> {effects, ar1, subsystem}."""
+    lib = load_library()
+
+    def case(effects: dict, ar1: float = 0.0, subsystem: str | None = None) -> dict:
+        sub = subsystem or subsystem_of(next(iter(effects)), lib)
+        return {"effects": effects, "ar1": ar1, "subsystem": sub}
+
+    out = {f"{name}_strong": case({name: v}) for name, v in STRONG.items()}
+    out.update({f"{name}_weak": case({name: v}) for name, v in WEAK.items()})
+    out.update({name: case(effects) for name, effects in PAIRS.items()})
+    for sub, prefix in (("joints", ""), ("taxels", "taxel_")):
+        out[f"{prefix}control_white"] = case({}, 0.0, sub)
+        out[f"{prefix}control_coloured"] = case({}, 0.9, sub)
+    out["out_of_library"] = case({"command_gain": 0.8})
+    out["taxel_out_of_library"] = case({"taxel_drift": 0.005})
     return out
 
 
-def run_case(effects: dict, ar1: float, seed: int) -> dict:
+def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") -> dict:
+    """The report for one seed of a scenario; `_truth` holds the values the effects took
+    (the gain spread's: the drawn gains' own spread)."""
+    if subsystem == "taxels":
+        return run_taxel_case(effects, ar1, seed)
     rng = np.random.default_rng(seed)
     nominal = SimParams()
     scale = {
@@ -56,38 +104,117 @@ def run_case(effects: dict, ar1: float, seed: int) -> dict:
         record_joint_response(truth, s, duration=1.5, seed=seed * 10 + i, effects=effects, ar1=ar1)
         for i, s in enumerate(("step", "chirp", "triangle"))
     ]
-    return run_gap(recs, nominal, max_effects=2, progress=False)
+    report = run_gap(recs, nominal, max_effects=2, progress=False)
+    report["_truth"] = dict(effects)
+    return report
 
 
-def benchmark(seeds: int = 5, names: list[str] | None = None, progress: bool = True) -> dict:
-    table = {}
+def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
+    """Taxels: the shared curve (a, b, c) perturbed by up to 10% (refitted by the workflow),
+    the scenario's effects on one sensor (sensor seed = seed), three 8.8 s press recordings at
+    50 Hz (four presses with holds, every other on a patch; 2 mV noise, 0.5 mV rounding)."""
+    rng = np.random.default_rng(seed)
+    nominal = SimParams()
+    t = nominal.tactile
+    truth = nominal.replace(
+        tactile={
+            k: getattr(t, k) * (1 + rng.uniform(-0.1, 0.1))
+            for k in ("curve_a", "curve_b", "curve_c")
+        }  # fmt: skip
+    )
+    recs = [
+        record_tactile_press(
+            truth,
+            seed=seed * 10 + i,
+            pattern="gap",
+            presses=4,
+            duration=8.8,
+            rate_hz=50.0,
+            curve_spread=0.0,
+            effects=effects,
+            ar1=ar1,
+            sensor_seed=seed,
+        )  # fmt: skip
+        for i in range(3)
+    ]
+    report = run_gap(recs, nominal, max_effects=2, progress=False)
+    report["_truth"] = dict(effects)
+    if "taxel_gain_spread" in effects:
+        report["_truth"]["taxel_gain_spread"] = float(np.std(recs[0].meta["gains"], ddof=1))
+    return report
+
+
+def _summary(rep: dict) -> dict:
+    """What the table needs from one report (small: it crosses process boundaries)."""
+    return {
+        "named": {e["name"]: next(iter(e["params"].values())) for e in rep["effects"]},
+        "truth": rep["_truth"],
+        "shrink": [g["shrink"] for g in rep["gap"].values()],
+        "after_over_floor": [
+            g.get("held_out_rmse_after_rad", g.get("held_out_rmse_after_V"))
+            / max(g.get("noise_floor_rad", g.get("noise_floor_V")), 1e-12)
+            for g in rep["gap"].values()
+        ],
+        "unexplained": rep["unexplained"]["structure_remains"],
+    }
+
+
+def _one(args: tuple) -> tuple:
+    name, case, seed = args
+    rep = run_case(case["effects"], case["ar1"], seed, case["subsystem"])
+    return name, seed, _summary(rep)
+
+
+def benchmark(
+    seeds: int = 5, names: list[str] | None = None, progress: bool = True, jobs: int = 1
+) -> dict:
+    """The protocol's table over `seeds` seeds (0..seeds-1) per scenario, on `jobs`
+    processes."""
     cases = scenarios()
     names = names or list(cases)
+    unknown = set(names) - set(cases)
+    if unknown:
+        raise ValueError(f"unknown scenarios {sorted(unknown)}: expected some of {list(cases)}")
+    work = [(n, cases[n], seed) for n in names for seed in range(seeds)]
+    results: dict[str, list] = {n: [] for n in names}
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs) as pool:
+            it = pool.map(_one, work)
+            for name, _, summary in tqdm(it, total=len(work), desc="gap-benchmark",
+                                         disable=not progress):  # fmt: skip
+                results[name].append(summary)
+    else:
+        for w in tqdm(work, desc="gap-benchmark", disable=not progress):
+            name, _, summary = _one(w)
+            results[name].append(summary)
+    table = {}
     for name in names:
-        case = cases[name]
-        truth = case["effects"]
-        det, fp, errs, cover, shrink, unexplained = [], [], [], [], [], []
-        for seed in tqdm(range(seeds), desc=name, disable=not progress):
-            rep = run_case(truth, case["ar1"], seed)
-            named = {e["name"]: e for e in rep["effects"]}
-            in_lib = {k: v for k, v in truth.items() if k in STRONG}
+        det, fp, errs, cover, shrink, floor, unexplained = [], [], [], [], [], [], []
+        for r in results[name]:
+            named = r["named"]
+            in_lib = {k: v for k, v in r["truth"].items() if k in STRONG}
             det.append(all(k in named for k in in_lib) if in_lib else None)
             fp.append(any(k not in in_lib for k in named))
             for k, v in in_lib.items():
                 if k in named:
-                    (p,) = named[k]["params"].values()
+                    p = named[k]
                     errs.append(abs(p["value"] - v) / abs(v))
                     cover.append(p["ci95"][0] <= v <= p["ci95"][1])
-            shrink.append(float(np.median([g["shrink"] for g in rep["gap"].values()])))
-            unexplained.append(rep["unexplained"]["structure_remains"])
-        row = {
+            shrink.append(float(np.median(r["shrink"])))
+            floor.append(float(np.median(r["after_over_floor"])))
+            unexplained.append(r["unexplained"])
+        table[name] = {
             "seeds": seeds,
+            "subsystem": cases[name]["subsystem"],
+            "effects": cases[name]["effects"],
             "detection_rate": float(np.mean(det)) if det[0] is not None else None,
             "false_positive_rate": float(np.mean(fp)),
             "param_rel_err_median": float(np.median(errs)) if errs else None,
             "ci_coverage": float(np.mean(cover)) if cover else None,
             "shrink_median": float(np.median(shrink)),
+            "after_over_noise_floor_median": float(np.median(floor)),
             "unexplained_rate": float(np.mean(unexplained)),
         }
-        table[name] = row
     return {"scenarios": table, "seeds": list(range(seeds))}

@@ -4,11 +4,12 @@ measurement model, so every fit is tested against known answers.
 - `joint_response`: the eight finger joints follow a 250 Hz excitation around the open hand
   (step, triangle, sine, chirp; each joint phase-shifted), measured with Gaussian noise, encoder
   quantization and dropouts (a dropped sample repeats the last one).
-- `tactile_press`: a calibration platform loads one fingertip evenly with a known force
-  profile (ramps up and down to `max_force`); each taxel's voltage follows its own curve
-  F = a b v / (1 - b v) + c (per-taxel gains around the configured curve), its dead zone (forces
-  at or below c read 0 V) and saturation, plus noise and quantization; chosen taxels can be
-  dead (always 0 V) or stuck (a constant voltage).
+- `tactile_press`: a calibration platform loads one fingertip with a known force profile
+  (`even`: ramps up and down to `max_force`; `gap`: presses with holds, every other one on a
+  patch); each taxel's voltage follows its own curve F = a b v / (1 - b v) + c (per-taxel
+  spread around the configured curve), its dead zone (forces at or below c read 0 V) and
+  saturation, plus any hidden taxel effects (`calibration.taxel_model`), noise (white or
+  coloured) and quantization; chosen taxels can be dead (always 0 V) or stuck.
 """
 
 from __future__ import annotations
@@ -18,19 +19,29 @@ import math
 import numpy as np
 
 from calibration.effects import (
-    OUT_OF_LIBRARY,
     effective_command,
     load_library,
     measurement_bias,
     model_hooks,
+    subsystem_of,
 )
 from calibration.joint_sim import JointReplay
 from calibration.recordings import TAXELS, JointResponse, TactilePress
 from writing_rl.params import FINGER_JOINTS, SimParams
 from writing_rl.sim import open_hand_q
-from writing_rl.tactile import curve_voltage
 
 SIGNALS = ("step", "triangle", "sine", "chirp")
+
+
+def _check_effects(effects: dict, subsystem: str, library: dict) -> None:
+    """Every effect named must exist (in the library or outside it) and act on `subsystem`."""
+    for name in effects:
+        try:
+            sub = subsystem_of(name, library)
+        except KeyError as e:
+            raise ValueError(e.args[0]) from None
+        if sub != subsystem:
+            raise ValueError(f"effect {name!r} acts on the {sub}, not on the {subsystem}")
 
 
 def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
@@ -70,12 +81,7 @@ def record_joint_response(
     q_cmd = q_open + amplitude * np.stack([excitation(signal, t + p) for p in phase], axis=1)
     effects = effects or {}
     library = load_library()
-    for name in effects:
-        if name not in library and name not in OUT_OF_LIBRARY:
-            raise ValueError(
-                f"unknown effect {name!r}: expected one of "
-                f"{sorted(library) + sorted(OUT_OF_LIBRARY)}"
-            )
+    _check_effects(effects, "joints", library)
     replay = JointReplay(params, 1)
     driven = effective_command(q_cmd, effects, library, rate)
     q, unstable = replay.replay(
@@ -130,6 +136,37 @@ def measure(
     return out
 
 
+PATTERNS = ("even", "gap")
+
+
+def press_profile(
+    pattern: str, t: np.ndarray, max_force: float, presses: int, rows: int = 8, cols: int = 16
+) -> np.ndarray:
+    """Platform forces [T, rows * cols] (N) at times t [T] (s).
+
+    `even`: `presses` raised-cosine presses of every taxel to `max_force`. `gap` (the gap
+    workflow's excitation): presses of rising amplitude (35% to 100% of `max_force`), each a
+    0.4 s ramp, a 1 s hold, a 0.4 s release and a 0.4 s rest; every other press loads a
+    2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones)."""
+    duration = max(float(t[-1]), 1e-9)
+    k = rows * cols
+    if pattern == "even":
+        profile = max_force * (0.5 - 0.5 * np.cos(2 * math.pi * presses * t / duration))
+        return np.repeat(profile[:, None], k, axis=1)
+    if pattern != "gap":
+        raise ValueError(f"unknown press pattern {pattern!r}: expected one of {PATTERNS}")
+    r, c = np.divmod(np.arange(k), cols)
+    patch = ((r // 2 + c // 2) % 2 == 0).astype(float)
+    period = 2.2
+    force = np.zeros((len(t), k))
+    for i, amp in enumerate(np.linspace(0.35, 1.0, presses) * max_force):
+        u = t - i * period
+        shape = np.clip(u / 0.4, 0, 1) * np.clip((1.8 - u) / 0.4, 0, 1)
+        shape = np.where((u >= 0) & (u < period), shape, 0.0)
+        force += amp * shape[:, None] * (patch if i % 2 else np.ones(k))
+    return force
+
+
 def record_tactile_press(
     params: SimParams,
     finger: str = "f1",
@@ -143,19 +180,38 @@ def record_tactile_press(
     dead: tuple[int, ...] = (),
     stuck: tuple[int, ...] = (),
     seed: int = 0,
+    effects: dict[str, float] | None = None,
+    ar1: float = 0.0,
+    pattern: str = "even",
+    sensor_seed: int = 0,
 ) -> TactilePress:
-    """Voltages [T, 128] of one fingertip under an even, known force profile (N per taxel)."""
+    """Voltages [T, 128] of one fingertip under a known force profile (N per taxel,
+    `press_profile`), through `calibration.taxel_model` with the curve in `params` (per-taxel
+    curves spread by `curve_spread`, relative) and hidden taxel `effects` (library names, or
+    `taxel_drift` from outside it, with values; `taxel_gain_spread` draws per-taxel gains),
+    plus voltage noise, white or AR(1)-coloured with coefficient `ar1`, and quantization;
+    chosen taxels can be dead (always 0 V) or stuck (a constant voltage). The per-taxel curves
+    and gains belong to the sensor (`sensor_seed`: the same in every recording of it); `seed`
+    draws the recording's noise."""
+    from calibration.taxel_model import TaxelModel, press_voltage
+
     rng = np.random.default_rng(seed)
+    sensor = np.random.default_rng([sensor_seed, sum(map(ord, finger))])
     tp = params.tactile
+    effects = dict(effects or {})
+    _check_effects(effects, "taxels", load_library())
     t = np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
-    profile = max_force * (0.5 - 0.5 * np.cos(2 * math.pi * presses * t / duration))
-    force = np.repeat(profile[:, None], TAXELS, axis=1)
-    a = tp.curve_a * (1 + curve_spread * rng.standard_normal(TAXELS))
-    b = tp.curve_b * (1 + curve_spread * rng.standard_normal(TAXELS))
-    c = tp.curve_c * (1 + curve_spread * rng.standard_normal(TAXELS))
-    v = curve_voltage(force, a, b, c)
-    v = np.minimum(v + noise_std * rng.standard_normal(v.shape), tp.v_max)
-    v = np.where(force > c, np.maximum(v, 0.0), 0.0)
+    force = press_profile(pattern, t, max_force, presses, tp.rows, tp.cols)
+    a = tp.curve_a * (1 + curve_spread * sensor.standard_normal(TAXELS))
+    b = tp.curve_b * (1 + curve_spread * sensor.standard_normal(TAXELS))
+    c = tp.curve_c * (1 + curve_spread * sensor.standard_normal(TAXELS))
+    sigma = effects.pop("taxel_gain_spread", 0.0)
+    gains = 1.0 + sigma * sensor.standard_normal(TAXELS) if sigma else None
+    drift = effects.pop("taxel_drift", 0.0)
+    model = TaxelModel(a, b, c, effects, gains)
+    clean = press_voltage(force, rate_hz, model, tp.rows, tp.cols, tp.v_max, drift)
+    v = clean + noise_std * _noise(rng, clean.shape, ar1)
+    v = np.where(clean > 0, np.clip(v, 0.0, tp.v_max), 0.0)
     if quantization > 0:
         v = np.round(v / quantization) * quantization
     v[:, list(dead)] = 0.0
@@ -170,5 +226,25 @@ def record_tactile_press(
         "stuck": list(stuck),
         "noise_std": noise_std,
         "quantization": quantization,
+        "ar1": ar1,
+        "pattern": pattern,
+        "effects": {
+            **effects,
+            **({"taxel_gain_spread": sigma} if sigma else {}),
+            **({"taxel_drift": drift} if drift else {}),
+        },  # fmt: skip
+        **({"gains": gains.tolist()} if gains is not None else {}),
     }
     return TactilePress(t, force, v, rate_hz, finger, meta)
+
+
+def _noise(rng: np.random.Generator, shape: tuple, ar1: float) -> np.ndarray:
+    """Unit-variance noise [T, ...], white or AR(1) along the first axis."""
+    white = rng.standard_normal(shape)
+    if ar1 <= 0:
+        return white
+    out = np.empty_like(white)
+    out[0] = white[0]
+    for k in range(1, len(white)):
+        out[k] = ar1 * out[k - 1] + math.sqrt(1 - ar1**2) * white[k]
+    return out

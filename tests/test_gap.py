@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
 from calibration.gap_benchmark import run_case
-from calibration.record_sim import record_joint_response
-from calibration.recordings import RecordingError
+from calibration.record_sim import record_joint_response, record_tactile_press
+from calibration.recordings import RecordingError, save_recording
 from writing_rl.cli import main
-from writing_rl.params import SimParams
+from writing_rl.params import SimParams, load_params
+from writing_rl.rng import EnvRandom
+from writing_rl.tactile import TactileSignalModel
 
 
 def test_the_library_loader_validates_entries():
@@ -56,7 +59,7 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
     write_report(report, tmp_path / "gap", SimParams())
     saved = json.loads((tmp_path / "gap" / "report.json").read_text())
     assert {"effects", "rejected", "gap", "unexplained"} <= set(saved)
-    assert (tmp_path / "gap" / "residuals.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "gap" / "residuals_joints.png").read_bytes()[:4] == b"\x89PNG"
     cal = json.loads((tmp_path / "gap" / "calibration.json").read_text())
     assert cal["kind"] == "inhand-calibration" and "gap_effects" in cal
 
@@ -70,17 +73,90 @@ def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():
     assert unknown["unexplained"]["residual_variance_share"] > 0.5
 
 
-def test_bad_inputs_are_refused(tmp_path):
+def test_bad_inputs_are_refused(tmp_path, capsys):
     rec = record_joint_response(SimParams(), "step", duration=0.5)
-    with pytest.raises(ValueError, match="at least two recordings"):
+    with pytest.raises(ValueError, match="at least two joint recordings"):
         run_gap([rec], SimParams(), progress=False)
     with pytest.raises(ValueError, match="unknown effect 'gremlins'"):
         record_joint_response(SimParams(), "step", duration=0.5, effects={"gremlins": 1.0})
+    with pytest.raises(ValueError, match="acts on the joints, not on the taxels"):
+        record_tactile_press(SimParams(), effects={"backlash": 0.01})
     press = tmp_path / "press.npz"
     assert main(["record-sim", "tactile", "--out", str(press)]) == 0
-    assert main(["gap", str(press), str(press), "--out", str(tmp_path / "g"), "--quiet"]) == 2
+    # one tactile recording: nothing to hold out
+    assert main(["gap", str(press), "--out", str(tmp_path / "g"), "--quiet"]) == 2
+    other = tmp_path / "other.npz"
+    rec = record_tactile_press(SimParams(), finger="f2")
+    save_recording(rec, other)
+    code = main(["gap", str(press), str(press), str(other), "--out", str(tmp_path / "g")])
+    assert code == 2 and "several fingertips" in capsys.readouterr().err
     with pytest.raises(RecordingError):
         from calibration.commands import _load_all
         from calibration.recordings import JointResponse
 
         _load_all([str(press)], JointResponse)
+
+
+# --- taxels ---------------------------------------------------------------------------------
+
+
+def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
+    report = run_case({"taxel_crosstalk": 0.1}, 0.0, seed=0, subsystem="taxels")
+    assert [e["name"] for e in report["effects"]] == ["taxel_crosstalk"]
+    (chi,) = report["effects"][0]["params"].values()
+    assert chi["value"] == pytest.approx(0.1, rel=0.05)
+    assert chi["ci95"][0] < 0.1 < chi["ci95"][1] or abs(chi["value"] - 0.1) < 0.002
+    assert not report["unexplained"]["structure_remains"]
+    (gap,) = report["gap"].values()
+    assert gap["shrink"] > 3.0
+    assert gap["held_out_rmse_after_V"] < 1.2 * gap["noise_floor_V"]
+    write_report(report, tmp_path / "gap", SimParams())
+    assert (tmp_path / "gap" / "residuals_taxels.png").read_bytes()[:4] == b"\x89PNG"
+    # the calibration file puts the effect into the simulator's tactile model
+    params = load_params(tmp_path / "gap" / "calibration.json")
+    assert params.tactile.crosstalk == pytest.approx(0.1, rel=0.05)
+    assert "| taxels | taxel_crosstalk | accepted |" in (tmp_path / "gap" / "report.md").read_text()
+
+
+def test_a_taxel_control_names_nothing_and_a_drift_is_unexplained():
+    control = run_case({}, 0.9, seed=1, subsystem="taxels")  # coloured noise
+    assert control["effects"] == []
+    assert not control["unexplained"]["structure_remains"]
+    drift = run_case({"taxel_drift": 0.005}, 0.0, seed=2, subsystem="taxels")
+    taxels = drift["unexplained"]["subsystems"]["taxels"]
+    assert taxels["structure_remains"] and taxels["common_mode_ratio"] > 10
+
+
+def test_the_tactile_signal_model_applies_the_calibrated_effects():
+    def model(**kw):
+        p = SimParams().replace(tactile={"noise_std": 0.0, "quantization": 0.0,
+                                         "dropout_prob": 0.0, "dead_corner_taxels": False,
+                                         **kw}).tactile  # fmt: skip
+        return TactileSignalModel(p, 1, EnvRandom.from_seed(0, 1), dt=0.02)
+
+    t = 128
+    even = np.full((1, 3, t), 0.3)
+    # crosstalk: an even load reads unchanged, a single loaded taxel lights its neighbours
+    m = model(crosstalk=0.2)
+    np.testing.assert_allclose(m.measure(even), even)
+    one = np.zeros((1, 3, t))
+    one[0, :, 40] = 1.0
+    out = model(crosstalk=0.2).measure(one)
+    assert out[0, 0, 40] == pytest.approx(0.8) and out[0, 0, 41] == pytest.approx(0.05)
+    # creep: a step reads (1 - kappa) at once and creeps up towards the load
+    m = model(creep=0.3)
+    m.measure(np.zeros((1, 3, t)))
+    first = m.measure(even)[0, 0, 0]
+    for _ in range(500):  # 10 s: ten time constants
+        last = m.measure(even)[0, 0, 0]
+    assert first == pytest.approx(0.3 * 0.7 + 0.3 * 0.3 * (1 - np.exp(-0.02)), rel=1e-6)
+    assert last == pytest.approx(0.3, rel=1e-3)
+    # hysteresis: the same load reads lower on the way up than on the way down
+    m = model(hysteresis=0.05)
+    up = [m.measure(np.full((1, 3, t), f))[0, 0, 0] for f in (0.0, 0.2, 0.4)]
+    down = [m.measure(np.full((1, 3, t), f))[0, 0, 0] for f in (0.3, 0.2)]
+    assert up[1] == pytest.approx(0.15) and down[1] == pytest.approx(0.25)
+    # a wider dead zone
+    m = model(deadband=0.1)
+    assert m.measure(np.full((1, 3, t), 0.1))[0, 0, 0] == 0.0
+    assert m.measure(np.full((1, 3, t), 0.2))[0, 0, 0] == pytest.approx(0.2)

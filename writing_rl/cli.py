@@ -17,7 +17,7 @@ inhand gap REC... --out DIR                   name the effect the simulator is m
 inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
 inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
 inhand bench controller [--json]              per-step latency of each backend
-inhand gap-benchmark [--seeds N] [--json]     the gap workflow's test protocol
+inhand gap-benchmark [--seeds N] [--jobs J] [--json]   the gap workflow's test protocol
 """
 
 from __future__ import annotations
@@ -210,7 +210,15 @@ def _record_sim(args: argparse.Namespace) -> int:
         except ValueError:
             raise InhandError(f"--effect {item!r}: expected NAME=VALUE") from None
     path = record(
-        args.kind, args.out, load_params(args.params), args.signal, args.seed, effects, args.ar1
+        args.kind,
+        args.out,
+        load_params(args.params),
+        args.signal,
+        args.seed,
+        effects,
+        args.ar1,
+        pattern=args.pattern,
+        sensor_seed=args.sensor_seed,
     )
     print(json.dumps({"recording": path}))
     return 0
@@ -238,14 +246,21 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _gap(args: argparse.Namespace) -> int:
-    from calibration.commands import _load_all
     from calibration.gap import run_gap, write_report
-    from calibration.recordings import JointResponse
+    from calibration.recordings import RecordingError, TactilePress, load_recording
     from writing_rl.params import load_params
 
     params = load_params(args.params)
-    recs = _load_all(args.recordings, JointResponse)
-    report = run_gap(recs, params, max_effects=args.max_effects, progress=not args.quiet)
+    recs = [load_recording(p) for p in args.recordings]
+    fingers = {r.finger for r in recs if isinstance(r, TactilePress)}
+    if len(fingers) > 1:
+        raise RecordingError(
+            f"tactile presses of several fingertips {sorted(fingers)}: one fingertip per call"
+        )
+    try:
+        report = run_gap(recs, params, max_effects=args.max_effects, progress=not args.quiet)
+    except ValueError as e:
+        raise InhandError(str(e)) from None
     write_report(report, args.out, params)
     report.pop("_traces", None)
     print(json.dumps({k: report[k] for k in ("effects", "rejected", "gap", "unexplained")}))
@@ -255,7 +270,10 @@ def _gap(args: argparse.Namespace) -> int:
 def _gap_benchmark(args: argparse.Namespace) -> int:
     from calibration.gap_benchmark import benchmark
 
-    result = benchmark(args.seeds, args.scenarios, progress=not args.json)
+    try:
+        result = benchmark(args.seeds, args.scenarios, progress=not args.quiet, jobs=args.jobs)
+    except ValueError as e:
+        raise InhandError(str(e)) from None
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -398,9 +416,18 @@ def make_parser() -> argparse.ArgumentParser:
         "--effect",
         action="append",
         metavar="NAME=VALUE",
-        help="joint: add a hidden library effect (repeatable)",
+        help="add a hidden library effect of the recording's subsystem (repeatable)",
     )
-    rec.add_argument("--ar1", type=float, default=0.0, help="joint: AR(1) coloured noise")
+    rec.add_argument("--ar1", type=float, default=0.0, help="AR(1) coloured noise coefficient")
+    rec.add_argument(
+        "--pattern",
+        default="even",
+        choices=["even", "gap"],
+        help="tactile: even presses, or the gap workflow's presses with holds and patches",
+    )
+    rec.add_argument(
+        "--sensor-seed", type=int, default=0, help="tactile: the sensor's per-taxel draws"
+    )
     rec.set_defaults(func=_record_sim)
 
     cal = sub.add_parser("calibrate", help="fit the simulator to recordings")
@@ -437,8 +464,10 @@ def make_parser() -> argparse.ArgumentParser:
 
     gapb = sub.add_parser("gap-benchmark", help="the gap workflow's test protocol")
     gapb.add_argument("--seeds", type=int, default=5)
-    gapb.add_argument("--scenarios", nargs="+", default=None)
-    gapb.add_argument("--json", action="store_true")
+    gapb.add_argument("--scenarios", nargs="+", default=None, help="(default: all)")
+    gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
+    gapb.add_argument("--quiet", action="store_true", help="no progress bar")
+    gapb.add_argument("--json", action="store_true", help="one line of JSON")
     gapb.set_defaults(func=_gap_benchmark)
 
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")

@@ -203,6 +203,18 @@ class TactileParams(_Validated):
     curve_c: float = _p(0.02, 0.0, 10.0, "N")
     v_max: float = _p(3.3, 0.1, 100.0, "V")
     """The ADC's full scale: voltages saturate here (must be below the curve's pole 1/b)."""
+    # taxel effects the gap workflow can name (`calibration.effects`); 0 = absent
+    crosstalk: float = _p(0.0, 0.0, 0.5, "")
+    """A taxel reads (1 - crosstalk) of its own force plus crosstalk x its 4-neighbours' mean
+    (an even load reads unchanged)."""
+    creep: float = _p(0.0, 0.0, 0.9, "")
+    """A step load reads (1 - creep) at once and creeps to the full value with `creep_time`."""
+    creep_time: float = _p(1.0, 0.01, 100.0, "s")
+    hysteresis: float = _p(0.0, 0.0, 1.0, "N")
+    """Half-width of a play (backlash) operator on each taxel's force: loading reads low and
+    unloading high by up to this much."""
+    deadband: float = _p(0.0, 0.0, 1.0, "N")
+    """Forces up to curve_c + deadband read zero (a dead zone wider than the curve's own)."""
 
     def _check(self) -> None:
         if self.v_max >= 1.0 / self.curve_b:

@@ -115,7 +115,9 @@ class HandSim:
         self.xmat = b.bind("xmat")
         self.geom_xpos = b.bind("geom_xpos")
         self.rng = EnvRandom(seeds)
-        self.tactile = TactileSignalModel(params.tactile, num_envs, self.rng)
+        self.tactile = TactileSignalModel(
+            params.tactile, num_envs, self.rng, dt=1.0 / params.physics.policy_hz
+        )
         self.force_source = force_source
         physics = params.physics
         self.control_dt = physics.timestep * physics.substeps_per_control

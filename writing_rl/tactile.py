@@ -11,10 +11,14 @@ so the taxels of a pad sum to its contact normal force exactly, whenever the con
 the array's footprint.
 
 Signal model (Sec. IV-C.1 and IV-C.2), every parameter from `TactileParams`, seeded:
-gain scaling (per-taxel gains), additive noise, saturation at the ADC's full scale v_max
-through the paper's curve F = a b v / (1 - b v) + c, its dead zone (forces at or below c read
-zero), dead taxels (the layout's dead zones), rounding to `quantization`, and per-pad dropout
-with zero-order hold (a dropped frame repeats the previous one). Contact detection is
+gain scaling (per-taxel gains), crosstalk between 4-neighbours, creep (a first-order lag on a
+share of the load), hysteresis (a play operator), additive noise, saturation at the ADC's full
+scale v_max through the paper's curve F = a b v / (1 - b v) + c, its dead zone (forces at or
+below c + deadband read zero), dead taxels (the layout's dead zones), rounding to
+`quantization`, and per-pad dropout with zero-order hold (a dropped frame repeats the previous
+one). The effects (`crosstalk_mix`, `CreepHysteresis`) are the same operators the gap workflow
+fits to press recordings (`calibration.tactile_gap`), so a calibration file that names them
+puts them in the simulator. Contact detection is
 threshold based: taxels above `taxel_threshold` are active; a pad is in contact when its active
 taxels sum above `contact_threshold`; its contact position is the pressure-weighted mean of the
 active taxels' positions and its force the vector sum of their normal forces.
@@ -47,6 +51,64 @@ def curve_voltage(force: np.ndarray, a: float, b: float, c: float) -> np.ndarray
     return y / (b * (1.0 + y))
 
 
+def neighbour_matrix(rows: int, cols: int) -> np.ndarray:
+    """[T, T] row-stochastic: row k averages taxel k's 4-neighbours on the rows x cols grid
+    (row-major), fewer at edges."""
+    t = rows * cols
+    m = np.zeros((t, t))
+    for r in range(rows):
+        for c in range(cols):
+            nb = [(r + dr, c + dc) for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+            nb = [(i, j) for i, j in nb if 0 <= i < rows and 0 <= j < cols]
+            for i, j in nb:
+                m[r * cols + c, i * cols + j] = 1.0 / len(nb)
+    return m
+
+
+def crosstalk_mix(force: np.ndarray, chi: float, neighbours: np.ndarray) -> np.ndarray:
+    """(1 - chi) f_k + chi mean_{j in N(k)} f_j over the last axis [..., T]."""
+    if chi == 0.0:
+        return force
+    return (1.0 - chi) * force + chi * (force @ neighbours.T)
+
+
+class CreepHysteresis:
+    """Stateful taxel dynamics on forces [..., T], one frame every `dt` seconds: creep (a share
+    `creep` of the load follows a first-order lag of time constant `creep_time`) then a play
+    operator of half-width `hysteresis` (N). Both start settled on the first frame."""
+
+    def __init__(self, creep: float, creep_time: float, hysteresis: float, dt: float):
+        self.creep, self.hysteresis = creep, hysteresis
+        self.alpha = 1.0 - np.exp(-dt / creep_time)
+        self.lagged: np.ndarray | None = None
+        self.play: np.ndarray | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.creep > 0.0 or self.hysteresis > 0.0
+
+    def reset(self, ids=slice(None)) -> None:
+        """Forget the state of rows `ids` (they settle on their next frame)."""
+        for state in (self.lagged, self.play):
+            if state is not None:
+                state[ids] = np.nan
+
+    def __call__(self, force: np.ndarray, ids=slice(None), shape=None) -> np.ndarray:
+        if not self.active:
+            return force
+        if self.lagged is None:
+            full = force.shape if shape is None else shape
+            self.lagged, self.play = np.full(full, np.nan), np.full(full, np.nan)
+        lagged = self.lagged[ids]
+        lagged = np.where(np.isnan(lagged), force, lagged + self.alpha * (force - lagged))
+        self.lagged[ids] = lagged
+        f = (1.0 - self.creep) * force + self.creep * lagged
+        play = self.play[ids]
+        play = np.where(np.isnan(play), f, np.clip(play, f - self.hysteresis, f + self.hysteresis))
+        self.play[ids] = play
+        return play
+
+
 def dead_taxel_mask(params: TactileParams) -> np.ndarray:
     """[T] bool, True where a taxel never responds (listed ones, and corners if configured)."""
     dead = np.zeros(params.num_taxels, dtype=bool)
@@ -65,13 +127,17 @@ class TactileSignalModel:
     so hand i's signal does not depend on the batch it runs in.
     """
 
-    def __init__(self, params: TactileParams, num_envs: int, rng: EnvRandom):
+    def __init__(self, params: TactileParams, num_envs: int, rng: EnvRandom, dt: float = 0.02):
+        """`dt`: seconds between frames (the policy step), for creep's time constant."""
         if len(rng) != num_envs:
             raise ValueError(f"rng has {len(rng)} streams for {num_envs} hands")
         self.params = params
         self.rng = rng
         self.dead = dead_taxel_mask(params)
         shape = (num_envs, 3, params.num_taxels)
+        self.neighbours = neighbour_matrix(params.rows, params.cols)
+        self.dynamics = CreepHysteresis(params.creep, params.creep_time, params.hysteresis, dt)
+        self._shape = shape
         self.gains = np.empty(shape)
         self.held = np.zeros(shape)
         self.saturation_force = float(
@@ -85,17 +151,19 @@ class TactileSignalModel:
         noise = self.rng.standard_normal(shape, ids)
         self.gains[ids] = p.gain * (1.0 + p.gain_spread * noise)
         self.held[ids] = 0.0
+        self.dynamics.reset(ids)
 
     def measure(self, force: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
         """Measured taxel forces [n, 3, T] (N) from true taxel forces [n, 3, T] (N) of hands
         `ids` (None: all N); only those hands' state and random streams advance."""
         p = self.params
         sel = slice(None) if ids is None else ids
-        f = force * self.gains[sel]
+        f = crosstalk_mix(force * self.gains[sel], p.crosstalk, self.neighbours)
+        f = self.dynamics(f, sel, self._shape)
         if p.noise_std > 0.0:
             f = f + p.noise_std * self.rng.standard_normal(f.shape[1:], ids)
         f = np.clip(f, 0.0, self.saturation_force)
-        f = np.where(f > p.curve_c, f, 0.0)
+        f = np.where(f > p.curve_c + p.deadband, f, 0.0)
         if p.quantization > 0.0:
             f = np.round(f / p.quantization) * p.quantization
         f[..., self.dead] = 0.0

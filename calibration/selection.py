@@ -1,0 +1,71 @@
+"""One round of the gap workflow's greedy selection, shared by the joints and the taxels.
+
+A candidate is a dict with `name`, `dbic`, `value`, `ci` ([lo, hi]), `held_rmse` and `gates`
+(gate name -> passed). The best candidate that passes every gate (lowest dBIC) is accepted;
+a runner-up that also passes, is within dBIC 6 and is a listed confound makes it `ambiguous`
+(with the experiment that separates them); every other candidate is rejected with the gates
+it failed.
+"""
+
+from __future__ import annotations
+
+from calibration.effects import Effect
+
+AMBIGUOUS_DBIC = 6.0
+
+
+def judge_round(
+    candidates: list[dict],
+    library: dict[str, Effect],
+    round_no: int,
+    unit: str,
+    baseline_held: float,
+) -> tuple[dict | None, dict | None, list[dict]]:
+    """(the accepted candidate or None, its report entry, the rejected entries). `unit` names
+    the held-out RMSE keys (`rad`, `V`); `baseline_held` is the held-out RMSE before it."""
+    passing = sorted([c for c in candidates if all(c["gates"].values())], key=lambda c: c["dbic"])
+    rejected = []
+    for c in candidates:
+        if c not in passing[:1]:
+            failed = [g for g, ok in c["gates"].items() if not ok]
+            rejected.append(
+                {
+                    "name": c["name"],
+                    "subsystem": library[c["name"]].subsystem,
+                    "round": round_no,
+                    "reason": ", ".join(failed)
+                    if failed
+                    else "passed, but a better candidate was accepted this round",
+                    "delta_bic": c["dbic"],
+                    "value": c["value"],
+                    f"held_out_rmse_{unit}": c["held_rmse"],
+                }
+            )
+    if not passing:
+        return None, None, rejected
+    best = passing[0]
+    eff = library[best["name"]]
+    status, competing = "accepted", None
+    for other in passing[1:]:
+        if other["dbic"] - best["dbic"] < AMBIGUOUS_DBIC and (
+            other["name"] in eff.confounds or best["name"] in library[other["name"]].confounds
+        ):
+            status, competing = "ambiguous", other["name"]
+    entry = {
+        "name": best["name"],
+        "subsystem": eff.subsystem,
+        "description": eff.description,
+        "params": {
+            eff.param.name: {"value": best["value"], "unit": eff.param.unit, "ci95": best["ci"]}
+        },
+        "evidence": {
+            "delta_bic": best["dbic"],
+            f"held_out_rmse_before_{unit}": baseline_held,
+            f"held_out_rmse_after_{unit}": best["held_rmse"],
+            "n_eff": best["n_eff"],
+            "detectors": list(eff.detectors),
+        },
+        "status": status,
+        **({"competing": competing, "experiment": eff.experiment} if competing else {}),
+    }
+    return best, entry, rejected

@@ -1,0 +1,88 @@
+"""The taxel press model: voltages [T, K] of one fingertip's K taxels under known platform
+forces [T, K], with one shared curve and the library's taxel effects. `inhand record-sim
+tactile` writes data with it (effects hidden in it) and the gap workflow fits it
+(`calibration.tactile_gap`).
+
+Per frame, in this order (the operators are `writing_rl.tactile`'s, so the simulator's signal
+model applies a calibrated effect the same way):
+
+    f  = g_k F                        per-taxel gains (taxel_gain_spread; 1 without it)
+    f  = (1 - chi) f_k + chi mean_N(k) f    crosstalk between 4-neighbours (taxel_crosstalk)
+    f  = creep then play               taxel_creep (share kappa, time constant CREEP_TIME)
+                                       and taxel_hysteresis (half-width H, N)
+    v  = curve_voltage(f; a, b, c)     the paper's curve, inverted
+    v  = 0 where f <= c + delta        a wider dead zone (taxel_dead_zone)
+    v  = min(v, v_sat)                 saturation (taxel_saturation; v_max without it)
+    v += drift t                       (out of the library: a thermal drift, V/s)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from writing_rl.tactile import CreepHysteresis, crosstalk_mix, curve_voltage, neighbour_matrix
+
+CREEP_TIME = 1.0  # s: creep's time constant (the library fits its share, not its time)
+
+EFFECT_FIELDS = {
+    # library effect -> the TactileParams field that carries it in a calibration file
+    "taxel_gain_spread": "gain_spread",
+    "taxel_crosstalk": "crosstalk",
+    "taxel_creep": "creep",
+    "taxel_hysteresis": "hysteresis",
+    "taxel_dead_zone": "deadband",
+    "taxel_saturation": "v_max",
+}
+
+
+@dataclass
+class TaxelModel:
+    """A shared curve (a N, b 1/V, c N), named taxel effects (library name -> value), and the
+    per-taxel gains [K] that `taxel_gain_spread` fits (None: all 1)."""
+
+    a: float
+    b: float
+    c: float
+    effects: dict[str, float] = field(default_factory=dict)
+    gains: np.ndarray | None = None
+
+
+def press_voltage(
+    force: np.ndarray,
+    rate_hz: float,
+    model: TaxelModel,
+    rows: int = 8,
+    cols: int = 16,
+    v_max: float = 3.3,
+    drift: float = 0.0,
+) -> np.ndarray:
+    """Voltages [T, K] (V) from platform forces [T, K] (N) sampled at `rate_hz`."""
+    e = model.effects
+    f = force if model.gains is None else force * model.gains
+    chi = e.get("taxel_crosstalk", 0.0)
+    if chi:
+        f = crosstalk_mix(f, chi, _neighbours(rows, cols))
+    dyn = CreepHysteresis(
+        e.get("taxel_creep", 0.0), CREEP_TIME, e.get("taxel_hysteresis", 0.0), 1.0 / rate_hz
+    )
+    if dyn.active:
+        f = np.stack([dyn(f[k : k + 1], shape=(1, f.shape[1]))[0] for k in range(len(f))])
+    v = curve_voltage(f, model.a, model.b, model.c)
+    delta = e.get("taxel_dead_zone", 0.0)
+    if delta:
+        v = np.where(f > model.c + delta, v, 0.0)
+    v = np.minimum(v, e.get("taxel_saturation", v_max))
+    if drift:
+        v = v + drift * (np.arange(len(v)) / rate_hz)[:, None]
+    return v
+
+
+_NEIGHBOURS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _neighbours(rows: int, cols: int) -> np.ndarray:
+    if (rows, cols) not in _NEIGHBOURS:
+        _NEIGHBOURS[rows, cols] = neighbour_matrix(rows, cols)
+    return _NEIGHBOURS[rows, cols]
