@@ -3,7 +3,8 @@ joint simulation (`calibration.joint_sim`) or the measurement.
 
 Each entry: `name`, `subsystem`, `params` (name, unit, null value, physical bounds), `hook`
 (how it enters: a MuJoCo model field, the command signal, the measured signal, or an applied
-torque), `detectors` (the diagnostics that point to it), `confounds` (effects it is confused
+torque), `field` (the `SimParams` field that carries it into the simulator from a calibration
+file), `detectors` (the diagnostics that point to it), `confounds` (effects it is confused
 with) and `experiment` (the excitation that tells them apart). `load_library` validates it:
 unique names, null inside the bounds, known hooks and detectors, confounds that exist.
 
@@ -75,11 +76,14 @@ class Effect:
     confounds: tuple[str, ...]
     experiment: str
     description: str
+    field: str = ""
+    """Where the simulator carries it: `section.name` of `writing_rl.params.SimParams`."""
 
 
 LIBRARY_DATA = [
     {
         "name": "coulomb_friction",
+        "field": "hand.joint_friction",
         "subsystem": "joints",
         "hook": "frictionloss",
         "param": {"name": "Fc", "unit": "N m", "null": 0.0, "lo": 0.0, "hi": 0.5},
@@ -90,6 +94,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "viscous_friction",
+        "field": "hand.joint_viscous",
         "subsystem": "joints",
         "hook": "damping",
         "param": {"name": "b", "unit": "N m s/rad", "null": 0.0, "lo": 0.0, "hi": 5.0},
@@ -100,6 +105,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "command_delay",
+        "field": "hand.command_delay",
         "subsystem": "joints",
         "hook": "command_delay",
         "param": {"name": "tau", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.05},
@@ -110,6 +116,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "servo_lag",
+        "field": "hand.servo_lag",
         "subsystem": "joints",
         "hook": "command_lag",
         "param": {"name": "T", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.1},
@@ -120,6 +127,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "backlash",
+        "field": "hand.backlash",
         "subsystem": "joints",
         "hook": "command_backlash",
         "param": {"name": "width", "unit": "rad", "null": 0.0, "lo": 0.0, "hi": 0.1},
@@ -130,6 +138,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "torque_saturation",
+        "field": "hand.torque_limit",
         "subsystem": "joints",
         "hook": "force_limit",
         "param": {"name": "tau_max", "unit": "N m", "null": 2.0, "lo": 0.05, "hi": 2.0},
@@ -140,6 +149,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "encoder_bias",
+        "field": "hand.encoder_bias",
         "subsystem": "joints",
         "hook": "measure_bias",
         "param": {"name": "bias", "unit": "rad", "null": 0.0, "lo": -0.1, "hi": 0.1},
@@ -150,6 +160,7 @@ LIBRARY_DATA = [
     },
     {
         "name": "gravity_load",
+        "field": "hand.joint_load_torque",
         "subsystem": "joints",
         "hook": "applied_torque",
         "param": {"name": "tau_g", "unit": "N m", "null": 0.0, "lo": -0.5, "hi": 0.5},
@@ -163,6 +174,7 @@ LIBRARY_DATA = [
 LIBRARY_DATA += [
     {
         "name": "taxel_hysteresis",
+        "field": "tactile.hysteresis",
         "subsystem": "taxels",
         "hook": "force_play",
         "param": {"name": "H", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.2},
@@ -173,6 +185,7 @@ LIBRARY_DATA += [
     },
     {
         "name": "taxel_creep",
+        "field": "tactile.creep",
         "subsystem": "taxels",
         "hook": "force_creep",
         "param": {"name": "kappa", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.5},
@@ -183,6 +196,7 @@ LIBRARY_DATA += [
     },
     {
         "name": "taxel_gain_spread",
+        "field": "tactile.gain_spread",
         "subsystem": "taxels",
         "hook": "taxel_gain",
         "param": {"name": "sigma", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.5},
@@ -193,6 +207,7 @@ LIBRARY_DATA += [
     },
     {
         "name": "taxel_crosstalk",
+        "field": "tactile.crosstalk",
         "subsystem": "taxels",
         "hook": "neighbour_coupling",
         "param": {"name": "chi", "unit": "1", "null": 0.0, "lo": 0.0, "hi": 0.3},
@@ -203,6 +218,7 @@ LIBRARY_DATA += [
     },
     {
         "name": "taxel_saturation",
+        "field": "tactile.v_max",
         "subsystem": "taxels",
         "hook": "voltage_clip",
         "param": {"name": "v_sat", "unit": "V", "null": 3.3, "lo": 0.5, "hi": 3.3},
@@ -213,6 +229,7 @@ LIBRARY_DATA += [
     },
     {
         "name": "taxel_dead_zone",
+        "field": "tactile.deadband",
         "subsystem": "taxels",
         "hook": "force_deadband",
         "param": {"name": "delta", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.2},
@@ -239,6 +256,27 @@ OUT_OF_LIBRARY = {
         "description": "every taxel's voltage drifts at this rate (V/s; a thermal drift)",
     },
 }
+
+
+def _is_param_field(path: str) -> bool:
+    from dataclasses import fields
+
+    from writing_rl.params import SimParams
+
+    section, _, name = path.partition(".")
+    sections = {f.name: f.default_factory for f in fields(SimParams)}
+    if section not in sections:
+        return False
+    return name in {f.name for f in fields(sections[section]())}
+
+
+def params_update(effects: dict[str, float], library: dict[str, Effect]) -> dict:
+    """{section: {field: value}} for named effects (a calibration file's `params`)."""
+    out: dict = {}
+    for name, value in effects.items():
+        section, _, field_name = library[name].field.partition(".")
+        out.setdefault(section, {})[field_name] = float(value)
+    return out
 
 
 def subsystem_of(name: str, library: dict[str, Effect]) -> str:
@@ -284,6 +322,9 @@ def load_library(data: list[dict] | None = None) -> dict[str, Effect]:
         p = EffectParam(**e["param"])
         if not (p.lo <= p.null <= p.hi) or not p.lo < p.hi:
             raise LibraryError(f"{where}: null {p.null} must lie in [lo, hi] = [{p.lo}, {p.hi}]")
+        field_name = e.get("field", "")
+        if field_name and not _is_param_field(field_name):
+            raise LibraryError(f"{where}: field {field_name!r} is not a SimParams field")
         out[e["name"]] = Effect(
             e["name"],
             e["subsystem"],
@@ -293,6 +334,7 @@ def load_library(data: list[dict] | None = None) -> dict[str, Effect]:
             tuple(e["confounds"]),
             e["experiment"],
             e["description"],
+            field_name,
         )
     for eff in out.values():
         missing = set(eff.confounds) - set(out)

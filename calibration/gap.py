@@ -40,6 +40,7 @@ from calibration.effects import (
     load_library,
     measurement_bias,
     model_hooks,
+    params_update,
 )
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
@@ -389,10 +390,9 @@ def run_joint_gap(
 
 def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     """DIR/report.json, DIR/report.md, DIR/residuals_<subsystem>.png and DIR/calibration.json
-    (the refitted gains and taxel curve, and the named taxel effects as the tactile model's
-    parameters: the simulator loads them with `--params DIR/calibration.json`)."""
+    (the refitted gains and taxel curve, and every named effect in its `SimParams` field: the
+    simulator loads them with `--params DIR/calibration.json`)."""
     from calibration.files import write_calibration
-    from calibration.taxel_model import EFFECT_FIELDS
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -451,20 +451,24 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     update: dict = {}
     details: dict = {"note": "fitted by inhand gap"}
     fitted = report["fitted"]
+    library = load_library()
     if "joints" in fitted:
         j = fitted["joints"]
-        update["hand"] = {"kp": j["kp"], "kd": j["kd"]}
+        update = _merge_update(update, {"hand": {"kp": j["kp"], "kd": j["kd"]}})
+        update = _merge_update(update, params_update(j["effects"], library))
         details["joint_effects"] = j["effects"]
-        details["joint_note"] = "joint effects enter calibration.joint_sim replays"
     if "taxels" in fitted:
         t = dict(fitted["taxels"])
-        tactile = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}
-        for name, value in t.items():
-            tactile[EFFECT_FIELDS[name]] = value
-        update["tactile"] = tactile
+        curve = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}
+        update = _merge_update(update, {"tactile": curve})
+        update = _merge_update(update, params_update(t, library))
         details["taxel_effects"] = t
     write_calibration(out / "calibration.json", update, "gap_effects", details, [])
     report["_traces"] = traces
+
+
+def _merge_update(a: dict, b: dict) -> dict:
+    return {k: {**a.get(k, {}), **b.get(k, {})} for k in {**a, **b}}
 
 
 def _plot(traces: dict, path: Path, subsystem: str) -> None:

@@ -26,16 +26,6 @@ from writing_rl.tactile import CreepHysteresis, crosstalk_mix, curve_voltage, ne
 
 CREEP_TIME = 1.0  # s: creep's time constant (the library fits its share, not its time)
 
-EFFECT_FIELDS = {
-    # library effect -> the TactileParams field that carries it in a calibration file
-    "taxel_gain_spread": "gain_spread",
-    "taxel_crosstalk": "crosstalk",
-    "taxel_creep": "creep",
-    "taxel_hysteresis": "hysteresis",
-    "taxel_dead_zone": "deadband",
-    "taxel_saturation": "v_max",
-}
-
 
 @dataclass
 class TaxelModel:

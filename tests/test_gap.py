@@ -62,6 +62,10 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
     assert (tmp_path / "gap" / "residuals_joints.png").read_bytes()[:4] == b"\x89PNG"
     cal = json.loads((tmp_path / "gap" / "calibration.json").read_text())
     assert cal["kind"] == "inhand-calibration" and "gap_effects" in cal
+    # the named effect enters the simulator's servo model from the file
+    assert load_params(tmp_path / "gap" / "calibration.json").hand.command_delay == (
+        pytest.approx(0.03, rel=0.1)
+    )
 
 
 def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():

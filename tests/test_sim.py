@@ -98,3 +98,45 @@ def test_instability_is_reported_not_absorbed(grasped):
     assert sim.control_step(wrist=False)[0]
     assert sum(sim.warning_counts().values()) > 0
     assert sim.unstable_total >= 1
+
+
+# --- calibrated servo effects in the simulator ----------------------------------------------
+
+
+def test_the_servo_command_path_applies_the_gap_workflows_operators():
+    from calibration.effects import effective_command, load_library
+    from writing_rl.servo import ServoCommand
+
+    rate = 250.0
+    rng = np.random.default_rng(0)
+    q_cmd = np.cumsum(rng.normal(0, 0.01, (300, 8)), axis=0)
+    effects = {"command_delay": 0.013, "servo_lag": 0.03, "backlash": 0.02}
+    want = effective_command(q_cmd, effects, load_library(), rate)
+    hand = SimParams().replace(hand={"command_delay": 0.013, "servo_lag": 0.03, "backlash": 0.02})
+    servo = ServoCommand(hand.hand, 1, rate)
+    servo.settle(np.arange(1), q_cmd[:1])
+    got = np.stack([servo(q_cmd[k : k + 1])[0] for k in range(len(q_cmd))])
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_a_calibration_file_puts_servo_effects_into_the_simulator():
+    p = SimParams().replace(
+        hand={"joint_friction": 0.05, "encoder_bias": 0.01, "command_delay": 0.02}
+    )
+    sim, plain = HandSim(p, 1), HandSim(SimParams(), 1)
+    dof = sim.model.jnt_dofadr[[sim.model.joint(j).id for j in ("f1_mcp", "f2_pip")]]
+    assert np.all(sim.model.dof_frictionloss[dof] == 0.05)
+    np.testing.assert_allclose(sim.finger_qpos() - sim.qpos[:, sim.index.finger_qpos], 0.01)
+    for s in (sim, plain):
+        s.reset()
+        s.set_finger_targets(s.finger_targets() + 0.1)
+    # a 20 ms delay is 5 control cycles at 250 Hz: the actuators see the old command until then
+    start = sim.ctrl[0, sim.index.finger_ctrl].copy()
+    for k in range(6):
+        sim.control_step()
+        plain.control_step()
+        drive = sim.ctrl[0, sim.index.finger_ctrl]
+        if k < 5:
+            np.testing.assert_allclose(drive, start)
+        else:
+            np.testing.assert_allclose(drive, plain.ctrl[0, plain.index.finger_ctrl])

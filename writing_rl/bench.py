@@ -436,13 +436,14 @@ def _estimator_share(params: SimParams, n: int, steps: int = 40) -> dict:
 
 
 def bench_train(
-    settings: tuple[tuple[int, int], ...] = ((32, 4096), (64, 8192)),
+    settings: tuple[tuple[int, int, int], ...] = ((32, 4096, 1), (64, 8192, 1), (32, 4096, 2)),
     batches: int = 3,
     params: SimParams | None = None,
 ) -> dict:
     """End-to-end PPO frames per second (collection + update) beside collection-only frames per
-    second with the same collector and policy, per (num_envs, frames_per_batch); medians over
-    `batches` batches after one warm-up batch."""
+    second with the same collector and policy, per (num_envs, frames_per_batch, MuJoCo
+    threads); medians over `batches` batches after one warm-up batch. The top-level keys are
+    the training default's (`TrainConfig`)."""
     import tempfile
     from pathlib import Path
 
@@ -454,10 +455,11 @@ def bench_train(
 
     params = params or SimParams()
     results = []
-    for num_envs, fpb in settings:
+    for num_envs, fpb, threads in settings:
         cfg = make_config(
             num_envs=num_envs,
             frames_per_batch=fpb,
+            physics_threads=threads,
             evaluate=False,
             total_frames=fpb * (batches + 1),
             checkpoint_minutes=1e9,
@@ -489,18 +491,30 @@ def bench_train(
             {
                 "num_envs": num_envs,
                 "frames_per_batch": fpb,
+                "physics_threads": threads,
                 "end_to_end_frames_per_s": fpb / (c + u),
                 "collect_only_frames_per_s": fpb / c,
                 "update_share": u / (c + u),
             }
         )
+    default = make_config()
+    top = next(
+        (
+            r
+            for r in results
+            if (r["num_envs"], r["frames_per_batch"], r["physics_threads"])
+            == (default.num_envs, default.frames_per_batch, default.physics_threads)
+        ),
+        results[0],
+    )
     return {
         "results": results,
-        "end_to_end_frames_per_s": results[0]["end_to_end_frames_per_s"],
-        "collect_only_frames_per_s": results[0]["collect_only_frames_per_s"],
+        "end_to_end_frames_per_s": top["end_to_end_frames_per_s"],
+        "collect_only_frames_per_s": top["collect_only_frames_per_s"],
+        "default": {k: top[k] for k in ("num_envs", "frames_per_batch", "physics_threads")},
         "batches": batches,
         "statistic": "median",
-        "threads": 1,
+        "torch_threads": 1,
         "torch": torch.__version__,
     }
 

@@ -314,10 +314,13 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
     )
 
     for joint, kp, kd in zip(FINGER_JOINTS, hand.kp, hand.kd, strict=True):
-        spec.joint(joint).damping = [kd, 0.0, 0.0]
+        spec.joint(joint).damping = [kd + hand.joint_viscous, 0.0, 0.0]
         spec.joint(joint).armature = hand.armature
+        spec.joint(joint).frictionloss = hand.joint_friction
         act = spec.add_actuator(name=joint, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=kp)
+        if hand.joint_load_torque:  # bias = b0 + b1 q + b2 qdot: a constant b0
+            act.biasprm[0] = hand.joint_load_torque
         act.forcelimited = True
         act.forcerange = [-hand.torque_limit, hand.torque_limit]
         act.ctrllimited = True

@@ -153,6 +153,22 @@ class HandParams(_Validated):
     """Spread of fingers 2 and 3 in the tripod grasp (0: parallel, opposing finger 1)."""
     pad_solref_timeconst: float = _p(0.004, 1e-3, 0.1, "s")
     """Contact softness of the silicone pads (MuJoCo solref time constant)."""
+    # servo effects the gap workflow can name (`calibration.effects`), on every finger joint;
+    # 0 = absent (`writing_rl.servo` applies the command ones)
+    joint_friction: float = _p(0.0, 0.0, 1.0, "N m")
+    """Coulomb friction (MuJoCo frictionloss)."""
+    joint_viscous: float = _p(0.0, 0.0, 10.0, "N m s/rad")
+    """Viscous friction on top of the servo's Kd."""
+    joint_load_torque: float = _p(0.0, -1.0, 1.0, "N m")
+    """A constant load torque (spring, cable, gravity)."""
+    encoder_bias: float = _p(0.0, -0.2, 0.2, "rad")
+    """Measured joint angles read this much more than the true ones."""
+    command_delay: float = _p(0.0, 0.0, 0.1, "s")
+    """Transport delay of the position commands."""
+    servo_lag: float = _p(0.0, 0.0, 0.2, "s")
+    """Time constant of a first-order low-pass on the commands."""
+    backlash: float = _p(0.0, 0.0, 0.2, "rad")
+    """Total width of a dead band (play) between the command and what drives the joint."""
 
     def _check(self) -> None:
         for name in ("kp", "kd"):

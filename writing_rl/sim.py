@@ -38,8 +38,9 @@ from writing_rl.model import (
     make_model,
     taxel_frames_body,
 )
-from writing_rl.params import SimParams
+from writing_rl.params import FINGER_JOINTS, SimParams
 from writing_rl.rng import EnvRandom
+from writing_rl.servo import ServoCommand
 from writing_rl.tactile import TactileSignalModel, taxel_forces
 from writing_rl.wrist import CompliantWrist
 
@@ -122,6 +123,10 @@ class HandSim:
         physics = params.physics
         self.control_dt = physics.timestep * physics.substeps_per_control
         self.wrist = CompliantWrist(params.wrist, num_envs, self.control_dt)
+        # calibrated servo effects on the finger commands (writing_rl.servo); off by default
+        self.servo = ServoCommand(params.hand, num_envs, physics.control_hz)
+        self._command = np.zeros((num_envs, len(FINGER_JOINTS)))
+        self._encoder_bias = params.hand.encoder_bias
         self._warnings_seen = np.zeros(num_envs, dtype=np.int64)
         idx = self.index
         # the taxel layout in each distal link's frame, [3, T, 3] each (one source: the model)
@@ -182,6 +187,8 @@ class HandSim:
         ctrl[:, idx.finger_ctrl] = q
         ctrl[:, idx.wrist_ctrl] = 0.0
         self.ctrl[ids] = ctrl
+        self._command[ids] = q
+        self.servo.settle(ids, q)
         self.eq_active[ids, idx.pen_hold_eq] = 1.0
         self.batch.forward(ids)
         self._warnings_seen[ids] = self._warning_counts()[ids]
@@ -226,6 +233,9 @@ class HandSim:
         self.batch.forward(ids)
         self._warnings_seen[ids] = self._warning_counts()[ids]
         self.tactile.reset(ids)
+        command = self.ctrl[ids][:, self.index.finger_ctrl]
+        self._command[ids] = command
+        self.servo.settle(ids, command)
 
     @property
     def z_touch(self) -> float:
@@ -250,6 +260,7 @@ class HandSim:
 
         Returns [N] bool, True where MuJoCo's warning counters rose in this cycle.
         """
+        self._drive_servos()
         unstable = self.physics_step(self.params.physics.substeps_per_control)
         self.unstable_total += int(unstable.sum())
         if wrist:
@@ -271,6 +282,7 @@ class HandSim:
         unstable = np.zeros(self.num_envs, dtype=bool)
         self.batch.set_models(self._quiet)
         for cycle in range(phys.controls_per_policy):
+            self._drive_servos()
             last = cycle == phys.controls_per_policy - 1
             if last:
                 if phys.substeps_per_control > 1:
@@ -350,19 +362,32 @@ class HandSim:
         return np.einsum("nji,nj->ni", rot, pads - self.xpos[:, b])
 
     def finger_qpos(self) -> np.ndarray:
-        return self.qpos[:, self.index.finger_qpos].copy()
+        """The measured finger joint angles [N, 8] (rad): the encoders, with their calibrated
+        bias (`HandParams.encoder_bias`)."""
+        q = self.qpos[:, self.index.finger_qpos].copy()
+        return q + self._encoder_bias if self._encoder_bias else q
 
     def set_finger_targets(self, q: np.ndarray, ids: np.ndarray | None = None) -> None:
-        """Write finger position commands [N, 8] (rad), clipped to the joint ranges."""
+        """Command finger positions [N, 8] (rad), clipped to the joint ranges (with calibrated
+        servo effects, they reach the actuators through `writing_rl.servo` each cycle)."""
         lo = self.model.actuator_ctrlrange[self.index.finger_ctrl, 0]
         hi = self.model.actuator_ctrlrange[self.index.finger_ctrl, 1]
         sel = slice(None) if ids is None else ids
-        rows = self.ctrl[sel]
-        rows[:, self.index.finger_ctrl] = np.clip(q, lo, hi)
-        self.ctrl[sel] = rows
+        q = np.clip(q, lo, hi)
+        self._command[sel] = q
+        if not self.servo.active:
+            rows = self.ctrl[sel]
+            rows[:, self.index.finger_ctrl] = q
+            self.ctrl[sel] = rows
 
     def finger_targets(self) -> np.ndarray:
-        return self.ctrl[:, self.index.finger_ctrl].copy()
+        """The commanded finger positions [N, 8] (rad)."""
+        return self._command.copy()
+
+    def _drive_servos(self) -> None:
+        """One control cycle of the servo command path (only with calibrated servo effects)."""
+        if self.servo.active:
+            self.ctrl[:, self.index.finger_ctrl] = self.servo(self._command)
 
     def warning_counts(self) -> dict[str, int]:
         """MuJoCo's warning counters summed over simulations, by warning name."""

@@ -79,6 +79,8 @@ class TrainConfig:
     layers: int = 2
     init_scale: float = 0.3
     seed: int = 0
+    physics_threads: int = 1
+    """MuJoCo's threads for the batched simulation (collection; the PPO update uses one)."""
     checkpoint_minutes: float = 5.0
     keep_checkpoints: int = 3
     evaluate: bool = True
@@ -94,6 +96,7 @@ class TrainConfig:
             "layers",
             "lr",
             "pool_size",
+            "physics_threads",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -206,7 +209,9 @@ class Trainer:
         c = self.config
         torch.manual_seed(c.seed)
         torch.set_num_threads(1)
-        self.env = WritingEnv(c.num_envs, self.params, c.task(), seed=c.seed)
+        self.env = WritingEnv(
+            c.num_envs, self.params, c.task(), seed=c.seed, nthread=c.physics_threads
+        )
         self.actor, self.critic, self.norm = make_networks(c.hidden, c.layers, c.init_scale)
         self.advantage = GAE(
             gamma=c.gamma, lmbda=c.lmbda, value_network=self.critic, average_gae=True
