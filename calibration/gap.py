@@ -166,13 +166,21 @@ def fit(
     return model, {"residual": r, "jacobian": j, "sse": float(r @ r), "at_bound": at_bound}
 
 
-def multistart(sim: Simulator, recs, base: Model, name: str, library) -> Model:
-    """The best of a few values across the effect's bounds (one batch) as the fit's start."""
+def multistart(
+    sim: Simulator, recs, base: Model, name: str, library, prior: Model | None = None
+) -> Model:
+    """The best of a few values across the effect's bounds as the fit's start, each with the
+    current gains and (if given) the prior ones: gains refitted without the effect have
+    absorbed part of it (a saturation softens them), so the truth can be nearer the prior
+    gains. One batch."""
     p = library[name].param
     grid = [v for v in np.linspace(p.lo, p.hi, 6) if abs(v - p.null) > 1e-12][:5]
-    models = [Model(base.log_kp, base.log_kd, {**base.effects, name: float(v)}) for v in grid]
+    gains = [base] + ([prior] if prior is not None else [])
+    models = [
+        Model(g.log_kp, g.log_kd, {**base.effects, name: float(v)}) for g in gains for v in grid
+    ]
     sims = sim.run(recs, models)
-    sse = [float(np.sum(_residual(recs, [s[k] for s in sims]) ** 2)) for k in range(len(grid))]
+    sse = [float(np.sum(_residual(recs, [s[k] for s in sims]) ** 2)) for k in range(len(models))]
     return models[int(np.argmin(sse))]
 
 
@@ -301,7 +309,7 @@ def run_joint_gap(
     for _ in range(max_effects):
         candidates = []
         for name in [n for n in names if n not in current.effects]:
-            start = multistart(sim, fit_recs, current, name, library)
+            start = multistart(sim, fit_recs, current, name, library, prior=given)
             model, fi = fit(sim, fit_recs, start, [name], library)
             k = 6 + len(current.effects) + 1
             d_bic = bic(fi["sse"], k) - base_bic

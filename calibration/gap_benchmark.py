@@ -1,8 +1,9 @@
 """`inhand gap-benchmark`: the gap workflow's test protocol over many seeds.
 
 Joints: per seed the truth is the nominal hand with its per-group gains perturbed by up to
-10% (so the workflow must refit them), plus the scenario's hidden effects; three recordings
-(step, chirp, triangle; 1.5 s each, 2 mrad noise, 1 mrad encoder rounding, 1% dropouts).
+10% (so the workflow must refit them), plus the scenario's hidden effects; four recordings
+(step, chirp, triangle to fit, another step held out; 1.5 s each, 2 mrad noise, 1 mrad
+encoder rounding, 1% dropouts).
 Taxels: the fingertip's shared curve perturbed by up to 10%, three press recordings
 (`run_taxel_case`). Scenarios, for both subsystems: each library effect alone, strong and
 weak; pairs, including the confusable ones (delay with servo lag, Coulomb with backlash,
@@ -100,9 +101,11 @@ def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") ->
     group = ["mcp", "pip", "spread", "mcp", "pip", "spread", "mcp", "pip"]
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
+    # fit on a step, a chirp and a triangle; hold out another step (steps excite most effects:
+    # a held-out trial that cannot show an effect cannot confirm it)
     recs = [
         record_joint_response(truth, s, duration=1.5, seed=seed * 10 + i, effects=effects, ar1=ar1)
-        for i, s in enumerate(("step", "chirp", "triangle"))
+        for i, s in enumerate(("step", "chirp", "triangle", "step"))
     ]
     report = run_gap(recs, nominal, max_effects=2, progress=False)
     report["_truth"] = dict(effects)
