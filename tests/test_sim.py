@@ -68,8 +68,8 @@ def test_wrist_state_machine_blends_over_n_cycles():
     assert wrist.z_cmd[0] > before[0]
 
 
-def _trajectory(seed: int, num_envs: int = 1) -> np.ndarray:
-    sim = HandSim(SimParams(), num_envs, seed=seed)
+def _trajectory(seed: int, num_envs: int = 1, nthread: int = 1) -> np.ndarray:
+    sim = HandSim(SimParams(), num_envs, seed=seed, nthread=nthread)
     run_grasp(sim)
     descend(sim, settle_time=0.1)
     states = []
@@ -89,6 +89,8 @@ def test_a_batch_equals_single_simulations():
     single = _trajectory(0, num_envs=1)
     for i in range(3):
         assert np.array_equal(batch[:, i], single[:, 0])
+    # MuJoCo's threads (training uses 2) change nothing
+    assert np.array_equal(_trajectory(0, num_envs=3, nthread=2), batch)
 
 
 def test_instability_is_reported_not_absorbed(grasped):

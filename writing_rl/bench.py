@@ -436,14 +436,21 @@ def _estimator_share(params: SimParams, n: int, steps: int = 40) -> dict:
 
 
 def bench_train(
-    settings: tuple[tuple[int, int, int], ...] = ((32, 4096, 1), (64, 8192, 1), (32, 4096, 2)),
+    settings: tuple[tuple[int, int, int], ...] = (
+        (32, 4096, 1),
+        (64, 8192, 1),
+        (32, 4096, 2),
+        (64, 8192, 2),
+        (128, 16384, 2),
+    ),
     batches: int = 3,
     params: SimParams | None = None,
 ) -> dict:
     """End-to-end PPO frames per second (collection + update) beside collection-only frames per
     second with the same collector and policy, per (num_envs, frames_per_batch, MuJoCo
-    threads); medians over `batches` batches after one warm-up batch. The top-level keys are
-    the training default's (`TrainConfig`)."""
+    threads; with 2 MuJoCo threads the update gets 2 torch threads too); medians over `batches`
+    batches after one warm-up batch. The top-level keys are the training default's
+    (`TrainConfig`)."""
     import tempfile
     from pathlib import Path
 
@@ -460,6 +467,7 @@ def bench_train(
             num_envs=num_envs,
             frames_per_batch=fpb,
             physics_threads=threads,
+            update_threads=threads,
             evaluate=False,
             total_frames=fpb * (batches + 1),
             checkpoint_minutes=1e9,

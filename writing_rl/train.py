@@ -79,8 +79,11 @@ class TrainConfig:
     layers: int = 2
     init_scale: float = 0.3
     seed: int = 0
-    physics_threads: int = 1
-    """MuJoCo's threads for the batched simulation (collection; the PPO update uses one)."""
+    physics_threads: int = 2
+    """MuJoCo's threads for the batched simulation (collection); 2 for this 2-core machine:
+    the results do not depend on it (`mujoco.batch` is bit-identical across thread counts)."""
+    update_threads: int = 2
+    """torch's threads for the PPO update (collection runs the policy on one)."""
     checkpoint_minutes: float = 5.0
     keep_checkpoints: int = 3
     evaluate: bool = True
@@ -97,6 +100,7 @@ class TrainConfig:
             "lr",
             "pool_size",
             "physics_threads",
+            "update_threads",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -384,6 +388,13 @@ class Trainer:
         return stats
 
     def _update(self, batch: TensorDict) -> dict[str, float]:
+        torch.set_num_threads(self.config.update_threads)
+        try:
+            return self._update_on(batch)
+        finally:
+            torch.set_num_threads(1)
+
+    def _update_on(self, batch: TensorDict) -> dict[str, float]:
         c = self.config
         self.norm.update(batch["observation"])
         with torch.no_grad():
