@@ -1,5 +1,11 @@
 """`inhand gap`: where simulation and measurement disagree, which effect is missing, and
-how much the gap shrinks once it is added (joint-response recordings).
+how much the gap shrinks once it is added. `run_gap` takes joint-response and tactile-press
+recordings and merges the two subsystems' reports; the joints' workflow is here
+(`run_joint_gap`), the taxels' in `calibration.tactile_gap` (the same steps and gates,
+`calibration.selection`), and `write_report` writes both, with every named effect in its
+`SimParams` field of the calibration file.
+
+The joints:
 
 1. Replay the recordings with the current model (MuJoCo's warning counters checked: a blown-up
    simulation is a finding, reported, not a residual) and refit its per-group gains: the
@@ -9,8 +15,9 @@ how much the gap shrinks once it is added (joint-response recordings).
    the sign of the joint velocity; before and after.
 3. For every library effect (`calibration.effects`), fit it jointly with the gains (Levenberg-
    Marquardt on finite-difference Jacobians, every column one simulation of one batch; a
-   multi-start over the effect's bounds), and score it: BIC on the effective sample size
-   (n_eff = n (1 - rho1) / (1 + rho1) from the residual's lag-1 autocorrelation), a 95%
+   multi-start over the effect's bounds from the current and the prior gains), and score
+   it: BIC on the effective sample size (n_eff = n (1 - rho1) / (1 + rho1) from the
+   residual's lag-1 autocorrelation), a 95%
    interval from the Gauss-Newton covariance inflated by n / n_eff, and the RMSE on held-out
    recordings.
 4. Accept greedily, one effect per round, while the best candidate passes every gate: dBIC <=
@@ -22,6 +29,7 @@ how much the gap shrinks once it is added (joint-response recordings).
    residual variance); it is never presented as a named effect.
 
 Recordings are split by file: the first ones fit, the last one is held out (at least two).
+Not done: the backward pass of the selection (forward only).
 """
 
 from __future__ import annotations
