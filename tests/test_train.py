@@ -86,6 +86,32 @@ def test_resume_continues_the_step_counter_and_restores_state(tiny_run, tmp_path
         Trainer.create(make_config(total_frames=128, **TINY_TRAIN), SimParams(), run)
 
 
+def test_a_resume_extends_the_budget_and_a_new_run_starts_from_a_checkpoint(tiny_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    with pytest.raises(InhandError, match="can only extend"):
+        Trainer.resume(run, total_frames=64)
+    trainer = Trainer.resume(run, total_frames=192)
+    assert trainer.config.total_frames == 192
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["extended"] == [{"from": 128, "to": 192}]
+    # fine-tuning: new settings (other strokes), the networks of the checkpoint
+    ckpt = sorted((tiny_run / "checkpoints").iterdir())[-1]
+    cfg = make_config(total_frames=64, strokes=("plus", "dashes"), **TINY_TRAIN)
+    tuned = Trainer.create(cfg, SimParams(), tmp_path / "tuned", init_from=ckpt)
+    donor = Trainer.resume(tiny_run)
+    for a, b in zip(donor.actor.state_dict().values(), tuned.actor.state_dict().values(),
+                    strict=True):  # fmt: skip
+        assert torch.equal(a, b)
+    assert json.loads((tmp_path / "tuned" / "config.json").read_text())["init_from"] == str(ckpt)
+    tuned.train(progress=False)
+    assert tuned.frames == 64
+    with pytest.raises(InhandError, match="cannot initialize"):
+        Trainer.create(cfg, SimParams(), tmp_path / "bad", init_from=tmp_path / "missing")
+
+
 def test_truncated_and_tampered_checkpoints_are_refused(tiny_run, tmp_path):
     good = sorted((tiny_run / "checkpoints").iterdir())[-1]
     (tmp_path / "config.json").write_text((tiny_run / "config.json").read_text())

@@ -141,10 +141,11 @@ def _train(args: argparse.Namespace) -> int:
             if f.name not in ("preset", "total_frames")
             and getattr(args, f"set_{f.name}") is not None
         ]
-        if given or args.params:
+        if given or args.params or args.init_from:
             raise InhandError(
                 f"--resume continues a run with its saved settings; only --total-frames may "
-                f"change (to extend it), not {', '.join(given) or '--params'}"
+                f"change (to extend it), not "
+                f"{', '.join(given) or ('--params' if args.params else '--init-from')}"
             )
         trainer = train_main(
             None,
@@ -164,7 +165,13 @@ def _train(args: argparse.Namespace) -> int:
                 overrides[f.name] = tuple(value) if f.name == "strokes" else value
         config = make_config(args.preset, **overrides)
         run = Path(args.run) if args.run else Path("runs") / f"train-{args.preset}"
-        trainer = train_main(config, load_params(args.params), run, progress=not args.quiet)
+        trainer = train_main(
+            config,
+            load_params(args.params),
+            run,
+            progress=not args.quiet,
+            init_from=Path(args.init_from) if args.init_from else None,
+        )
     print(
         json.dumps(
             {"run": str(trainer.run_dir), "frames": trainer.frames, "iterations": trainer.iteration}
@@ -386,6 +393,12 @@ def make_parser() -> argparse.ArgumentParser:
         help="continue a killed run (with --total-frames: train a finished one on)",
     )
     train.add_argument("--params", default=None, help="JSON parameter file")
+    train.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CKPT",
+        help="a new run starts from this checkpoint's networks (fine-tuning)",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_train_options(train)
     train.set_defaults(func=_train)

@@ -119,6 +119,34 @@ SHAPES: dict[str, Callable[[], Stroke]] = {
 """The trained shapes of Table I / Fig. 5(a), by name."""
 
 
+def _segments(name: str, segments_mm: list[tuple[tuple[float, float], tuple[float, float]]]):
+    paths = tuple(np.linspace(np.array(a) * 1e-3, np.array(b) * 1e-3, 200) for a, b in segments_mm)
+    return Stroke(name, paths)
+
+
+PRACTICE: dict[str, Callable[[], Stroke]] = {
+    "dashes": lambda: _segments(
+        "dashes", [((0, 0), (-15, 0)), ((5, 10), (5, -10)), ((10, -5), (22, 7))]
+    ),
+    "plus": lambda: _segments("plus", [((-12, 0), (12, 0)), ((0, 12), (0, -12))]),
+    "square": lambda: _segments(
+        "square",
+        [
+            ((-12, -12), (12, -12)),
+            ((12, -12), (12, 12)),
+            ((12, 12), (-12, 12)),
+            ((-12, 12), (-12, -12)),
+        ],
+    ),  # fmt: skip
+    "star": lambda: _segments(
+        "star",
+        [((-15, 0), (15, 0)), ((-11, -11), (11, 11)), ((0, 15), (0, -15)), ((11, -11), (-11, 11))],
+    ),
+}
+"""Practice strokes with pen lifts (several paths) in every direction: neither digits nor
+text, for a policy that must lift the pen and write what it never trained on."""
+
+
 DIGITS = tuple(str(d) for d in range(10))
 """The digits of Fig. 5(b), written with the Hershey font `futural` (never trained on)."""
 
@@ -126,15 +154,19 @@ TEXT_PREFIX = "text:"
 
 
 def make_stroke(name: str) -> Stroke:
-    """A built-in shape (`SHAPES`), a digit "0"-"9", or `text:<any string>`."""
+    """A built-in shape (`SHAPES`), a practice stroke (`PRACTICE`), a digit "0"-"9", or
+    `text:<any string>`."""
     if name in SHAPES:
         return SHAPES[name]()
+    if name in PRACTICE:
+        return PRACTICE[name]()
     if name in DIGITS:
         return text_stroke(name, name=name)
     if name.startswith(TEXT_PREFIX):
         return text_stroke(name[len(TEXT_PREFIX) :])
     raise ParameterError(
-        f"unknown stroke {name!r}: expected one of {sorted(SHAPES)}, a digit 0-9, "
+        f"unknown stroke {name!r}: expected one of {sorted(SHAPES) + sorted(PRACTICE)}, "
+        "a digit 0-9, "
         f"or '{TEXT_PREFIX}<text>'"
     )
 

@@ -266,7 +266,15 @@ class Trainer:
     # --- runs ------------------------------------------------------------------------------
 
     @classmethod
-    def create(cls, config: TrainConfig, params: SimParams, run_dir: Path) -> Trainer:
+    def create(
+        cls,
+        config: TrainConfig,
+        params: SimParams,
+        run_dir: Path,
+        init_from: Path | None = None,
+    ) -> Trainer:
+        """A new run; `init_from` starts its networks (and the observation normalization they
+        hold) from another run's checkpoint (fine-tuning: new settings, fresh optimizer)."""
         run_dir = Path(run_dir)
         if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
             raise InhandError(f"{run_dir} already holds a run: resume it with --resume {run_dir}")
@@ -277,11 +285,28 @@ class Trainer:
                     "train": config_to_dict(config),
                     "params": params_to_dict(params),
                     "git_revision": git_revision(),
+                    **({"init_from": str(init_from)} if init_from else {}),
                 },
                 indent=2,
             )
         )
-        return cls(config, params, run_dir)
+        trainer = cls(config, params, run_dir)
+        if init_from is not None:
+            trainer.initialize_from(Path(init_from))
+        return trainer
+
+    def initialize_from(self, path: Path) -> None:
+        """Load the actor (and the critic, where the checkpoint has one) from `path`."""
+        from torchrl.checkpoint import Checkpoint
+
+        try:
+            Checkpoint(actor=self.actor).load(path, components=["actor"])
+        except Exception as e:
+            raise InhandError(f"cannot initialize from {path}: {e}") from None
+        try:
+            Checkpoint(critic=self.critic).load(path, components=["critic"])
+        except Exception:  # an actor-only checkpoint (the shipped policy): a fresh critic
+            pass
 
     @classmethod
     def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
@@ -442,13 +467,14 @@ def train_main(
     resume: bool = False,
     progress: bool = True,
     total_frames: int | None = None,
+    init_from: Path | None = None,
 ) -> Trainer:
-    """Create or resume a run (a resume may extend the budget to `total_frames`), train it,
-    evaluate it (if configured)."""
+    """Create or resume a run (a resume may extend the budget to `total_frames`; a new run may
+    start from another's networks, `init_from`), train it, evaluate it (if configured)."""
     if resume:
         trainer = Trainer.resume(run_dir, total_frames)
     else:
-        trainer = Trainer.create(config, params, run_dir)
+        trainer = Trainer.create(config, params, run_dir, init_from)
     trainer.train(progress=progress)
     final = trainer.run_dir / "policy.torchrl"
     if trainer.frames >= trainer.config.total_frames:
