@@ -101,13 +101,13 @@ def test_closed_loop_replay_equals_evaluate(exported):
     want = metrics(rollout(actor, params, config, ("line",)))["line"]
     # eager and TorchScript compute the policy as evaluate does: the same episode, bit for bit
     for backend in ("eager", "torchscript"):
-        result = replay(folder, "line", backend)
+        result = replay(folder, "line", backend, seed=0)
         assert result["metrics"] == want, backend
         # its observation is the environment's (which is float32)
         assert result["max_observation_difference"] < 1e-5
     # ONNX Runtime's kernels round differently (1e-7) and a closed loop with contact carries
     # that on: the same metrics to 1% or 1 um (1 mN)
-    got = replay(folder, "line", "onnx")["metrics"]
+    got = replay(folder, "line", "onnx", seed=0)["metrics"]
     for key in ("x_err_mm", "y_err_mm", "rmse_mm", "f_ext_mean_N"):
         assert got[key] == pytest.approx(want[key], rel=1e-2, abs=1e-3), key
     assert got["perimeter_m"] == pytest.approx(want["perimeter_m"], rel=1e-2, abs=1e-6)

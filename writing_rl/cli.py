@@ -297,7 +297,7 @@ def _export(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from writing_rl.controller import replay
 
-    print(json.dumps(replay(args.export_dir, args.stroke, args.backend), indent=2))
+    print(json.dumps(replay(args.export_dir, args.stroke, args.backend, args.seed), indent=2))
     return 0
 
 
@@ -465,6 +465,9 @@ def make_parser() -> argparse.ArgumentParser:
     rep.add_argument("export_dir")
     rep.add_argument("--stroke", default="circle_small")
     rep.add_argument("--backend", default="onnx", choices=["onnx", "torchscript", "eager"])
+    rep.add_argument(
+        "--seed", type=int, default=None, help="(default: the episode inhand evaluate runs)"
+    )
     rep.set_defaults(func=_replay)
 
     gap = sub.add_parser("gap", help="find the effect the simulator is missing")

@@ -152,10 +152,25 @@ class Controller:
         return float(self.wrist.update(np.array([z]), np.array([zdot]), np.array([self.f_ext]))[0])
 
 
-def replay(export_dir: str | Path, stroke: str, backend: str = "onnx") -> dict:
+def evaluate_seed(stroke: str) -> int:
+    """The seed `inhand evaluate` gives a stroke's episode: it runs the shapes, the digits and
+    the text each as one batch seeded 0, and environment i of a batch seeded s is the single
+    environment seeded s + i."""
+    from writing_rl.strokes import DIGITS, SHAPES
+
+    for group in (tuple(SHAPES), DIGITS):
+        if stroke in group:
+            return group.index(stroke)
+    return 0
+
+
+def replay(
+    export_dir: str | Path, stroke: str, backend: str = "onnx", seed: int | None = None
+) -> dict:
     """The controller driving the simulated hand in closed loop on one stroke, with the same
-    simulator, episode and metrics as `inhand evaluate`; returns its metrics and the largest
-    difference between the controller's observation and the environment's."""
+    simulator, episode (by default `evaluate_seed(stroke)`) and metrics as `inhand evaluate`;
+    returns its metrics and the largest difference between the controller's observation and
+    the environment's."""
     from writing_rl.evaluate import metrics
     from writing_rl.task import TaskConfig, WritingTask
     from writing_rl.train import config_from_dict
@@ -173,7 +188,7 @@ def replay(export_dir: str | Path, stroke: str, backend: str = "onnx") -> dict:
     cfg = dataclasses.replace(config.task(), strokes=(stroke,), randomize=0.0, pool_size=1)
     if not isinstance(cfg, TaskConfig):
         raise TypeError(cfg)
-    task = WritingTask(ctrl.params, cfg, 1, seed=0)
+    task = WritingTask(ctrl.params, cfg, 1, seed=evaluate_seed(stroke) if seed is None else seed)
     r = task.reset(strokes=np.arange(1))
     sim = task.sim
     ctrl.reset(task.q_grasp[0], task.origin[0], task.axis0[0], sim.wrist.state(np.arange(1)))
