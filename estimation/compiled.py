@@ -294,54 +294,21 @@ def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def default_step(
-    ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
-    contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-    win_a, win_n, win_g, win_first, axis_state, tip_state,
-    s, radius, offset, plane, pen_mass, gravity,
-    loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
-    out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
-    out_held, out_x, out_cost, out_lam, out_lm_status,
-):  # fmt: skip
-    """One estimator step for environments `ids` [n]: measurements [n, 3(, 3)] (possibly
-    non-finite), `bad_in` [n, 3] fingertips already known bad, f_meas [n] (N). Updates the state
-    arrays (indexed by environment) in place and fills the outputs (indexed by position in
-    `ids`). One thread."""
-    _default_range(0, ids.shape[0],
-        ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
-        contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-        win_a, win_n, win_g, win_first, axis_state, tip_state,
-        s, radius, offset, plane, pen_mass, gravity,
-        loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
-        out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
-        out_held, out_x, out_cost, out_lam, out_lm_status,
-    )  # fmt: skip
+def default_step(*args):
+    """One estimator step for environments `ids` [n] (`_default_range`'s arguments after its
+    range): measurements [n, 3(, 3)] (possibly non-finite), `bad_in` [n, 3] fingertips already
+    known bad, f_meas [n] (N). Updates the state arrays (indexed by environment) in place and
+    fills the outputs (indexed by position in `ids`). One thread."""
+    _default_range(0, args[0].shape[0], *args)
 
 
 @numba.njit(cache=True, fastmath=_FAST, parallel=True)
-def default_step_parallel(
-    chunks,
-    ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
-    contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-    win_a, win_n, win_g, win_first, axis_state, tip_state,
-    s, radius, offset, plane, pen_mass, gravity,
-    loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
-    out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
-    out_held, out_x, out_cost, out_lam, out_lm_status,
-):  # fmt: skip
+def default_step_parallel(chunks, *args):
     """`default_step` in `chunks` ranges of environments on numba's threads (the environments
     are independent: the same results)."""
-    n = ids.shape[0]
+    n = args[0].shape[0]
     for c in numba.prange(chunks):
-        _default_range(c * n // chunks, (c + 1) * n // chunks,
-            ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
-            contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-            win_a, win_n, win_g, win_first, axis_state, tip_state,
-            s, radius, offset, plane, pen_mass, gravity,
-            loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
-            out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
-            out_held, out_x, out_cost, out_lam, out_lm_status,
-        )  # fmt: skip
+        _default_range(c * n // chunks, (c + 1) * n // chunks, *args)
 
 
 @numba.njit(cache=True, fastmath=_FAST)
@@ -355,7 +322,18 @@ def _default_range(
     out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
     out_held, out_x, out_cost, out_lam, out_lm_status,
 ):  # fmt: skip
-    """`default_step` for the environments at positions k_start..k_end-1 of `ids`."""
+    """`default_step` for the environments at positions k_start..k_end-1 of `ids`.
+
+    Inputs per position k of `ids`: in_contact, bad_in [n, 3] bool, position, force, direction
+    [n, 3, 3] (m, N, unit; world), f_meas [n] (N; used when has_f_meas). State per environment
+    e (read and written): contact_pos, contact_force [B, 3, 3], tip_force [B], first_state [B]
+    bool, axis_prior [B, 3], x_state [B, 5] and win_x [B, 1, 5] (the solution: axis u, tip
+    x, y), win_a, win_n [B, 1, 3, 3], win_g [B, 1, 3], win_first [B, 1], axis_state,
+    tip_state [B, 3]. Constants: s the sigmas (`SIGMAS` order), pen radius and shell offset
+    (m), plane height (m), pen mass (kg), gravity (m/s^2), the LM's settings (`LMConfig`;
+    loss as `LOSSES`). Outputs per position: axis, tip [n, 3], force [n], contact positions
+    and forces [n, 3, 3], gates [n, 3], status, iterations [n], held [n], the LM's x [n, 5],
+    cost, damping and own status [n]."""
     a = np.empty((3, 3))
     nrm = np.empty((3, 3))
     g = np.empty(3)
@@ -451,30 +429,28 @@ def _default_range(
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def measure(taxel_force, taxel_pos, taxel_normal, taxel_threshold, contact_threshold,
-            in_contact, position, force, direction, bad):  # fmt: skip
-    """`estimation.measurements.contact_measurement` with `Estimator.step`'s input check:
-    taxels [n, 3, T] (N) with world positions and normals [n, 3, T, 3]; a fingertip with any
-    non-finite input is `bad` [n, 3] and reads as no contact. Fills the [n, 3(, 3)] outputs."""
-    _measure_range(0, taxel_force.shape[0], taxel_force, taxel_pos, taxel_normal,
-                   taxel_threshold, contact_threshold, in_contact, position, force, direction,
-                   bad)  # fmt: skip
+def measure(*args):
+    """`estimation.measurements.contact_measurement` with `Estimator.step`'s input check
+    (`_measure_range`'s arguments after its range): taxels [n, 3, T] (N) with world positions
+    and normals [n, 3, T, 3]; a fingertip with any non-finite input is `bad` [n, 3] and reads as
+    no contact. Fills the [n, 3(, 3)] outputs."""
+    _measure_range(0, args[0].shape[0], *args)
 
 
 @numba.njit(cache=True, fastmath=_FAST, parallel=True)
-def measure_parallel(chunks, taxel_force, taxel_pos, taxel_normal, taxel_threshold,
-                     contact_threshold, in_contact, position, force, direction, bad):  # fmt: skip
+def measure_parallel(chunks, *args):
     """`measure` in `chunks` ranges of environments on numba's threads."""
-    n = taxel_force.shape[0]
+    n = args[0].shape[0]
     for c in numba.prange(chunks):
-        _measure_range(c * n // chunks, (c + 1) * n // chunks, taxel_force, taxel_pos,
-                       taxel_normal, taxel_threshold, contact_threshold, in_contact, position,
-                       force, direction, bad)  # fmt: skip
+        _measure_range(c * n // chunks, (c + 1) * n // chunks, *args)
 
 
 @numba.njit(cache=True, fastmath=_FAST)
 def _measure_range(k_start, k_end, taxel_force, taxel_pos, taxel_normal, taxel_threshold,
                    contact_threshold, in_contact, position, force, direction, bad):  # fmt: skip
+    """`measure` for environments k_start..k_end-1: taxel_force [n, 3, T] (N), taxel_pos and
+    taxel_normal [n, 3, T, 3] (m, unit), thresholds (N); fills in_contact, bad [n, 3] and
+    position, force, direction [n, 3, 3]."""
     nf, nt = taxel_force.shape[1], taxel_force.shape[2]
     for k in range(k_start, k_end):
         for f in range(nf):
