@@ -29,7 +29,8 @@ The joints:
    residual variance); it is never presented as a named effect.
 
 Recordings are split by file: the first ones fit, the last one is held out (at least two).
-Not done: the backward pass of the selection (forward only).
+After the forward rounds, one backward pass refits without each accepted effect in turn and
+drops any that no longer improves BIC by 10 beside the others.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from calibration.effects import (
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, TactilePress
-from calibration.selection import judge_round
+from calibration.selection import backward_rejection, judge_round
 from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
 
@@ -313,6 +314,7 @@ def run_joint_gap(
 
     accepted, rejected = [], []
     base_bic, base_held = bic(info["sse"], 6), held_rmse(current)
+    base_sse = info["sse"]
     bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)
     for _ in range(max_effects):
         candidates = []
@@ -361,7 +363,19 @@ def run_joint_gap(
         accepted.append(entry)
         current = best["model"]
         base_bic, base_held = bic(best["sse"], best["k"]), best["held_rmse"]
+        base_sse = best["sse"]
     bar.close()
+    # one backward pass: an effect that no longer earns its place beside the others is dropped
+    for name in list(current.effects) if len(current.effects) > 1 else []:
+        rest = [e for e in current.effects if e != name]
+        start = Model(current.log_kp, current.log_kd, {e: current.effects[e] for e in rest})
+        model, fi = fit(sim, fit_recs, start, rest, library)
+        k_with = 6 + len(current.effects)
+        d_bic = bic(base_sse, k_with) - bic(fi["sse"], k_with - 1)
+        if d_bic > -10:
+            current, base_sse = model, fi["sse"]
+            accepted = [e for e in accepted if e["name"] != name]
+            rejected.append(backward_rejection(name, "joints", d_bic))
     after_held = sim.run(held, [current])[0][0]
     after_fit = [s[0] for s in sim.run(fit_recs, [current])]
     diag_after = diagnostics(fit_recs + held, after_fit + [after_held])

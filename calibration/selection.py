@@ -69,3 +69,15 @@ def judge_round(
         **({"competing": competing, "experiment": eff.experiment} if competing else {}),
     }
     return best, entry, rejected
+
+
+def backward_rejection(name: str, subsystem: str, delta_bic: float) -> dict:
+    """The rejected entry of an effect the backward pass dropped (`delta_bic`: BIC with it
+    minus BIC without it, beside the other accepted effects)."""
+    return {
+        "name": name,
+        "subsystem": subsystem,
+        "round": "backward",
+        "reason": f"backward pass: dBIC {delta_bic:.1f} > -10 beside the other accepted effects",
+        "delta_bic": delta_bic,
+    }

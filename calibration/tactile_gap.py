@@ -15,7 +15,9 @@
    multi-start over the effect's bounds, a 1-D search for thresholds) and scored as the
    joints' are (`calibration.gap`): BIC on the effective sample size (from the candidate's own
    residual), a 95% interval, the held-out RMSE, the bounds.
-4. Greedy acceptance with the same gates, confounded runners-up marked `ambiguous`.
+4. Greedy acceptance with the same gates, confounded runners-up marked `ambiguous`; one
+   backward pass drops an effect that no longer improves BIC by 10 beside the others; the
+   accepted set is refitted together.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 
 from calibration.effects import Effect
 from calibration.recordings import TactilePress
-from calibration.selection import judge_round
+from calibration.selection import backward_rejection, judge_round
 from calibration.taxel_model import TaxelModel, press_voltage
 from writing_rl.params import SimParams
 
@@ -417,6 +419,23 @@ def run_tactile_gap(
         cur_fit, x_cur = best["fit"], best["x"]
         base_sse, base_k, base_held = best["sse"], best["k"], best["held_rmse"]
     bar.close()
+    # one backward pass: an effect that no longer earns its place beside the others is dropped
+    for name in list(current) if len(current) > 1 else []:
+        rest = [c for c in current if c != name]
+        f = fitter(rest)
+        i = current.index(name)
+        g = 3 + len(current)
+        x0 = np.concatenate([x_cur[: 3 + i], x_cur[3 + i + 1 : g]])
+        if f.gains:
+            x0 = np.concatenate([x0, x_cur[g:]])
+        x, fi = f.fit(x0)
+        n_eff = effective_n(cur_fit, x_cur)
+        d_bic = delta_bic(base_sse, base_k, fi["sse"], n_params(rest), n_eff)
+        if d_bic > -10:
+            current, cur_fit, x_cur = rest, f, x
+            base_sse, base_k = fi["sse"], n_params(rest)
+            accepted = [e for e in accepted if e["name"] != name]
+            rejected.append(backward_rejection(name, "taxels", d_bic))
     if len(current) > 1:
         x_cur = _refit_accepted(cur_fit, x_cur, current, accepted, held_data, held, n, effective_n)
     after_fit = cur_fit.simulate(x_cur)
