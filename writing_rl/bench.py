@@ -442,6 +442,7 @@ def bench_train(
         (32, 4096, 2),
         (64, 8192, 2),
         (128, 16384, 2),
+        (256, 32768, 2),
     ),
     batches: int = 3,
     params: SimParams | None = None,
