@@ -59,7 +59,7 @@ def test_strokes_command_plots_text(tmp_path):
     out = tmp_path / "s.png"
     assert main(["strokes", "--out", str(out), "circle_small", "7", "text:ab"]) == 0
     assert out.read_bytes()[:4] == b"\x89PNG"
-    assert main(["strokes", "--out", str(out), "square"]) == 2
+    assert main(["strokes", "--out", str(out), "hexagon"]) == 2
 
 
 def test_bad_parameter_file_fails_before_work(tmp_path, capsys):

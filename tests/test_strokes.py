@@ -53,8 +53,8 @@ def test_default_speed_draws_the_small_circle_in_140_steps():
 
 
 def test_unknown_stroke_and_bad_speed_are_errors():
-    with pytest.raises(ParameterError, match="unknown stroke 'square'"):
-        make_stroke("square")
+    with pytest.raises(ParameterError, match="unknown stroke 'hexagon'"):
+        make_stroke("hexagon")
     with pytest.raises(ParameterError, match="speed"):
         sample_stroke(make_stroke("line"), speed=0.0)
 
@@ -109,3 +109,13 @@ def test_bad_text_is_an_error():
         text_stroke("   ")
     with pytest.raises(ParameterError, match="unknown Hershey font"):
         text_stroke("a", font="comic")
+
+
+def test_practice_strokes_lift_the_pen_between_their_paths():
+    from writing_rl.strokes import PRACTICE
+
+    for name in PRACTICE:
+        stroke = make_stroke(name)
+        assert len(stroke.paths) >= 2, name
+        traj = sample_stroke(stroke)
+        assert traj.pen_down.any() and not traj.pen_down.all(), name
