@@ -54,9 +54,7 @@ class PressData:
 
     def taxel_of_rows(self) -> np.ndarray:
         """The usable-taxel index (0..K-1) of every residual row."""
-        k = int(self.use.sum())
-        return np.concatenate([np.nonzero(m)[1] if m.any() else np.zeros(0, int)
-                               for m in self.loaded]) if k else np.zeros(0, int)  # fmt: skip
+        return np.concatenate([np.nonzero(m)[1] for m in self.loaded])
 
 
 def usable_taxels(recs: list[TactilePress]) -> tuple[np.ndarray, list[str]]:
