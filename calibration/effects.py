@@ -4,9 +4,10 @@ joint simulation (`calibration.joint_sim`) or the measurement.
 Each entry: `name`, `subsystem`, `params` (name, unit, null value, physical bounds), `hook`
 (how it enters: a MuJoCo model field, the command signal, the measured signal, or an applied
 torque), `field` (the `SimParams` field that carries it into the simulator from a calibration
-file), `detectors` (the diagnostics that point to it), `confounds` (effects it is confused
-with) and `experiment` (the excitation that tells them apart). `load_library` validates it:
-unique names, null inside the bounds, known hooks and detectors, confounds that exist.
+file), `alias` (a nominal parameter it is indistinguishable from, if any), `detectors` (the
+diagnostics that point to it), `confounds` (effects it is confused with) and `experiment` (the
+excitation that tells them apart). `load_library` validates it: unique names, null inside the
+bounds, known hooks, detectors and aliases, confounds that exist.
 
 Joint effects apply to every finger joint with one shared value (a hand-level parameter); the
 nominal per-group gains are refitted with them. Taxel effects apply to every taxel of a
@@ -78,6 +79,13 @@ class Effect:
     description: str
     field: str = ""
     """Where the simulator carries it: `section.name` of `writing_rl.params.SimParams`."""
+    alias: str = ""
+    """A nominal parameter that enters the model exactly as this effect does (`ALIASES`), so
+    no recording of the joint's motion tells them apart: the workflow judges the effect by
+    how far the refitted nominal parameter strays from its given value instead."""
+
+
+ALIASES = ("kd",)
 
 
 LIBRARY_DATA = [
@@ -100,8 +108,10 @@ LIBRARY_DATA = [
         "param": {"name": "b", "unit": "N m s/rad", "null": 0.0, "lo": 0.0, "hi": 5.0},
         "detectors": ["velocity_correlation"],
         "confounds": [],
-        "experiment": "sines at several frequencies (aliased with the servo's Kd)",
+        "experiment": "back-drive the joints with the servo off: its Kd vanishes, the "
+        "friction stays (in position control both are joint damping)",
         "description": "extra joint damping -b qdot",
+        "alias": "kd",
     },
     {
         "name": "command_delay",
@@ -325,6 +335,9 @@ def load_library(data: list[dict] | None = None) -> dict[str, Effect]:
         field_name = e.get("field", "")
         if field_name and not _is_param_field(field_name):
             raise LibraryError(f"{where}: field {field_name!r} is not a SimParams field")
+        alias = e.get("alias", "")
+        if alias and alias not in ALIASES:
+            raise LibraryError(f"{where}: unknown alias {alias!r}: expected one of {ALIASES}")
         out[e["name"]] = Effect(
             e["name"],
             e["subsystem"],
@@ -335,6 +348,7 @@ def load_library(data: list[dict] | None = None) -> dict[str, Effect]:
             e["experiment"],
             e["description"],
             field_name,
+            alias,
         )
     for eff in out.values():
         missing = set(eff.confounds) - set(out)

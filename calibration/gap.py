@@ -24,13 +24,24 @@ The joints:
    -10, its interval excludes the null value, held-out RMSE improves by >= 10%, not at a bound.
    A confounded runner-up within dBIC 6 makes the effect `ambiguous`, with the experiment
    that tells them apart.
-5. Report what remains: if the final held-out RMSE stays above 1.25x the noise floor (estimated
-   from first differences of the residual), the gap is `unexplained` (with its share of the
-   residual variance); it is never presented as a named effect.
+5. Report what remains (`calibration.structure`): if the final residual still depends on the
+   motion and the command (a regression on them, significant on the effective sample size and
+   explaining >= 5% of the residual), the gap is `unexplained`, with that share; it is never
+   presented as a named effect. Coloured measurement noise does not depend on the motion, so
+   it does not pass for structure.
 
 Recordings are split by file: the first ones fit, the last one is held out (at least two).
 After the forward rounds, one backward pass refits without each accepted effect in turn and
-drops any that no longer improves BIC by 10 beside the others.
+drops any that no longer improves BIC by 10 beside the others; then the accepted set is
+refitted with the gains.
+
+Every fit carries a prior on the gains (log-normal around the given ones, sd
+`GAIN_PRIOR_LOG_SD`, bounded at 3 sd): the servo is overdamped, so scaling kp, kd and the torque
+limit together leaves the motion unchanged and, without it, a torque limit hides in gains
+several times too stiff. An effect that enters the model exactly as a nominal parameter does
+(`Effect.alias`: viscous friction is joint damping, as the servo's Kd is) cannot win a BIC
+contest against it; it is named `ambiguous` with that parameter when the refitted Kd exceeds
+the given one by more than the prior's sd, with the experiment that would separate them.
 """
 
 from __future__ import annotations
@@ -55,10 +66,24 @@ from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, TactilePress
 from calibration.selection import backward_rejection, judge_round
+from calibration.structure import joint_features, residual_structure
 from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
 
 GROUPS = GROUPINGS["per_group"]
+NOMINAL_ITERATIONS = 25
+START_SSE_RATIO = 1.5
+RANKED_FITS = 4
+"""Candidates fitted per round, the best by their cheap rank (the rest are `ranked out`)."""
+GAIN_PRIOR_LOG_SD = 0.25
+"""The given gains are trusted to about 25% (1 sd, log scale): a datasheet's tolerance. In the
+servo's overdamped regime (tiny inertia) scaling kp, kd and the torque limit together leaves the
+motion unchanged, so without a prior a torque limit is absorbed by gains several times too
+stiff; with it, a limit explains the data at plausible gains."""
+GAIN_RANGE = 3 * GAIN_PRIOR_LOG_SD
+"""The refitted gains stay within 3 prior sd (a factor of 2.1) of the given ones: far outside
+it a fit is compensating for a missing effect (and exp() of an unbounded log gain overflows).
+Gains that end at this bound are reported (`fitted.gains_at_bound`)."""
 
 
 @dataclass
@@ -85,6 +110,13 @@ class Simulator:
         self.library = library
         self.rate = params.physics.control_hz
         self.unstable = 0
+        self.prior_log_gains = np.log(
+            [np.mean(np.asarray(g)[j]) for g in (params.hand.kp, params.hand.kd) for j in GROUPS]
+        )
+        """The given per-group log gains [6] (kp, then kd): the centre of `GAIN_RANGE` and the
+        mean of the gains' prior."""
+        self.prior_weight = 0.0
+        """Noise sd (rad) / `GAIN_PRIOR_LOG_SD`: the prior's rows in every fit (0: none)."""
 
     def run(self, recs: list[JointResponse], models: list[Model]) -> list[np.ndarray]:
         """Simulated measurements [n_models, T, 8] per recording."""
@@ -105,9 +137,11 @@ class Simulator:
             cmd = np.stack(
                 [effective_command(r.q_cmd, m.effects, self.library, self.rate) for m in models]
             )
-            q, unstable = replay.replay(cmd, r.q[0], kp, kd, hooks)
-            self.unstable += int(unstable.sum())
             bias = np.array([measurement_bias(m.effects, self.library) for m in models])
+            # the joints start where the first sample says, less the encoder's bias
+            q0 = r.q[0][None, :] - bias[:, None]
+            q, unstable = replay.replay(cmd, q0, kp, kd, hooks)
+            self.unstable += int(unstable.sum())
             q = q + bias[:, None, None]
             out.append(q)
         return out
@@ -137,12 +171,16 @@ def fit(
     library: dict[str, Effect],
     iterations: int = 8,
 ) -> tuple[Model, dict]:
-    """Refit the gains and the effects in `free` (the others in start.effects stay fixed)."""
+    """Refit the gains and the effects in `free` (the others in start.effects stay fixed):
+    least squares on the recordings plus the gains' prior (`Simulator.prior_weight`). The
+    returned `sse`, `residual` are the data's alone; `jacobian` has the prior's 6 rows last."""
     fixed = {k: v for k, v in start.effects.items() if k not in free}
     x0 = _pack(start, free)
     p = len(x0)
-    lo = np.concatenate([np.full(6, -np.inf), [library[n].param.lo for n in free]])
-    hi = np.concatenate([np.full(6, np.inf), [library[n].param.hi for n in free]])
+    prior = sim.prior_log_gains
+    lo = np.concatenate([prior - GAIN_RANGE, [library[n].param.lo for n in free]])
+    hi = np.concatenate([prior + GAIN_RANGE, [library[n].param.hi for n in free]])
+    x0 = np.clip(x0, lo, hi)
     steps = np.concatenate(
         [np.full(6, 1e-3), [1e-3 * (library[n].param.hi - library[n].param.lo) for n in free]]
     )
@@ -150,9 +188,16 @@ def fit(
     def models_for(xs: np.ndarray) -> list[Model]:
         return [_unpack(np.clip(x, lo, hi), free, fixed) for x in xs]
 
+    # the gains' prior as pseudo-observations: w (log g - log g0), w = noise / prior sd
+    w = sim.prior_weight
+    prior_jac = np.zeros((6, p))
+    prior_jac[:, :6] = w * np.eye(6)
+
     def fun(x: torch.Tensor) -> torch.Tensor:
-        sims = sim.run(recs, models_for(x.numpy()))
-        return torch.from_numpy(_residual(recs, [s[0] for s in sims]))[None]
+        xn = x.numpy()
+        sims = sim.run(recs, models_for(xn))
+        data = _residual(recs, [s[0] for s in sims])
+        return torch.from_numpy(np.concatenate([data, w * (xn[0, :6] - prior)]))[None]
 
     def jac(x: torch.Tensor) -> torch.Tensor:
         base = x.numpy()[0]
@@ -160,37 +205,58 @@ def fit(
         sims = sim.run(recs, models_for(np.stack(xs)))
         r = [_residual(recs, [s[k] for s in sims]) for k in range(p + 1)]
         cols = [(r[i + 1] - r[0]) / steps[i] for i in range(p)]
-        return torch.from_numpy(np.stack(cols, axis=1))[None]
+        return torch.from_numpy(np.concatenate([np.stack(cols, axis=1), prior_jac]))[None]
 
     res = solve(fun, torch.from_numpy(x0)[None], jac, LMConfig(max_iter=iterations, tol=1e-10))
     x = np.clip(res.x.numpy()[0], lo, hi)
     model = _unpack(x, free, fixed)
-    r = fun(torch.from_numpy(x)[None]).numpy()[0]
+    full = fun(torch.from_numpy(x)[None]).numpy()[0]
     j = jac(torch.from_numpy(x)[None]).numpy()[0]
+    r = full[:-6]
     at_bound = [
         n
         for i, n in enumerate(free)
         if min(abs(x[6 + i] - lo[6 + i]), abs(x[6 + i] - hi[6 + i])) < 2 * steps[6 + i]
     ]
-    return model, {"residual": r, "jacobian": j, "sse": float(r @ r), "at_bound": at_bound}
+    return model, {
+        "residual": r,
+        "jacobian": j,
+        "sse": float(r @ r),
+        "objective": float(full @ full),
+        "at_bound": at_bound,
+    }
 
 
 def multistart(
     sim: Simulator, recs, base: Model, name: str, library, prior: Model | None = None
-) -> Model:
-    """The best of a few values across the effect's bounds as the fit's start, each with the
-    current gains and (if given) the prior ones: gains refitted without the effect have
-    absorbed part of it (a saturation softens them), so the truth can be nearer the prior
-    gains. One batch."""
+) -> tuple[list[Model], float]:
+    """Starts for the fit of effect `name` and the best start's SSE (the candidate's cheap
+    rank): for the current gains and (if given) the prior ones, the best of 11 values across
+    the effect's bounds (one batch). Gains refitted without
+    the effect have absorbed part of it (a torque limit makes them stiff and damped), so the
+    truth can lie nearer the prior gains, in another basin: each start is fitted."""
     p = library[name].param
-    grid = [v for v in np.linspace(p.lo, p.hi, 6) if abs(v - p.null) > 1e-12][:5]
+    grid = [v for v in np.linspace(p.lo, p.hi, 12) if abs(v - p.null) > 1e-12][:11]
     gains = [base] + ([prior] if prior is not None else [])
     models = [
         Model(g.log_kp, g.log_kd, {**base.effects, name: float(v)}) for g in gains for v in grid
     ]
     sims = sim.run(recs, models)
-    sse = [float(np.sum(_residual(recs, [s[k] for s in sims]) ** 2)) for k in range(len(models))]
-    return models[int(np.argmin(sse))]
+    sse = np.array(
+        [float(np.sum(_residual(recs, [s[k] for s in sims]) ** 2)) for k in range(len(models))]
+    ).reshape(len(gains), len(grid))
+    best = sse.min(axis=1)
+    # a start far worse than the best one is not worth a fit
+    keep = [g for g in range(len(gains)) if best[g] <= START_SSE_RATIO * best.min()]
+    return [models[g * len(grid) + int(np.argmin(sse[g]))] for g in keep], float(best.min())
+
+
+def fit_best(
+    sim: Simulator, recs, starts: list[Model], free: list[str], library, iterations: int = 8
+) -> tuple[Model, dict]:
+    """`fit` from every start; the lowest objective (SSE plus the gains' prior) wins."""
+    fits = [fit(sim, recs, s, free, library, iterations) for s in starts]
+    return min(fits, key=lambda f: f[1]["objective"])
 
 
 # --- diagnostics ------------------------------------------------------------------------------
@@ -224,7 +290,10 @@ def diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict[str, 
         "xcorr_peak_lag": int(lags[int(np.argmax(np.abs(xc)))]),
         "xcorr_peak": float(xc[int(np.argmax(np.abs(xc)))]),
         "sign_velocity_difference_rad": float(pos - neg),
-        "noise_floor_rad": float(np.sqrt(np.mean(np.diff(r_all, axis=0) ** 2) / 2)),
+        # white noise only: first differences of coloured noise see a fraction of it
+        "noise_floor_first_difference_rad": float(
+            np.sqrt(np.mean(np.diff(r_all, axis=0) ** 2) / 2)
+        ),
     }
 
 
@@ -299,7 +368,10 @@ def run_joint_gap(
     before_held = sim.run(held, [given])[0][0]
     before_fit = [s[0] for s in sim.run(fit_recs, [given])]
     diag_before = diagnostics(fit_recs + held, before_fit + [before_held])
-    current, info = fit(sim, fit_recs, given, [], library)
+    # the nominal model converged: every candidate is judged against its best, not against
+    # gains that its own refit would go on improving
+    sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / GAIN_PRIOR_LOG_SD
+    current, info = fit(sim, fit_recs, given, [], library, iterations=NOMINAL_ITERATIONS)
     r0 = info["residual"]
     n = len(r0)
     rho = float(np.corrcoef(r0[1:], r0[:-1])[0, 1])
@@ -318,18 +390,35 @@ def run_joint_gap(
     bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)
     for _ in range(max_effects):
         candidates = []
-        for name in [n for n in names if n not in current.effects]:
-            start = multistart(sim, fit_recs, current, name, library, prior=given)
-            model, fi = fit(sim, fit_recs, start, [name], library)
+        # rank cheaply (the best start's SSE, forward simulations only), fit the best few
+        ranked = {
+            name: multistart(sim, fit_recs, current, name, library, prior=given)
+            for name in names
+            if name not in current.effects
+        }
+        order = sorted(ranked, key=lambda nm: ranked[nm][1])
+        for name in order[RANKED_FITS:]:
+            rejected.append(
+                {
+                    "name": name,
+                    "subsystem": "joints",
+                    "round": len(accepted) + 1,
+                    "reason": f"ranked out: its best start's SSE is "
+                    f"{ranked[name][1] / ranked[order[0]][1]:.2f}x the best candidate's "
+                    f"(only the best {RANKED_FITS} are fitted)",
+                    "delta_bic": None,
+                }
+            )
+        bar.update(len(order[RANKED_FITS:]))
+        for name in order[:RANKED_FITS]:
+            starts = ranked[name][0]
+            # jointly with the effects already accepted: one that absorbed part of this one
+            # (a lag standing in for a delay) gives it back
+            free = [*current.effects, name]
+            model, fi = fit_best(sim, fit_recs, starts, free, library)
             k = 6 + len(current.effects) + 1
             d_bic = bic(fi["sse"], k) - base_bic
-            j = fi["jacobian"]
-            s2 = fi["sse"] / max(n - k, 1)
-            try:
-                cov = np.linalg.inv(j.T @ j) * s2 * (n / n_eff)
-                half = 1.96 * math.sqrt(max(cov[-1, -1], 0.0))
-            except np.linalg.LinAlgError:
-                half = math.inf
+            half = _half_width(fi, len(free) - 1, n_eff)
             value = model.effects[name]
             p = library[name].param
             h = held_rmse(model)
@@ -376,37 +465,59 @@ def run_joint_gap(
             current, base_sse = model, fi["sse"]
             accepted = [e for e in accepted if e["name"] != name]
             rejected.append(backward_rejection(name, "joints", d_bic))
+    # refit the accepted set (gains and effects together) and judge the aliased effects from
+    # how far the refitted nominal parameters stray from the given ones
+    current, final_fit = fit(sim, fit_recs, current, list(current.effects), library)
+    for i, name in enumerate(current.effects):  # the report gives the final values
+        entry = next(e for e in accepted if e["name"] == name)
+        ((pname, p),) = entry["params"].items()
+        value, half = current.effects[name], _half_width(final_fit, i, n_eff)
+        entry["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
+        entry["evidence"]["held_out_rmse_after_rad"] = held_rmse(current)
+    for name in [n for n in names if library[n].alias and n not in current.effects]:
+        entry = _alias_entry(name, library[name], current, final_fit, sim, n_eff, held_rmse)
+        if entry is not None:
+            accepted.append(entry)
     after_held = sim.run(held, [current])[0][0]
     after_fit = [s[0] for s in sim.run(fit_recs, [current])]
     diag_after = diagnostics(fit_recs + held, after_fit + [after_held])
     kp, kd = current.gains()
+    all_recs, all_sims = fit_recs + held, after_fit + [after_held]
+    structure = residual_structure(
+        [(s - r.q)[1:] for r, s in zip(all_recs, all_sims, strict=True)],
+        [joint_features(r.q_cmd, s, sim.rate) for r, s in zip(all_recs, all_sims, strict=True)],
+    )
     gap = {}
     for j, joint in enumerate(held[0].joint_names):
         b = float(np.sqrt(np.mean((before_held - held[0].q)[1:, j] ** 2)))
         a = float(np.sqrt(np.mean((after_held - held[0].q)[1:, j] ** 2)))
-        noise = float(np.sqrt(np.mean(np.diff((after_held - held[0].q)[1:, j]) ** 2) / 2))
         gap[joint] = {
             "held_out_rmse_before_rad": b,
             "held_out_rmse_after_rad": a,
             "shrink": b / max(a, 1e-12),
-            "noise_floor_rad": noise,
+            "noise_floor_rad": structure["noise_rms"][j],
         }
-    floor = diag_after["noise_floor_rad"]
+    floor = float(np.sqrt(np.mean(np.square(structure["noise_rms"]))))
     final = diag_after["rmse_rad"]
-    unexplained_share = max(0.0, 1.0 - (floor / max(final, 1e-12)) ** 2)
     return {
         "effects": accepted,
         "rejected": rejected,
         "gap": gap,
         "unexplained": {
-            "structure_remains": bool(final > 1.25 * floor),
-            "residual_variance_share": unexplained_share,
+            "structure_remains": structure["structure_remains"],
+            "residual_variance_share": structure["explained_share"],
             "rmse_rad": final,
             "noise_floor_rad": floor,
             "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
+            "structure_test": structure,
         },
         "diagnostics": {"before": diag_before, "after": diag_after},
-        "fitted": {"kp": kp.tolist(), "kd": kd.tolist(), "effects": dict(current.effects)},
+        "fitted": {
+            "kp": kp.tolist(),
+            "kd": kd.tolist(),
+            "effects": dict(current.effects),
+            "gains_at_bound": _gains_at_bound(current, sim.prior_log_gains),
+        },
         "unstable_simulations": sim.unstable,
         "recordings": {"fit": len(fit_recs), "held_out": 1},
         "_traces": {
@@ -416,6 +527,84 @@ def run_joint_gap(
             "t": held[0].t,
         },
     }
+
+
+def _half_width(fi: dict, i: int, n_eff: float) -> float:
+    """The 95% half-width of free effect i of a `fit` (Gauss-Newton covariance, its prior rows
+    included, inflated by n / n_eff); inf where the normal equations are singular."""
+    j, r = fi["jacobian"], fi["residual"]
+    n, k = len(r), j.shape[1]
+    try:
+        cov = np.linalg.inv(j.T @ j) * fi["sse"] / max(n - k, 1) * (n / n_eff)
+    except np.linalg.LinAlgError:
+        return math.inf
+    return 1.96 * math.sqrt(max(float(cov[6 + i, 6 + i]), 0.0))
+
+
+def _alias_entry(
+    name: str, effect: Effect, model: Model, fi: dict, sim: Simulator, n_eff: float, held_rmse
+) -> dict | None:
+    """The report entry of an effect aliased with the servo's Kd (`Effect.alias`), or None.
+
+    Its value is the damping the refit added to the given Kd, b = mean over joints of
+    (kd_fit - kd_given) with a 95% interval from the fit's covariance (its prior rows
+    included; inflated by n / n_eff). It is named, `ambiguous` with the servo's Kd, when that
+    interval excludes 0 and b exceeds the gains' prior sd (`GAIN_PRIOR_LOG_SD`) of the given
+    Kd: more damping than the given gains' tolerance allows. The refitted Kd already holds it:
+    the calibration file does not add it again."""
+    if effect.alias != "kd":
+        raise ValueError(f"effect {name}: unknown alias {effect.alias!r}")
+    counts = np.array([len(g) for g in GROUPS], dtype=float)
+    kd_fit = np.exp(model.log_kd)
+    kd_given = np.exp(sim.prior_log_gains[3:6])
+    value = float(counts @ (kd_fit - kd_given) / counts.sum())
+    grad = np.zeros(fi["jacobian"].shape[1])
+    grad[3:6] = kd_fit * counts / counts.sum()
+    n, k = len(fi["residual"]), fi["jacobian"].shape[1]
+    try:
+        cov = np.linalg.inv(fi["jacobian"].T @ fi["jacobian"]) * fi["sse"] / max(n - k, 1)
+        half = 1.96 * math.sqrt(max(float(grad @ cov @ grad) * n / n_eff, 0.0))
+    except np.linalg.LinAlgError:
+        return None
+    given = float(counts @ kd_given / counts.sum())
+    tolerance = given * (math.exp(GAIN_PRIOR_LOG_SD) - 1.0)
+    if not (value - half > 0 and value > tolerance):
+        return None
+    h = held_rmse(model)
+    return {
+        "name": name,
+        "subsystem": effect.subsystem,
+        "description": effect.description,
+        "params": {
+            effect.param.name: {
+                "value": value,
+                "unit": effect.param.unit,
+                "ci95": [value - half, value + half],
+            }
+        },
+        "evidence": {
+            "delta_bic": None,
+            "kd_given": given,
+            "kd_refitted": float(counts @ kd_fit / counts.sum()),
+            "tolerance": tolerance,
+            "held_out_rmse_before_rad": h,
+            "held_out_rmse_after_rad": h,
+            "n_eff": n_eff,
+            "detectors": list(effect.detectors),
+            "note": "aliased with the servo's Kd: the refitted damping exceeds the given Kd "
+            "beyond its tolerance; already in the refitted kd (not added again)",
+        },
+        "status": "ambiguous",
+        "competing": "servo Kd (nominal gain)",
+        "experiment": effect.experiment,
+    }
+
+
+def _gains_at_bound(model: Model, prior: np.ndarray) -> list[str]:
+    """Per-group gains within 1% of `GAIN_RANGE` from the given ones (e.g. `kp_mcp`)."""
+    names = [f"{g}_{j}" for g in ("kp", "kd") for j in ("mcp", "pip", "spread")]
+    x = np.concatenate([model.log_kp, model.log_kd])
+    return [n for n, d in zip(names, np.abs(x - prior), strict=True) if d > 0.99 * GAIN_RANGE]
 
 
 def write_report(report: dict, out: str | Path, params: SimParams) -> None:
@@ -443,7 +632,9 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
             f"| {e['subsystem']} | {e['name']} | {e['status']}"
             + (f" (vs {e['competing']}: {e['experiment']})" if "competing" in e else "")
             + f" | {pname} ({p['unit']}) | {p['value']:.4g} | "
-            f"[{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | {ev['delta_bic']:.1f} | "
+            f"[{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | "
+            + ("-" if ev["delta_bic"] is None else f"{ev['delta_bic']:.1f}")
+            + " | "
             f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
             f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
         )
@@ -461,15 +652,21 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     for name, u in report["unexplained"]["subsystems"].items():
         si = "rad" if name == "joints" else "V"
         unit = "mrad" if si == "rad" else "mV"
-        test = (
-            f"common-mode ratio {u['common_mode_ratio']:.2f}"
-            if "common_mode_ratio" in u
-            else f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit}"
-        )
+        if "common_mode_ratio" in u:
+            test = (
+                f"common-mode ratio {u['common_mode_ratio']:.2f}, "
+                f"{100 * u['residual_variance_share']:.0f}% of the residual variance unexplained"
+            )
+        else:
+            st = u["structure_test"]
+            test = (
+                f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit}; the motion and the "
+                f"command explain {100 * st['explained_share']:.1f}% of the residual, "
+                f"p = {st['p_value']:.2g} on n_eff = {st['n_eff']:.0f}"
+            )
         lines.append(
             f"{name}: unexplained structure remains: {u['structure_remains']} (residual "
-            f"{1e3 * u[f'rmse_{si}']:.3f} {unit}, {test}, "
-            f"{100 * u['residual_variance_share']:.0f}% of the residual variance unexplained)."
+            f"{1e3 * u[f'rmse_{si}']:.3f} {unit}, {test})."
         )
     lines += [
         "",

@@ -2,7 +2,7 @@
 
 Joints: per seed the truth is the nominal hand with its per-group gains perturbed by up to
 10% (so the workflow must refit them), plus the scenario's hidden effects; four recordings
-(step, chirp, triangle to fit, another step held out; 1.5 s each, 2 mrad noise, 1 mrad
+(a staircase, a chirp and a triangle to fit, a step held out; 1.5 s each, 2 mrad noise, 1 mrad
 encoder rounding, 1% dropouts).
 Taxels: the fingertip's shared curve perturbed by up to 10%, three press recordings
 (`run_taxel_case`). Scenarios, for both subsystems: each library effect alone, strong and
@@ -59,6 +59,8 @@ WEAK = {
     "taxel_saturation": 2.05,
     "taxel_dead_zone": 0.015,
 }
+JOINT_PROTOCOL = ("staircase", "chirp", "triangle", "step")
+"""The joint recordings of one seed, in order: the last is held out."""
 PAIRS = {
     "delay_and_lag": {"command_delay": 0.03, "servo_lag": 0.04},
     "coulomb_and_backlash": {"coulomb_friction": 0.1, "backlash": 0.04},
@@ -101,11 +103,12 @@ def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") ->
     group = ["mcp", "pip", "spread", "mcp", "pip", "spread", "mcp", "pip"]
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
-    # fit on a step, a chirp and a triangle; hold out another step (steps excite most effects:
-    # a held-out trial that cannot show an effect cannot confirm it)
+    # fit on a staircase (steps of every size: a torque limit is an amplitude dependence), a
+    # chirp and a triangle; hold out a step (steps excite most effects: a held-out trial that
+    # cannot show an effect cannot confirm it)
     recs = [
         record_joint_response(truth, s, duration=1.5, seed=seed * 10 + i, effects=effects, ar1=ar1)
-        for i, s in enumerate(("step", "chirp", "triangle", "step"))
+        for i, s in enumerate(JOINT_PROTOCOL)
     ]
     report = run_gap(recs, nominal, max_effects=2, progress=False)
     report["_truth"] = dict(effects)

@@ -66,7 +66,7 @@ class JointReplay:
         hooks: dict | None = None,
     ):
         """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] (or one per simulation,
-        [n, T, 8]) from q0 [8], and [n] bool (True where the simulation went unstable).
+        [n, T, 8]) from q0 [8] (or [n, 8]), and [n] bool (True where the simulation went unstable).
         `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint)."""
         idx, n = self.index, self.num_sims
         hooks = hooks or {}
@@ -100,6 +100,6 @@ class JointReplay:
             record=("qpos",),
         )
         qpos_t = out["qpos"][:, self.substeps - 1 :: self.substeps, :][:, :, idx.finger_qpos]
-        q = np.concatenate([np.broadcast_to(q0, (n, 1, 8)), qpos_t], axis=1)
+        q = np.concatenate([np.broadcast_to(q0, (n, 8))[:, None, :], qpos_t], axis=1)
         unstable = self.batch.warning[:, :, 1].sum(axis=1) > warnings_before
         return q, unstable

@@ -594,4 +594,50 @@ def _value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
         half = 1.96 * math.sqrt(var / (2 * max(len(gains) - 1, 1)) + var_est / len(gains))
         return sigma, half
     i = f.names.index(name)
+    if f.library[name].hook in STEP_HOOKS:
+        return float(x[3 + i]), _profile_half_width(f, x, 3 + i, fi["sse"], s2 * n / n_eff)
     return float(x[3 + i]), 1.96 * math.sqrt(max(cov[3 + i, 3 + i], 0.0))
+
+
+STEP_HOOKS = ("force_deadband",)
+"""Effects whose voltages jump where a sample crosses the parameter (a dead zone's edge): the
+SSE is a staircase in it, its derivative zero almost everywhere, so a Gauss-Newton interval
+is meaningless; `_profile_half_width` gives theirs."""
+
+
+def _profile_half_width(f: TaxelFit, x: np.ndarray, i: int, sse0: float, s2_eff: float) -> float:
+    """The 95% half-width of entry i from its profile, the others held: how far it can move
+    either way before the SSE rises by chi2(1, 0.95) = 3.84 noise variances (`s2_eff`: the
+    variance inflated by n / n_eff). Steps outward (growing) to the first value over the limit,
+    then bisects the crossing; the larger side is the half-width."""
+    limit = sse0 + 3.84 * s2_eff
+    span = f.hi[i] - f.lo[i]
+
+    def sse(v: float) -> float:
+        xv = x.copy()
+        xv[i] = v
+        return float(np.sum(f.residual(xv) ** 2))
+
+    widths = []
+    for sign in (-1.0, 1.0):
+        ok, step, bad = 0.0, 1e-4 * span, None
+        while bad is None:
+            d = ok + step
+            v = x[i] + sign * d
+            if not f.lo[i] <= v <= f.hi[i]:
+                break
+            if sse(v) > limit:
+                bad = d
+            else:
+                ok, step = d, step * 2.0
+        if bad is None:  # the bound is inside the interval
+            widths.append(abs((f.hi[i] if sign > 0 else f.lo[i]) - x[i]))
+            continue
+        for _ in range(12):
+            mid = 0.5 * (ok + bad)
+            if sse(x[i] + sign * mid) > limit:
+                bad = mid
+            else:
+                ok = mid
+        widths.append(bad)
+    return float(max(widths))

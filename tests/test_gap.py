@@ -77,6 +77,50 @@ def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():
     assert unknown["unexplained"]["residual_variance_share"] > 0.5
 
 
+def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_aliased_with_kd():
+    # the servo is overdamped: scaling kp, kd and the limit together leaves the motion alike,
+    # so without the gains' prior the limit hides in gains ~7x too stiff (and with it, the
+    # limit is known only to about +-25%: the interval says so)
+    sat = run_case({"torque_saturation": 0.3}, 0.0, seed=0)
+    assert [e["name"] for e in sat["effects"]] == ["torque_saturation"]
+    (tau,) = sat["effects"][0]["params"].values()
+    assert tau["ci95"][0] < 0.3 < tau["ci95"][1] and tau["value"] == pytest.approx(0.3, rel=0.25)
+    assert sat["fitted"]["joints"]["gains_at_bound"] == []
+    # extra damping enters exactly as the servo's Kd does: named, ambiguous with it
+    visc = run_case({"viscous_friction": 1.0}, 0.0, seed=0)
+    (entry,) = visc["effects"]
+    assert entry["name"] == "viscous_friction" and entry["status"] == "ambiguous"
+    assert "Kd" in entry["competing"]
+    (b,) = entry["params"].values()
+    assert b["value"] == pytest.approx(1.0, rel=0.2)
+    # already in the refitted kd: the calibration file must not add it a second time
+    assert "viscous_friction" not in visc["fitted"]["joints"]["effects"]
+
+
+def test_the_structure_test_ignores_coloured_noise_and_sees_a_missing_gain():
+    from calibration.structure import joint_features, residual_structure
+
+    rng = np.random.default_rng(0)
+    t = np.arange(1001) / 250.0
+    q_cmd = 0.15 * np.sign(np.sin(2 * np.pi * t))[:, None] * np.ones((1, 8))
+    q_sim = np.zeros_like(q_cmd)
+    for k in range(1, len(t)):  # a first-order response
+        q_sim[k] = q_sim[k - 1] + 0.1 * (q_cmd[k - 1] - q_sim[k - 1])
+    feats = [joint_features(q_cmd, q_sim, 250.0)]
+    white = rng.standard_normal((1000, 8))
+    coloured = np.empty_like(white)
+    coloured[0] = white[0]
+    for k in range(1, len(white)):
+        coloured[k] = 0.9 * coloured[k - 1] + np.sqrt(1 - 0.81) * white[k]
+    for noise in (white, coloured):
+        result = residual_structure([0.002 * noise], feats)
+        assert not result["structure_remains"], result
+    # a residual that follows the excursion (a command gain of 0.9) is structure
+    missing = 0.1 * (q_sim[1:] - q_sim[0]) + 0.002 * coloured
+    result = residual_structure([missing], feats)
+    assert result["structure_remains"] and result["explained_share"] > 0.5
+
+
 def test_bad_inputs_are_refused(tmp_path, capsys):
     rec = record_joint_response(SimParams(), "step", duration=0.5)
     with pytest.raises(ValueError, match="at least two joint recordings"):

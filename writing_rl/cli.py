@@ -422,7 +422,9 @@ def make_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record-sim", help="a recording from the simulator")
     rec.add_argument("kind", choices=["joint", "tactile"])
     rec.add_argument("--out", required=True, help=".npz file")
-    rec.add_argument("--signal", default="step", choices=["step", "triangle", "sine", "chirp"])
+    rec.add_argument(
+        "--signal", default="step", choices=["step", "triangle", "sine", "chirp", "staircase"]
+    )
     rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument(
