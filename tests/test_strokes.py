@@ -8,6 +8,7 @@ from writing_rl.strokes import (
     DEFAULT_SPEED,
     DIGITS,
     SHAPES,
+    centred,
     make_stroke,
     sample_stroke,
     text_stroke,
@@ -119,3 +120,17 @@ def test_practice_strokes_lift_the_pen_between_their_paths():
         assert len(stroke.paths) >= 2, name
         traj = sample_stroke(stroke)
         assert traj.pen_down.any() and not traj.pen_down.all(), name
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_a_centred_shape_keeps_its_form_and_halves_the_reach(name):
+    shape = make_stroke(name)
+    moved = centred(shape)
+    pts, orig = moved.points, shape.points
+    assert np.allclose(pts.max(axis=0), -pts.min(axis=0))  # the box is centred
+    assert np.allclose(np.diff(pts, axis=0), np.diff(orig, axis=0))  # a pure translation
+    assert moved.length == pytest.approx(shape.length)
+    traj = sample_stroke(moved)
+    starts_on_shape = np.linalg.norm(moved.paths[0][0]) < 1e-9
+    assert traj.pen_down[0] == starts_on_shape  # otherwise a pen-up move to the first point
+    assert np.abs(traj.pos).max() <= np.abs(sample_stroke(shape).pos).max() + 1e-9

@@ -8,6 +8,7 @@ import pickle
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from conftest import TINY_TRAIN
@@ -171,7 +172,11 @@ def test_the_trained_policy_writes_a_stroke_deterministically(tiny_run):
         "f_ext_mean_N",
         "f_ext_std_N",
         "contact_fraction",
+        "estimate_x_err_mm",
+        "estimate_y_err_mm",
     }
+    # the policy's own view of the tip (the pose source's estimate) against the truth
+    assert 0 <= m["estimate_x_err_mm"] < 1e3 and np.isfinite(m["estimate_y_err_mm"])
 
 
 def test_a_short_run_on_a_trivial_target_improves_the_return(tmp_path):

@@ -5,7 +5,11 @@ with the policy's mean action, until the stroke ends or the episode terminates. 
 the pen-down steps (Table I's definitions): `x_err_mm`, `y_err_mm` (mean absolute error of the
 pen tip against the target along x and y), `rmse_mm`, `perimeter_m` (the length the tip
 actually drew), `f_ext_mean_N`, `f_ext_std_N` (tip force), `contact_fraction` (pen-down steps
-with the tip on the paper), `completed` (the stroke reached its end).
+with the tip on the paper), `completed` (the stroke reached its end), and the policy's own
+view: `estimate_x_err_mm`, `estimate_y_err_mm`, the mean absolute error of the tip position in
+its observation (the pose source's estimate) against the true tip. A policy that closes the
+loop on that estimate can track no better than it, on average, unless the estimate's error is
+a constant offset.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from writing_rl.errors import InhandError
 from writing_rl.params import SimParams, params_from_dict
 from writing_rl.policy import make_networks
 from writing_rl.strokes import DIGITS, SHAPES
-from writing_rl.task import WritingTask
+from writing_rl.task import WritingTask, observation_slices
 
 TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
     "circle_small": {"perimeter_m": 0.094, "x_err_mm": 0.087, "y_err_mm": 0.074},
@@ -78,7 +82,8 @@ def rollout(
     r = task.reset(strokes=np.arange(n))
     steps = int(task.stroke_len.max()) - 1
     active = np.ones(n, dtype=bool)
-    rec = {k: [] for k in ("tip", "target", "pen_down", "force", "active")}
+    rec = {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
+    ext = observation_slices()["ext_pos"]
     for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
         obs = torch.from_numpy(r.observation)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -86,6 +91,7 @@ def rollout(
         r = task.step(action)
         now = task._targets(task.t)
         rec["tip"].append(r.truth["tip_pos"].copy())
+        rec["estimate"].append(r.observation[:, ext].copy())  # the policy's tip (stroke frame)
         rec["target"].append(now[:, 0:2].copy())
         rec["pen_down"].append(now[:, 4] > 0.5)
         rec["force"].append(r.truth["tip_force"][:, 0].copy())
@@ -101,23 +107,27 @@ def rollout(
 
 
 def metrics(run: dict) -> dict[str, dict[str, float]]:
+    nan = float("nan")
     out = {}
     for i, name in enumerate(run["strokes"]):
         m = run["active"][i] & run["pen_down"][i]
         tip, tg = run["tip"][i][m], run["target"][i][m]
         err = (tip[:, :2] - tg) * 1000
+        est_err = (run["estimate"][i][m][:, :2] - tip[:, :2]) * 1000
         both = m[1:] & m[:-1]
         drawn = np.linalg.norm(np.diff(run["tip"][i][:, :2], axis=0), axis=1)[both].sum()
         f = run["force"][i][m]
         out[name] = {
-            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else float("nan"),
-            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else float("nan"),
-            "rmse_mm": float(np.sqrt((err**2).sum(1).mean())) if len(err) else float("nan"),
+            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,
+            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else nan,
+            "rmse_mm": float(np.sqrt((err**2).sum(1).mean())) if len(err) else nan,
             "perimeter_m": float(drawn),
-            "f_ext_mean_N": float(f.mean()) if len(f) else float("nan"),
-            "f_ext_std_N": float(f.std()) if len(f) else float("nan"),
+            "f_ext_mean_N": float(f.mean()) if len(f) else nan,
+            "f_ext_std_N": float(f.std()) if len(f) else nan,
             "contact_fraction": float((f > run["touch_force"]).mean()) if len(f) else 0.0,
             "completed": bool(run["completed"][i]),
+            "estimate_x_err_mm": float(np.abs(est_err[:, 0]).mean()) if len(err) else nan,
+            "estimate_y_err_mm": float(np.abs(est_err[:, 1]).mean()) if len(err) else nan,
         }
     return out
 
@@ -139,8 +149,8 @@ def evaluate_checkpoint(path: str | Path, text: str = "hello 42", progress: bool
 def markdown(report: dict) -> str:
     lines = [
         "| shape | x_err mm (ours) | x_err mm (paper) | y_err mm (ours) | y_err mm (paper) "
-        "| rmse mm | perimeter m | f_ext N | contact | completed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| rmse mm | perimeter m | f_ext N | contact | completed | estimate x/y err mm |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in report["shapes"].items():
         p = TABLE_I.get(name, {})
@@ -148,7 +158,8 @@ def markdown(report: dict) -> str:
             f"| {name} | {m['x_err_mm']:.3f} | {p.get('x_err_mm', float('nan')):.3f} | "
             f"{m['y_err_mm']:.3f} | {p.get('y_err_mm', float('nan')):.3f} | {m['rmse_mm']:.3f} | "
             f"{m['perimeter_m']:.3f} | {m['f_ext_mean_N']:.2f} +- {m['f_ext_std_N']:.2f} | "
-            f"{m['contact_fraction']:.2f} | {m['completed']} |"
+            f"{m['contact_fraction']:.2f} | {m['completed']} | "
+            f"{m['estimate_x_err_mm']:.3f} / {m['estimate_y_err_mm']:.3f} |"
         )
     return "\n".join(lines) + "\n"
 

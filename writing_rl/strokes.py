@@ -171,6 +171,15 @@ def make_stroke(name: str) -> Stroke:
     )
 
 
+def centred(stroke: Stroke) -> Stroke:
+    """The stroke moved so that its bounding box is centred on the origin (where the pen
+    starts): `sample_stroke` then begins with a pen-up move to its first point. A shape drawn
+    from its own first point (a circle from its rightmost point) needs twice the reach."""
+    pts = stroke.points
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    return Stroke(stroke.name, tuple(p - centre for p in stroke.paths))
+
+
 def text_stroke(
     text: str,
     *,

@@ -40,7 +40,7 @@ from writing_rl.reward import TERMS, RewardConfig, reward_terms, weigh
 from writing_rl.rng import EnvRandom
 from writing_rl.sim import HandSim
 from writing_rl.sources import PoseSource, PrivilegedSource
-from writing_rl.strokes import DEFAULT_SPEED, SHAPES, make_stroke, sample_stroke
+from writing_rl.strokes import DEFAULT_SPEED, SHAPES, centred, make_stroke, sample_stroke
 
 NUM_ACTIONS = 6
 POSE_SOURCES = ("estimator", "estimator:paper", "privileged")
@@ -53,6 +53,10 @@ class TaskConfig:
     strokes: tuple[str, ...] = tuple(SHAPES)
     """Names for `strokes.make_stroke`; each episode draws one uniformly."""
     speed: float = DEFAULT_SPEED  # m/s along the stroke
+    centre_strokes: bool = False
+    """Centre every stroke's bounding box on the start point (`strokes.centred`; digits and
+    text already are): the shapes then need half the reach, and the hand first lifts the pen
+    and moves to their first point. Off: a shape starts where the pen starts (Fig. 5(a))."""
     lift_time: float = 0.3  # s at rest before a pen-up move
     lower_time: float = 0.6  # s at rest after it, while the wrist lowers the pen
     lift_height: float = 0.002  # m: the tip's target height during a pen-up move
@@ -250,7 +254,7 @@ class WritingTask:
         self.source = self._make_source(cfg.pose_source) if source is None else source
         trajs = [
             sample_stroke(
-                make_stroke(n),
+                centred(make_stroke(n)) if cfg.centre_strokes else make_stroke(n),
                 cfg.speed,
                 self.params.physics.policy_hz,
                 lift_time=cfg.lift_time,

@@ -62,6 +62,8 @@ class TrainConfig:
     """Trained strokes: all shapes (one policy, conditioned on the target), or one shape
     (the paper's per-shape mode)."""
     speed: float = DEFAULT_SPEED  # m/s along the strokes
+    centre_strokes: bool = False
+    """Centre each stroke on the start point (`TaskConfig.centre_strokes`): half the reach."""
     action_mode: str = "delta"
     randomize: float = 1.0
     pool_size: int = 32
@@ -119,6 +121,7 @@ class TrainConfig:
         return TaskConfig(
             strokes=self.strokes,
             speed=self.speed,
+            centre_strokes=self.centre_strokes,
             action_mode=self.action_mode,
             randomize=self.randomize,
             pool_size=self.pool_size,
