@@ -12,7 +12,8 @@ The joints:
    nominal model.
 2. Diagnose the residuals: bias, whiteness (lag-1 autocorrelation, Ljung-Box Q), the
    command-velocity -> residual cross-correlation (its peak lag), the residual conditioned on
-   the sign of the joint velocity; before and after.
+   the sign of the joint velocity, on the posture and on the size of the tracking error
+   (amplitude), and its share of power below 5 Hz (spectrum); before and after.
 3. For every library effect (`calibration.effects`), fit it jointly with the gains (Levenberg-
    Marquardt on finite-difference Jacobians, every column one simulation of one batch; a
    multi-start over the effect's bounds from the current and the prior gains), and score
@@ -290,10 +291,33 @@ def diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict[str, 
         "xcorr_peak_lag": int(lags[int(np.argmax(np.abs(xc)))]),
         "xcorr_peak": float(xc[int(np.argmax(np.abs(xc)))]),
         "sign_velocity_difference_rad": float(pos - neg),
+        **_maps(recs, sims, r_all, flat),
         # white noise only: first differences of coloured noise see a fraction of it
         "noise_floor_first_difference_rad": float(
             np.sqrt(np.mean(np.diff(r_all, axis=0) ** 2) / 2)
         ),
+    }
+
+
+def _maps(recs, sims, r_all: np.ndarray, flat: np.ndarray) -> dict[str, float]:
+    """The conditional maps and the spectrum: the residual's correlation with the posture
+    (the simulated angle's excursion: a load or a bias varies with it), the correlation of
+    its size with the size of the tracking error (an amplitude dependence: a torque limit,
+    backlash), and the share of its power below 5 Hz (white noise: 5 / 125 = 4% at 250 Hz)."""
+    rate = recs[0].rate_hz
+    posture = np.concatenate([(s - s.mean(0))[1:] for s in sims])
+    track = np.concatenate([np.abs(r.q_cmd[:-1] - s[1:]) for r, s in zip(recs, sims, strict=True)])
+
+    def corr(a: np.ndarray, b: np.ndarray) -> float:
+        a, b = a - a.mean(), b - b.mean()
+        return float((a * b).sum() / max(math.sqrt(float((a * a).sum() * (b * b).sum())), 1e-30))
+
+    power = np.abs(np.fft.rfft(flat, axis=0)) ** 2
+    freq = np.fft.rfftfreq(len(flat), 1.0 / rate)
+    return {
+        "posture_correlation": corr(r_all.ravel(), posture.ravel()),
+        "amplitude_dependence": corr(np.abs(r_all).ravel(), track.ravel()),
+        "low_frequency_power_share": float(power[freq < 5.0].sum() / max(power.sum(), 1e-30)),
     }
 
 
