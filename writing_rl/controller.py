@@ -27,7 +27,7 @@ from writing_rl.export import PolicyRunner
 from writing_rl.model import ModelIndex, make_model
 from writing_rl.params import load_params
 from writing_rl.tactile import curve_force
-from writing_rl.task import NUM_ACTIONS, assemble_observation
+from writing_rl.task import NUM_ACTIONS, assemble_observation, observation_slices
 from writing_rl.wrist import CompliantWrist
 
 FLEXION = [0, 1, 3, 4, 6, 7]  # in the eight finger joints
@@ -192,7 +192,8 @@ def replay(
     r = task.reset(strokes=np.arange(1))
     sim = task.sim
     ctrl.reset(task.q_grasp[0], task.origin[0], task.axis0[0], sim.wrist.state(np.arange(1)))
-    rec = {k: [] for k in ("tip", "target", "pen_down", "force", "active")}
+    rec = {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
+    ext = observation_slices()["ext_pos"]
     worst = 0.0
     steps = int(task.stroke_len[0]) - 1
     active = True
@@ -212,6 +213,7 @@ def replay(
         r = task.step(action[None])
         now = task._targets(task.t)
         rec["tip"].append(r.truth["tip_pos"].copy())
+        rec["estimate"].append(r.observation[:, ext].copy())
         rec["target"].append(now[:, 0:2].copy())
         rec["pen_down"].append(now[:, 4] > 0.5)
         rec["force"].append(r.truth["tip_force"][:, 0].copy())
