@@ -172,16 +172,21 @@ def _one(args: tuple) -> tuple:
 
 
 def benchmark(
-    seeds: int = 5, names: list[str] | None = None, progress: bool = True, jobs: int = 1
+    seeds: int = 5,
+    names: list[str] | None = None,
+    progress: bool = True,
+    jobs: int = 1,
+    first_seed: int = 0,
 ) -> dict:
-    """The protocol's table over `seeds` seeds (0..seeds-1) per scenario, on `jobs`
-    processes."""
+    """The protocol's table over `seeds` seeds (first_seed .. first_seed + seeds - 1) per
+    scenario, on `jobs` processes."""
     cases = scenarios()
     names = names or list(cases)
     unknown = set(names) - set(cases)
     if unknown:
         raise ValueError(f"unknown scenarios {sorted(unknown)}: expected some of {list(cases)}")
-    work = [(n, cases[n], seed) for n in names for seed in range(seeds)]
+    seed_list = list(range(first_seed, first_seed + seeds))
+    work = [(n, cases[n], seed) for n in names for seed in seed_list]
     results: dict[str, list] = {n: [] for n in names}
     if jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -223,4 +228,4 @@ def benchmark(
             "after_over_noise_floor_median": float(np.median(floor)),
             "unexplained_rate": float(np.mean(unexplained)),
         }
-    return {"scenarios": table, "seeds": list(range(seeds))}
+    return {"scenarios": table, "seeds": seed_list}

@@ -208,3 +208,21 @@ def test_the_tactile_signal_model_applies_the_calibrated_effects():
     m = model(deadband=0.1)
     assert m.measure(np.full((1, 3, t), 0.1))[0, 0, 0] == 0.0
     assert m.measure(np.full((1, 3, t), 0.2))[0, 0, 0] == pytest.approx(0.2)
+
+
+def test_the_protocol_table_has_the_issue_keys_for_the_seeds_asked():
+    from calibration.gap_benchmark import benchmark
+
+    result = benchmark(1, ["taxel_control_white"], progress=False, first_seed=3)
+    assert result["seeds"] == [3]
+    row = result["scenarios"]["taxel_control_white"]
+    assert {
+        "detection_rate",
+        "false_positive_rate",
+        "param_rel_err_median",
+        "ci_coverage",
+        "shrink_median",
+    } <= set(row)
+    assert row["detection_rate"] is None and row["false_positive_rate"] == 0.0
+    with pytest.raises(ValueError, match="unknown scenarios"):
+        benchmark(1, ["gremlins"], progress=False)

@@ -17,7 +17,7 @@ inhand gap REC... --out DIR                   name the effect the simulator is m
 inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
 inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
 inhand bench controller [--json]              per-step latency of each backend
-inhand gap-benchmark [--seeds N] [--jobs J] [--json]   the gap workflow's test protocol
+inhand gap-benchmark [--seeds N] [--first-seed S] [--json]  the gap workflow's test protocol
 """
 
 from __future__ import annotations
@@ -278,7 +278,13 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
     from calibration.gap_benchmark import benchmark
 
     try:
-        result = benchmark(args.seeds, args.scenarios, progress=not args.quiet, jobs=args.jobs)
+        result = benchmark(
+            args.seeds,
+            args.scenarios,
+            progress=not args.quiet,
+            jobs=args.jobs,
+            first_seed=args.first_seed,
+        )
     except ValueError as e:
         raise InhandError(str(e)) from None
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
@@ -482,6 +488,9 @@ def make_parser() -> argparse.ArgumentParser:
 
     gapb = sub.add_parser("gap-benchmark", help="the gap workflow's test protocol")
     gapb.add_argument("--seeds", type=int, default=5)
+    gapb.add_argument(
+        "--first-seed", type=int, default=0, help="seeds FIRST .. FIRST + SEEDS - 1 (default: 0)"
+    )
     gapb.add_argument("--scenarios", nargs="+", default=None, help="(default: all)")
     gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
     gapb.add_argument("--quiet", action="store_true", help="no progress bar")
