@@ -233,9 +233,9 @@ def multistart(
 ) -> tuple[list[Model], float]:
     """Starts for the fit of effect `name` and the best start's SSE (the candidate's cheap
     rank): for the current gains and (if given) the prior ones, the best of 11 values across
-    the effect's bounds (one batch). Gains refitted without
-    the effect have absorbed part of it (a torque limit makes them stiff and damped), so the
-    truth can lie nearer the prior gains, in another basin: each start is fitted."""
+    the effect's bounds (one batch). Gains refitted without the effect have absorbed part of
+    it (a torque limit makes them stiff and damped), so the truth can lie nearer the prior
+    gains, in another basin: each start is fitted."""
     p = library[name].param
     grid = [v for v in np.linspace(p.lo, p.hi, 12) if abs(v - p.null) > 1e-12][:11]
     gains = [base] + ([prior] if prior is not None else [])
@@ -492,14 +492,15 @@ def run_joint_gap(
     # refit the accepted set (gains and effects together) and judge the aliased effects from
     # how far the refitted nominal parameters stray from the given ones
     current, final_fit = fit(sim, fit_recs, current, list(current.effects), library)
+    final_held = held_rmse(current)
     for i, name in enumerate(current.effects):  # the report gives the final values
         entry = next(e for e in accepted if e["name"] == name)
         ((pname, p),) = entry["params"].items()
         value, half = current.effects[name], _half_width(final_fit, i, n_eff)
         entry["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
-        entry["evidence"]["held_out_rmse_after_rad"] = held_rmse(current)
+        entry["evidence"]["held_out_rmse_after_rad"] = final_held
     for name in [n for n in names if library[n].alias and n not in current.effects]:
-        entry = _alias_entry(name, library[name], current, final_fit, sim, n_eff, held_rmse)
+        entry = _alias_entry(name, library[name], current, final_fit, sim, n_eff, final_held)
         if entry is not None:
             accepted.append(entry)
     after_held = sim.run(held, [current])[0][0]
@@ -553,20 +554,25 @@ def run_joint_gap(
     }
 
 
-def _half_width(fi: dict, i: int, n_eff: float) -> float:
-    """The 95% half-width of free effect i of a `fit` (Gauss-Newton covariance, its prior rows
-    included, inflated by n / n_eff); inf where the normal equations are singular."""
+def _covariance(fi: dict, n_eff: float) -> np.ndarray | None:
+    """The Gauss-Newton covariance of a `fit`'s parameters (its prior rows included, inflated
+    by n / n_eff); None where the normal equations are singular."""
     j, r = fi["jacobian"], fi["residual"]
     n, k = len(r), j.shape[1]
     try:
-        cov = np.linalg.inv(j.T @ j) * fi["sse"] / max(n - k, 1) * (n / n_eff)
+        return np.linalg.inv(j.T @ j) * fi["sse"] / max(n - k, 1) * (n / n_eff)
     except np.linalg.LinAlgError:
-        return math.inf
-    return 1.96 * math.sqrt(max(float(cov[6 + i, 6 + i]), 0.0))
+        return None
+
+
+def _half_width(fi: dict, i: int, n_eff: float) -> float:
+    """The 95% half-width of free effect i of a `fit`; inf where it is not determined."""
+    cov = _covariance(fi, n_eff)
+    return math.inf if cov is None else 1.96 * math.sqrt(max(float(cov[6 + i, 6 + i]), 0.0))
 
 
 def _alias_entry(
-    name: str, effect: Effect, model: Model, fi: dict, sim: Simulator, n_eff: float, held_rmse
+    name: str, effect: Effect, model: Model, fi: dict, sim: Simulator, n_eff: float, held: float
 ) -> dict | None:
     """The report entry of an effect aliased with the servo's Kd (`Effect.alias`), or None.
 
@@ -575,7 +581,7 @@ def _alias_entry(
     included; inflated by n / n_eff). It is named, `ambiguous` with the servo's Kd, when that
     interval excludes 0 and b exceeds the gains' prior sd (`GAIN_PRIOR_LOG_SD`) of the given
     Kd: more damping than the given gains' tolerance allows. The refitted Kd already holds it:
-    the calibration file does not add it again."""
+    the calibration file does not add it again (`held`: the model's held-out RMSE, rad)."""
     if effect.alias != "kd":
         raise ValueError(f"effect {name}: unknown alias {effect.alias!r}")
     counts = np.array([len(g) for g in GROUPS], dtype=float)
@@ -584,17 +590,14 @@ def _alias_entry(
     value = float(counts @ (kd_fit - kd_given) / counts.sum())
     grad = np.zeros(fi["jacobian"].shape[1])
     grad[3:6] = kd_fit * counts / counts.sum()
-    n, k = len(fi["residual"]), fi["jacobian"].shape[1]
-    try:
-        cov = np.linalg.inv(fi["jacobian"].T @ fi["jacobian"]) * fi["sse"] / max(n - k, 1)
-        half = 1.96 * math.sqrt(max(float(grad @ cov @ grad) * n / n_eff, 0.0))
-    except np.linalg.LinAlgError:
+    cov = _covariance(fi, n_eff)
+    if cov is None:
         return None
+    half = 1.96 * math.sqrt(max(float(grad @ cov @ grad), 0.0))
     given = float(counts @ kd_given / counts.sum())
     tolerance = given * (math.exp(GAIN_PRIOR_LOG_SD) - 1.0)
     if not (value - half > 0 and value > tolerance):
         return None
-    h = held_rmse(model)
     return {
         "name": name,
         "subsystem": effect.subsystem,
@@ -611,8 +614,8 @@ def _alias_entry(
             "kd_given": given,
             "kd_refitted": float(counts @ kd_fit / counts.sum()),
             "tolerance": tolerance,
-            "held_out_rmse_before_rad": h,
-            "held_out_rmse_after_rad": h,
+            "held_out_rmse_before_rad": held,
+            "held_out_rmse_after_rad": held,
             "n_eff": n_eff,
             "detectors": list(effect.detectors),
             "note": "aliased with the servo's Kd: the refitted damping exceeds the given Kd "
