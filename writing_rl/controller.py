@@ -27,7 +27,7 @@ from writing_rl.export import PolicyRunner
 from writing_rl.model import ModelIndex, make_model
 from writing_rl.params import load_params
 from writing_rl.tactile import curve_force
-from writing_rl.task import NUM_ACTIONS, assemble_observation, observation_slices
+from writing_rl.task import NUM_ACTIONS, assemble_observation
 from writing_rl.wrist import CompliantWrist
 
 FLEXION = [0, 1, 3, 4, 6, 7]  # in the eight finger joints
@@ -171,7 +171,7 @@ def replay(
     simulator, episode (by default `evaluate_seed(stroke)`) and metrics as `inhand evaluate`;
     returns its metrics and the largest difference between the controller's observation and
     the environment's."""
-    from writing_rl.evaluate import metrics
+    from writing_rl.evaluate import metrics, new_trace, trace_step
     from writing_rl.task import TaskConfig, WritingTask
     from writing_rl.train import config_from_dict
 
@@ -192,8 +192,7 @@ def replay(
     r = task.reset(strokes=np.arange(1))
     sim = task.sim
     ctrl.reset(task.q_grasp[0], task.origin[0], task.axis0[0], sim.wrist.state(np.arange(1)))
-    rec = {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
-    ext = observation_slices()["ext_pos"]
+    rec = new_trace()
     worst = 0.0
     steps = int(task.stroke_len[0]) - 1
     active = True
@@ -211,13 +210,7 @@ def replay(
         worst = max(worst, float(np.abs(obs - r.observation.astype(float)).max()))
         action = ctrl.act(obs)
         r = task.step(action[None])
-        now = task._targets(task.t)
-        rec["tip"].append(r.truth["tip_pos"].copy())
-        rec["estimate"].append(r.observation[:, ext].copy())
-        rec["target"].append(now[:, 0:2].copy())
-        rec["pen_down"].append(now[:, 4] > 0.5)
-        rec["force"].append(r.truth["tip_force"][:, 0].copy())
-        rec["active"].append(np.array([active]))
+        trace_step(rec, r, task._targets(task.t), np.array([active]))
         active = active and not bool(r.terminated[0] | r.truncated[0])
         if not active:
             break

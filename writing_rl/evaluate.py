@@ -66,6 +66,23 @@ def load_policy(path: str | Path):
     return actor, config, params_from_dict(saved["params"])
 
 
+def new_trace() -> dict[str, list]:
+    """An empty per-step trace for `trace_step` (`metrics` reads it, stacked)."""
+    return {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
+
+
+def trace_step(rec: dict[str, list], r, now: np.ndarray, active: np.ndarray) -> None:
+    """Append one step of a `WritingTask` result `r`: the true tip, the tip the policy observes
+    (its pose source's estimate, stroke frame), the target now (`now` [n, 6]), the pen state,
+    the tip force and which environments are still running."""
+    rec["tip"].append(r.truth["tip_pos"].copy())
+    rec["estimate"].append(r.observation[:, observation_slices()["ext_pos"]].copy())
+    rec["target"].append(now[:, 0:2].copy())
+    rec["pen_down"].append(now[:, 4] > 0.5)
+    rec["force"].append(r.truth["tip_force"][:, 0].copy())
+    rec["active"].append(active)
+
+
 def rollout(
     actor,
     params: SimParams,
@@ -82,20 +99,13 @@ def rollout(
     r = task.reset(strokes=np.arange(n))
     steps = int(task.stroke_len.max()) - 1
     active = np.ones(n, dtype=bool)
-    rec = {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
-    ext = observation_slices()["ext_pos"]
+    rec = new_trace()
     for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
         obs = torch.from_numpy(r.observation)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = actor(TensorDict({"observation": obs}, [n]))["action"].numpy()
         r = task.step(action)
-        now = task._targets(task.t)
-        rec["tip"].append(r.truth["tip_pos"].copy())
-        rec["estimate"].append(r.observation[:, ext].copy())  # the policy's tip (stroke frame)
-        rec["target"].append(now[:, 0:2].copy())
-        rec["pen_down"].append(now[:, 4] > 0.5)
-        rec["force"].append(r.truth["tip_force"][:, 0].copy())
-        rec["active"].append(active.copy())
+        trace_step(rec, r, task._targets(task.t), active.copy())
         active &= ~(r.terminated | r.truncated)
         if not active.any():
             break
