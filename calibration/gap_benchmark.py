@@ -2,8 +2,11 @@
 
 Joints: per seed the truth is the nominal hand with its per-group gains perturbed by up to
 10% (so the workflow must refit them), plus the scenario's hidden effects; four recordings
-(a staircase, a chirp and a triangle to fit, a step held out; 1.5 s each, 2 mrad noise, 1 mrad
-encoder rounding, 1% dropouts).
+(`JOINT_PROTOCOL`: a staircase, a chirp and a triangle to fit, 1.5 s each; a step then a sine
+held out, 2 s; 2 mrad noise, 1 mrad encoder rounding, 1% dropouts). A strong effect changes
+the held-out response by 3.5x the noise RMS or more, the gains unchanged (Coulomb friction
+0.4 N m: 4.2x, as the research prototype's strong 0.5 N m at the same Kp of 34; gravity
+3.5x; the rest 7x or more); a weak one by 1-3x (the torque limit's 0.6 N m: 36x).
 Taxels: the fingertip's shared curve perturbed by up to 10%, three press recordings
 (`run_taxel_case`). Scenarios, for both subsystems: each library effect alone, strong and
 weak; pairs, including the confusable ones (delay with servo lag, Coulomb with backlash,
@@ -28,7 +31,7 @@ from calibration.record_sim import record_joint_response, record_tactile_press
 from writing_rl.params import SimParams
 
 STRONG = {
-    "coulomb_friction": 0.1,
+    "coulomb_friction": 0.4,
     "viscous_friction": 1.0,
     "command_delay": 0.03,
     "servo_lag": 0.04,
@@ -44,7 +47,7 @@ STRONG = {
     "taxel_dead_zone": 0.05,
 }
 WEAK = {
-    "coulomb_friction": 0.03,
+    "coulomb_friction": 0.1,
     "viscous_friction": 0.3,
     "command_delay": 0.01,
     "servo_lag": 0.015,
@@ -59,11 +62,11 @@ WEAK = {
     "taxel_saturation": 2.05,
     "taxel_dead_zone": 0.015,
 }
-JOINT_PROTOCOL = ("staircase", "chirp", "triangle", "step")
-"""The joint recordings of one seed, in order: the last is held out."""
+JOINT_PROTOCOL = (("staircase", 1.5), ("chirp", 1.5), ("triangle", 1.5), ("mixed", 2.0))
+"""The joint recordings of one seed (signal, duration in s), in order: the last is held out."""
 PAIRS = {
     "delay_and_lag": {"command_delay": 0.03, "servo_lag": 0.04},
-    "coulomb_and_backlash": {"coulomb_friction": 0.1, "backlash": 0.04},
+    "coulomb_and_backlash": {"coulomb_friction": 0.4, "backlash": 0.04},
     "taxel_hysteresis_and_creep": {"taxel_hysteresis": 0.04, "taxel_creep": 0.2},
     "taxel_gain_spread_and_crosstalk": {"taxel_gain_spread": 0.08, "taxel_crosstalk": 0.1},
 }
@@ -104,11 +107,12 @@ def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") ->
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
     # fit on a staircase (steps of every size: a torque limit is an amplitude dependence), a
-    # chirp and a triangle; hold out a step (steps excite most effects: a held-out trial that
-    # cannot show an effect cannot confirm it)
+    # chirp and a triangle; hold out a step then a sine (a held-out trial that cannot show an
+    # effect cannot confirm it: a step shows a 40 ms servo lag at 1.8x the noise, a sine at 9.9x;
+    # a sine shows gravity at 2.5x, a step at 4.2x)
     recs = [
-        record_joint_response(truth, s, duration=1.5, seed=seed * 10 + i, effects=effects, ar1=ar1)
-        for i, s in enumerate(JOINT_PROTOCOL)
+        record_joint_response(truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1)
+        for i, (s, d) in enumerate(JOINT_PROTOCOL)
     ]
     report = run_gap(recs, nominal, max_effects=2, progress=False)
     report["_truth"] = dict(effects)

@@ -30,7 +30,7 @@ from calibration.recordings import TAXELS, JointResponse, TactilePress
 from writing_rl.params import FINGER_JOINTS, SimParams
 from writing_rl.sim import open_hand_q
 
-SIGNALS = ("step", "triangle", "sine", "chirp", "staircase")
+SIGNALS = ("step", "triangle", "sine", "chirp", "staircase", "mixed")
 STAIRCASE_LEVELS = (0.04, 0.12, 0.35, 1.0)
 """The staircase's amplitudes (share of `amplitude`), one per quarter period, signs alternating:
 steps of every size, so a torque limit shows as an amplitude dependence the gains cannot mimic."""
@@ -60,6 +60,9 @@ def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
         k = np.floor(4.0 * phase).astype(int)
         levels = np.asarray(STAIRCASE_LEVELS)[k % len(STAIRCASE_LEVELS)]
         return np.where(k % 2 == 0, 1.0, -1.0) * levels
+    if signal == "mixed":  # a step period, then a sine period, alternating
+        step, sine = excitation("step", t, period), excitation("sine", t, period)
+        return np.where((phase % 2.0) < 1.0, step, sine)
     if signal == "chirp":  # 0.5 Hz to 5 Hz over the recording
         f0, f1, dur = 0.5, 5.0, max(float(t[-1]), 1e-9)
         return np.sin(2 * math.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / dur))

@@ -10,7 +10,7 @@ import pytest
 from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
 from calibration.gap_benchmark import run_case
-from calibration.record_sim import record_joint_response, record_tactile_press
+from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, save_recording
 from writing_rl.cli import main
 from writing_rl.params import SimParams, load_params
@@ -119,6 +119,17 @@ def test_the_structure_test_ignores_coloured_noise_and_sees_a_missing_gain():
     missing = 0.1 * (q_sim[1:] - q_sim[0]) + 0.002 * coloured
     result = residual_structure([missing], feats)
     assert result["structure_remains"] and result["explained_share"] > 0.5
+
+
+def test_the_mixed_excitation_alternates_a_step_and_a_sine_period():
+    t = np.linspace(0.0, 3.999, 4000)
+    mixed = excitation("mixed", t, period=1.0)
+    first, second = t < 1.0, (t >= 1.0) & (t < 2.0)
+    np.testing.assert_array_equal(mixed[first], excitation("step", t, 1.0)[first])
+    np.testing.assert_array_equal(mixed[second], excitation("sine", t, 1.0)[second])
+    np.testing.assert_array_equal(mixed[t >= 2.0][:1000], mixed[:1000])  # period 2: repeats
+    with pytest.raises(ValueError, match="unknown signal"):
+        excitation("sawtooth", t)
 
 
 def test_bad_inputs_are_refused(tmp_path, capsys):

@@ -428,8 +428,10 @@ def make_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record-sim", help="a recording from the simulator")
     rec.add_argument("kind", choices=["joint", "tactile"])
     rec.add_argument("--out", required=True, help=".npz file")
-    rec.add_argument(
-        "--signal", default="step", choices=["step", "triangle", "sine", "chirp", "staircase"]
+    rec.add_argument(  # calibration.record_sim.SIGNALS (not imported here: a fast --help)
+        "--signal",
+        default="step",
+        choices=["step", "triangle", "sine", "chirp", "staircase", "mixed"],
     )
     rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
     rec.add_argument("--seed", type=int, default=0)
