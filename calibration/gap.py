@@ -36,13 +36,14 @@ After the forward rounds, one backward pass refits without each accepted effect 
 drops any that no longer improves BIC by 10 beside the others; then the accepted set is
 refitted with the gains.
 
-Every fit carries a prior on the gains (log-normal around the given ones, sd
-`GAIN_PRIOR_LOG_SD`, bounded at 3 sd): the servo is overdamped, so scaling kp, kd and the torque
-limit together leaves the motion unchanged and, without it, a torque limit hides in gains
-several times too stiff. An effect that enters the model exactly as a nominal parameter does
-(`Effect.alias`: viscous friction is joint damping, as the servo's Kd is) cannot win a BIC
-contest against it; it is named `ambiguous` with that parameter when the refitted Kd exceeds
-the given one by more than the prior's sd, with the experiment that would separate them.
+Every fit carries a prior on the gains (log-normal around the given ones, sd `gain_prior_sd`,
+default `GAIN_PRIOR_LOG_SD`, bounded at 3 sd): the servo is overdamped, so scaling kp, kd and
+the torque limit together leaves the motion unchanged and, without it, a torque limit hides in
+gains several times too stiff. An effect that enters the model exactly as a nominal parameter
+does (`Effect.alias`: viscous friction is joint damping, as the servo's Kd is) is always named
+`ambiguous` with that parameter, with the experiment that would separate them: either it won
+its BIC contest (the prior held Kd near the given one: it is in the calibration file), or the
+refitted Kd exceeds the given one by more than the prior's sd (it is already in that Kd).
 """
 
 from __future__ import annotations
@@ -72,19 +73,22 @@ from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
 
 GROUPS = GROUPINGS["per_group"]
+ALIAS_COMPETITOR = {"kd": "servo Kd (nominal gain)"}
+"""`Effect.alias` -> the nominal parameter that an aliased effect is `ambiguous` with."""
 NOMINAL_ITERATIONS = 25
 START_SSE_RATIO = 1.5
 RANKED_FITS = 4
 """Candidates fitted per round, the best by their cheap rank (the rest are `ranked out`)."""
 GAIN_PRIOR_LOG_SD = 0.25
-"""The given gains are trusted to about 25% (1 sd, log scale): a datasheet's tolerance. In the
+"""By default the given gains are trusted to about 25% (1 sd, log scale; `run_gap`'s
+`gain_prior_sd`, `inhand gap --gain-prior-sd`): a datasheet's tolerance. In the
 servo's overdamped regime (tiny inertia) scaling kp, kd and the torque limit together leaves the
 motion unchanged, so without a prior a torque limit is absorbed by gains several times too
 stiff; with it, a limit explains the data at plausible gains."""
-GAIN_RANGE = 3 * GAIN_PRIOR_LOG_SD
-"""The refitted gains stay within 3 prior sd (a factor of 2.1) of the given ones: far outside
-it a fit is compensating for a missing effect (and exp() of an unbounded log gain overflows).
-Gains that end at this bound are reported (`fitted.gains_at_bound`)."""
+GAIN_RANGE_SD = 3.0
+"""The refitted gains stay within 3 prior sd (a factor of 2.1 by default) of the given ones:
+far outside it a fit is compensating for a missing effect (and exp() of an unbounded log gain
+overflows). Gains that end at this bound are reported (`fitted.gains_at_bound`)."""
 
 
 @dataclass
@@ -105,8 +109,19 @@ class Model:
 class Simulator:
     """Replays recordings for many models at once (one batch, one rollout per recording)."""
 
-    def __init__(self, params: SimParams, library: dict[str, Effect]):
+    def __init__(
+        self,
+        params: SimParams,
+        library: dict[str, Effect],
+        gain_prior_sd: float = GAIN_PRIOR_LOG_SD,
+    ):
+        if not gain_prior_sd > 0:
+            raise ValueError(f"gain_prior_sd must be > 0 (log scale), got {gain_prior_sd}")
         self.params = params
+        self.gain_prior_sd = float(gain_prior_sd)
+        """The gains' prior sd (log scale)."""
+        self.gain_range = GAIN_RANGE_SD * self.gain_prior_sd
+        """How far (log scale) the refitted gains may go from the given ones."""
         self._replays: dict[int, JointReplay] = {}
         self.library = library
         self.rate = params.physics.control_hz
@@ -114,10 +129,10 @@ class Simulator:
         self.prior_log_gains = np.log(
             [np.mean(np.asarray(g)[j]) for g in (params.hand.kp, params.hand.kd) for j in GROUPS]
         )
-        """The given per-group log gains [6] (kp, then kd): the centre of `GAIN_RANGE` and the
+        """The given per-group log gains [6] (kp, then kd): the centre of `gain_range` and the
         mean of the gains' prior."""
         self.prior_weight = 0.0
-        """Noise sd (rad) / `GAIN_PRIOR_LOG_SD`: the prior's rows in every fit (0: none)."""
+        """Noise sd (rad) / `gain_prior_sd`: the prior's rows in every fit (0: none)."""
 
     def run(self, recs: list[JointResponse], models: list[Model]) -> list[np.ndarray]:
         """Simulated measurements [n_models, T, 8] per recording."""
@@ -179,8 +194,8 @@ def fit(
     x0 = _pack(start, free)
     p = len(x0)
     prior = sim.prior_log_gains
-    lo = np.concatenate([prior - GAIN_RANGE, [library[n].param.lo for n in free]])
-    hi = np.concatenate([prior + GAIN_RANGE, [library[n].param.hi for n in free]])
+    lo = np.concatenate([prior - sim.gain_range, [library[n].param.lo for n in free]])
+    hi = np.concatenate([prior + sim.gain_range, [library[n].param.hi for n in free]])
     x0 = np.clip(x0, lo, hi)
     steps = np.concatenate(
         [np.full(6, 1e-3), [1e-3 * (library[n].param.hi - library[n].param.lo) for n in free]]
@@ -330,11 +345,13 @@ def run_gap(
     max_effects: int = 3,
     library: dict[str, Effect] | None = None,
     progress: bool = True,
+    gain_prior_sd: float = GAIN_PRIOR_LOG_SD,
 ) -> dict:
     """The gap workflow on joint-response recordings, tactile-press recordings, or both (each
     subsystem on its own recordings, at least two of its kind: the last is held out), merged
     into one report: `effects`, `rejected`, `gap` (per channel), `unexplained` (any subsystem;
-    each under `subsystems`), `diagnostics` and `fitted` per subsystem."""
+    each under `subsystems`), `diagnostics` and `fitted` per subsystem. `gain_prior_sd`: how
+    well the given servo gains are known (1 sd, log scale: 0.1 = about 10%)."""
     from calibration.tactile_gap import run_tactile_gap
 
     library = load_library() if library is None else library
@@ -342,7 +359,9 @@ def run_gap(
     taxels = [r for r in recs if isinstance(r, TactilePress)]
     parts = {}
     if joints:
-        parts["joints"] = run_joint_gap(joints, params, max_effects, library, progress)
+        parts["joints"] = run_joint_gap(
+            joints, params, max_effects, library, progress, gain_prior_sd
+        )
     if taxels:
         parts["taxels"] = run_tactile_gap(taxels, params, library, max_effects, progress)
     if not parts:
@@ -374,6 +393,7 @@ def run_joint_gap(
     max_effects: int = 3,
     library: dict[str, Effect] | None = None,
     progress: bool = True,
+    gain_prior_sd: float = GAIN_PRIOR_LOG_SD,
 ) -> dict:
     """The joint half of `run_gap`."""
     from tqdm import tqdm
@@ -383,7 +403,7 @@ def run_joint_gap(
         raise ValueError("the gap workflow needs at least two joint recordings (one is held out)")
     fit_recs, held = recs[:-1], recs[-1:]
     names = [n for n in library if library[n].subsystem == "joints"]
-    sim = Simulator(params, library)
+    sim = Simulator(params, library, gain_prior_sd)
     given = Model(
         np.log([np.mean(np.asarray(params.hand.kp)[g]) for g in GROUPS]),
         np.log([np.mean(np.asarray(params.hand.kd)[g]) for g in GROUPS]),
@@ -394,7 +414,7 @@ def run_joint_gap(
     diag_before = diagnostics(fit_recs + held, before_fit + [before_held])
     # the nominal model converged: every candidate is judged against its best, not against
     # gains that its own refit would go on improving
-    sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / GAIN_PRIOR_LOG_SD
+    sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / sim.gain_prior_sd
     current, info = fit(sim, fit_recs, given, [], library, iterations=NOMINAL_ITERATIONS)
     r0 = info["residual"]
     n = len(r0)
@@ -499,6 +519,10 @@ def run_joint_gap(
         value, half = current.effects[name], _half_width(final_fit, i, n_eff)
         entry["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
         entry["evidence"]["held_out_rmse_after_rad"] = final_held
+        if library[name].alias:  # won against a Kd held near the given one by the prior
+            entry["status"] = "ambiguous"
+            entry["competing"] = ALIAS_COMPETITOR[library[name].alias]
+            entry["experiment"] = library[name].experiment
     for name in [n for n in names if library[n].alias and n not in current.effects]:
         entry = _alias_entry(name, library[name], current, final_fit, sim, n_eff, final_held)
         if entry is not None:
@@ -541,7 +565,8 @@ def run_joint_gap(
             "kp": kp.tolist(),
             "kd": kd.tolist(),
             "effects": dict(current.effects),
-            "gains_at_bound": _gains_at_bound(current, sim.prior_log_gains),
+            "gains_at_bound": _gains_at_bound(current, sim),
+            "gain_prior_sd": sim.gain_prior_sd,
         },
         "unstable_simulations": sim.unstable,
         "recordings": {"fit": len(fit_recs), "held_out": 1},
@@ -579,7 +604,7 @@ def _alias_entry(
     Its value is the damping the refit added to the given Kd, b = mean over joints of
     (kd_fit - kd_given) with a 95% interval from the fit's covariance (its prior rows
     included; inflated by n / n_eff). It is named, `ambiguous` with the servo's Kd, when that
-    interval excludes 0 and b exceeds the gains' prior sd (`GAIN_PRIOR_LOG_SD`) of the given
+    interval excludes 0 and b exceeds the gains' prior sd (`Simulator.gain_prior_sd`) of the given
     Kd: more damping than the given gains' tolerance allows. The refitted Kd already holds it:
     the calibration file does not add it again (`held`: the model's held-out RMSE, rad)."""
     if effect.alias != "kd":
@@ -595,7 +620,7 @@ def _alias_entry(
         return None
     half = 1.96 * math.sqrt(max(float(grad @ cov @ grad), 0.0))
     given = float(counts @ kd_given / counts.sum())
-    tolerance = given * (math.exp(GAIN_PRIOR_LOG_SD) - 1.0)
+    tolerance = given * (math.exp(sim.gain_prior_sd) - 1.0)
     if not (value - half > 0 and value > tolerance):
         return None
     return {
@@ -622,16 +647,17 @@ def _alias_entry(
             "beyond its tolerance; already in the refitted kd (not added again)",
         },
         "status": "ambiguous",
-        "competing": "servo Kd (nominal gain)",
+        "competing": ALIAS_COMPETITOR["kd"],
         "experiment": effect.experiment,
     }
 
 
-def _gains_at_bound(model: Model, prior: np.ndarray) -> list[str]:
-    """Per-group gains within 1% of `GAIN_RANGE` from the given ones (e.g. `kp_mcp`)."""
+def _gains_at_bound(model: Model, sim: Simulator) -> list[str]:
+    """Per-group gains within 1% of `Simulator.gain_range` from the given ones (`kp_mcp`, ...)."""
     names = [f"{g}_{j}" for g in ("kp", "kd") for j in ("mcp", "pip", "spread")]
     x = np.concatenate([model.log_kp, model.log_kd])
-    return [n for n, d in zip(names, np.abs(x - prior), strict=True) if d > 0.99 * GAIN_RANGE]
+    far = np.abs(x - sim.prior_log_gains) > 0.99 * sim.gain_range
+    return [n for n, f in zip(names, far, strict=True) if f]
 
 
 def write_report(report: dict, out: str | Path, params: SimParams) -> None:

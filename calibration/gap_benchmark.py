@@ -62,6 +62,13 @@ WEAK = {
     "taxel_saturation": 2.05,
     "taxel_dead_zone": 0.015,
 }
+GAIN_PERTURBATION = 0.1
+"""The truth's per-group Kp is the given one times U(1 - 0.1, 1 + 0.1); the workflow is told the
+gains are known to that (`run_gap`'s `gain_prior_sd`), as a user who measured them would be:
+with the default 25% a torque limit came back 9-12% off (median, 5 seeds), because in the
+overdamped servo only kd / kp and limit / kd are well identified and the prior sets the scale."""
+GROUP_NAMES = ("mcp", "pip", "spread")
+"""The per-group gains' perturbation is drawn in this order (a seed's truth is fixed by it)."""
 JOINT_PROTOCOL = (("staircase", 1.5), ("chirp", 1.5), ("triangle", 1.5), ("mixed", 2.0))
 """The joint recordings of one seed (signal, duration in s), in order: the last is held out."""
 PAIRS = {
@@ -91,18 +98,21 @@ def scenarios() -> dict[str, dict]:
     return out
 
 
-def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") -> dict:
+def run_case(
+    effects: dict,
+    ar1: float,
+    seed: int,
+    subsystem: str = "joints",
+    gain_prior_sd: float = GAIN_PERTURBATION,
+) -> dict:
     """The report for one seed of a scenario; `_truth` holds the values the effects took
-    (the gain spread's: the drawn gains' own spread)."""
+    (the gain spread's: the drawn gains' own spread). `gain_prior_sd`: what the joint workflow
+    is told about the given gains (by default: the protocol's own perturbation)."""
     if subsystem == "taxels":
         return run_taxel_case(effects, ar1, seed)
     rng = np.random.default_rng(seed)
     nominal = SimParams()
-    scale = {
-        "mcp": 1 + rng.uniform(-0.1, 0.1),
-        "pip": 1 + rng.uniform(-0.1, 0.1),
-        "spread": 1 + rng.uniform(-0.1, 0.1),
-    }
+    scale = {g: 1 + rng.uniform(-GAIN_PERTURBATION, GAIN_PERTURBATION) for g in GROUP_NAMES}
     group = ["mcp", "pip", "spread", "mcp", "pip", "spread", "mcp", "pip"]
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
@@ -114,7 +124,7 @@ def run_case(effects: dict, ar1: float, seed: int, subsystem: str = "joints") ->
         record_joint_response(truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1)
         for i, (s, d) in enumerate(JOINT_PROTOCOL)
     ]
-    report = run_gap(recs, nominal, max_effects=2, progress=False)
+    report = run_gap(recs, nominal, 2, progress=False, gain_prior_sd=gain_prior_sd)
     report["_truth"] = dict(effects)
     return report
 

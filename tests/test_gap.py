@@ -80,21 +80,26 @@ def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():
 def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_aliased_with_kd():
     # the servo is overdamped: scaling kp, kd and the limit together leaves the motion alike,
     # so without the gains' prior the limit hides in gains ~7x too stiff (and with it, the
-    # limit is known only to about +-25%: the interval says so)
+    # limit's absolute scale is known only as well as the gains are: the interval says so)
     sat = run_case({"torque_saturation": 0.3}, 0.0, seed=0)
     assert [e["name"] for e in sat["effects"]] == ["torque_saturation"]
     (tau,) = sat["effects"][0]["params"].values()
     assert tau["ci95"][0] < 0.3 < tau["ci95"][1] and tau["value"] == pytest.approx(0.3, rel=0.25)
     assert sat["fitted"]["joints"]["gains_at_bound"] == []
-    # extra damping enters exactly as the servo's Kd does: named, ambiguous with it
-    visc = run_case({"viscous_friction": 1.0}, 0.0, seed=0)
-    (entry,) = visc["effects"]
-    assert entry["name"] == "viscous_friction" and entry["status"] == "ambiguous"
-    assert "Kd" in entry["competing"]
-    (b,) = entry["params"].values()
-    assert b["value"] == pytest.approx(1.0, rel=0.2)
-    # already in the refitted kd: the calibration file must not add it a second time
-    assert "viscous_friction" not in visc["fitted"]["joints"]["effects"]
+    # extra damping enters exactly as the servo's Kd does: named, ambiguous with it, and held
+    # once by the calibration: in the effect (the gains known to 10%: Kd cannot stray far) or
+    # in the refitted Kd (known to 25%: Kd took it)
+    for prior_sd, in_effects in ((0.1, True), (0.25, False)):
+        visc = run_case({"viscous_friction": 1.0}, 0.0, seed=0, gain_prior_sd=prior_sd)
+        (entry,) = visc["effects"]
+        assert entry["name"] == "viscous_friction" and entry["status"] == "ambiguous"
+        assert "Kd" in entry["competing"] and entry["experiment"]
+        (b,) = entry["params"].values()
+        assert b["value"] == pytest.approx(1.0, rel=0.2)
+        joints = visc["fitted"]["joints"]
+        assert ("viscous_friction" in joints["effects"]) is in_effects
+        damping = np.mean(joints["kd"]) + joints["effects"].get("viscous_friction", 0.0)
+        assert damping == pytest.approx(np.mean(SimParams().hand.kd) + 1.0, rel=0.05)
 
 
 def test_the_structure_test_ignores_coloured_noise_and_sees_a_missing_gain():
@@ -136,6 +141,8 @@ def test_bad_inputs_are_refused(tmp_path, capsys):
     rec = record_joint_response(SimParams(), "step", duration=0.5)
     with pytest.raises(ValueError, match="at least two joint recordings"):
         run_gap([rec], SimParams(), progress=False)
+    with pytest.raises(ValueError, match="gain_prior_sd must be > 0"):
+        run_gap([rec, rec], SimParams(), progress=False, gain_prior_sd=0.0)
     with pytest.raises(ValueError, match="unknown effect 'gremlins'"):
         record_joint_response(SimParams(), "step", duration=0.5, effects={"gremlins": 1.0})
     with pytest.raises(ValueError, match="acts on the joints, not on the taxels"):

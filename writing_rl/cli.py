@@ -265,7 +265,13 @@ def _gap(args: argparse.Namespace) -> int:
             f"tactile presses of several fingertips {sorted(fingers)}: one fingertip per call"
         )
     try:
-        report = run_gap(recs, params, max_effects=args.max_effects, progress=not args.quiet)
+        report = run_gap(
+            recs,
+            params,
+            max_effects=args.max_effects,
+            progress=not args.quiet,
+            gain_prior_sd=args.gain_prior_sd,
+        )
     except ValueError as e:
         raise InhandError(str(e)) from None
     write_report(report, args.out, params)
@@ -485,6 +491,12 @@ def make_parser() -> argparse.ArgumentParser:
     gap.add_argument("--out", required=True, help="folder for report.json, report.md, PNGs")
     gap.add_argument("--params", default=None, help="the current model (a calibration file)")
     gap.add_argument("--max-effects", type=int, default=3)
+    gap.add_argument(
+        "--gain-prior-sd",
+        type=float,
+        default=0.25,  # calibration.gap.GAIN_PRIOR_LOG_SD (not imported here: a fast --help)
+        help="how well the given servo gains are known: 1 sd on a log scale (0.25: about 25%%)",
+    )
     gap.add_argument("--quiet", action="store_true")
     gap.set_defaults(func=_gap)
 
