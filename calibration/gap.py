@@ -31,7 +31,9 @@ The joints:
    presented as a named effect. Coloured measurement noise does not depend on the motion, so
    it does not pass for structure.
 
-Recordings are split by file: the first ones fit, the last one is held out (at least two).
+Recordings are split by file (`calibration.selection.split_trials`): the last is the untouched
+test trial (the gap table and plots), the one before it the validation trial (the held-out
+gate), the rest fit; with only two, the second is both.
 After the forward rounds, one backward pass refits without each accepted effect in turn and
 drops any that no longer improves BIC by 10 beside the others; then the accepted set is
 refitted with the gains.
@@ -67,7 +69,7 @@ from calibration.effects import (
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, TactilePress
-from calibration.selection import backward_rejection, judge_round
+from calibration.selection import backward_rejection, judge_round, split_trials, trial_counts
 from calibration.structure import joint_features, residual_structure
 from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
@@ -399,9 +401,7 @@ def run_joint_gap(
     from tqdm import tqdm
 
     library = load_library() if library is None else library
-    if len(recs) < 2:
-        raise ValueError("the gap workflow needs at least two joint recordings (one is held out)")
-    fit_recs, held = recs[:-1], recs[-1:]
+    fit_recs, held, test = split_trials(recs, "joint")
     names = [n for n in library if library[n].subsystem == "joints"]
     sim = Simulator(params, library, gain_prior_sd)
     given = Model(
@@ -409,9 +409,10 @@ def run_joint_gap(
         np.log([np.mean(np.asarray(params.hand.kd)[g]) for g in GROUPS]),
         {},
     )
-    before_held = sim.run(held, [given])[0][0]
-    before_fit = [s[0] for s in sim.run(fit_recs, [given])]
-    diag_before = diagnostics(fit_recs + held, before_fit + [before_held])
+    # every recording once: the fit trials, the validation trial, the test trial if distinct
+    all_recs = fit_recs + held + (test if test[0] is not held[0] else [])
+    before_all = [s[0] for s in sim.run(all_recs, [given])]
+    diag_before = diagnostics(all_recs, before_all)
     # the nominal model converged: every candidate is judged against its best, not against
     # gains that its own refit would go on improving
     sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / sim.gain_prior_sd
@@ -527,19 +528,19 @@ def run_joint_gap(
         entry = _alias_entry(name, library[name], current, final_fit, sim, n_eff, final_held)
         if entry is not None:
             accepted.append(entry)
-    after_held = sim.run(held, [current])[0][0]
-    after_fit = [s[0] for s in sim.run(fit_recs, [current])]
-    diag_after = diagnostics(fit_recs + held, after_fit + [after_held])
+    after_all = [s[0] for s in sim.run(all_recs, [current])]
+    diag_after = diagnostics(all_recs, after_all)
     kp, kd = current.gains()
-    all_recs, all_sims = fit_recs + held, after_fit + [after_held]
     structure = residual_structure(
-        [(s - r.q)[1:] for r, s in zip(all_recs, all_sims, strict=True)],
-        [joint_features(r.q_cmd, s, sim.rate) for r, s in zip(all_recs, all_sims, strict=True)],
+        [(s - r.q)[1:] for r, s in zip(all_recs, after_all, strict=True)],
+        [joint_features(r.q_cmd, s, sim.rate) for r, s in zip(all_recs, after_all, strict=True)],
     )
+    # the gap on the untouched test trial (the last recording)
+    before_test, after_test, measured = before_all[-1], after_all[-1], test[0].q
     gap = {}
-    for j, joint in enumerate(held[0].joint_names):
-        b = float(np.sqrt(np.mean((before_held - held[0].q)[1:, j] ** 2)))
-        a = float(np.sqrt(np.mean((after_held - held[0].q)[1:, j] ** 2)))
+    for j, joint in enumerate(test[0].joint_names):
+        b = float(np.sqrt(np.mean((before_test - measured)[1:, j] ** 2)))
+        a = float(np.sqrt(np.mean((after_test - measured)[1:, j] ** 2)))
         gap[joint] = {
             "held_out_rmse_before_rad": b,
             "held_out_rmse_after_rad": a,
@@ -569,12 +570,12 @@ def run_joint_gap(
             "gain_prior_sd": sim.gain_prior_sd,
         },
         "unstable_simulations": sim.unstable,
-        "recordings": {"fit": len(fit_recs), "held_out": 1},
+        "recordings": trial_counts(fit_recs, held, test),
         "_traces": {
-            "before": before_held,
-            "after": after_held,
-            "measured": held[0].q,
-            "t": held[0].t,
+            "before": before_test,
+            "after": after_test,
+            "measured": measured,
+            "t": test[0].t,
         },
     }
 

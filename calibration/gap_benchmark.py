@@ -1,23 +1,26 @@
 """`inhand gap-benchmark`: the gap workflow's test protocol over many seeds.
 
 Joints: per seed the truth is the nominal hand with its per-group gains perturbed by up to
-10% (so the workflow must refit them), plus the scenario's hidden effects; four recordings
+10% (so the workflow must refit them), plus the scenario's hidden effects; five recordings
 (`JOINT_PROTOCOL`: a staircase, a chirp and a triangle to fit, 1.5 s each; a step then a sine
-held out, 2 s; 2 mrad noise, 1 mrad encoder rounding, 1% dropouts). A strong effect changes
-the held-out response by 3.5x the noise RMS or more, the gains unchanged (Coulomb friction
-0.4 N m: 4.2x, as the research prototype's strong 0.5 N m at the same Kp of 34; gravity
-3.5x; the rest 7x or more); a weak one by 1-3x (the torque limit's 0.6 N m: 36x).
-Taxels: the fingertip's shared curve perturbed by up to 10%, three press recordings
-(`run_taxel_case`). Scenarios, for both subsystems: each library effect alone, strong and
-weak; pairs, including the confusable ones (delay with servo lag, Coulomb with backlash,
-hysteresis with creep, gain spread with crosstalk); no-effect controls with white and with
-coloured (AR(1), rho = 0.9) noise; an effect outside the library (a command gain of 0.8; a
-taxel voltage drift of 5 mV/s).
+to validate, a sine then a step to test, 2 s each; 2 mrad noise, 1 mrad encoder rounding, 1%
+dropouts). A strong effect changes the held-out response by 3.5x the noise RMS or more, the
+gains unchanged (Coulomb friction 0.4 N m: 4.2x, as the research prototype's strong 0.5 N m
+at the same Kp of 34; gravity 3.5x; the rest 7x or more); a weak one by 1-3x (the torque
+limit's 0.6 N m: 36x).
+Taxels: the fingertip's shared curve perturbed by up to 10%, four press recordings
+(`run_taxel_case`: two fit, one validation, one test).
+Scenarios, for both subsystems: each library effect alone, strong and weak; pairs, including
+the confusable ones (delay with servo lag, Coulomb with backlash, hysteresis with creep, gain
+spread with crosstalk); no-effect controls with white and with coloured (AR(1), rho = 0.9)
+noise; an effect outside the library (a command gain of 0.8; a taxel voltage drift of
+5 mV/s).
 
 Per scenario: `detection_rate` (the hidden effect is named, accepted or ambiguous),
 `false_positive_rate` (any other effect named), `param_rel_err_median`, `ci_coverage` (the
-95% interval contains the truth, over detections), `shrink_median` (held-out RMSE before /
-after, median over joints and seeds), and for the out-of-library case `unexplained_rate`.
+95% interval contains the truth, over detections), `shrink_median` (the untouched test
+trial's RMSE before / after, median over joints and seeds), and for the out-of-library case
+`unexplained_rate`.
 """
 
 from __future__ import annotations
@@ -69,8 +72,18 @@ with the default 25% a torque limit came back 9-12% off (median, 5 seeds), becau
 overdamped servo only kd / kp and limit / kd are well identified and the prior sets the scale."""
 GROUP_NAMES = ("mcp", "pip", "spread")
 """The per-group gains' perturbation is drawn in this order (a seed's truth is fixed by it)."""
-JOINT_PROTOCOL = (("staircase", 1.5), ("chirp", 1.5), ("triangle", 1.5), ("mixed", 2.0))
-"""The joint recordings of one seed (signal, duration in s), in order: the last is held out."""
+JOINT_PROTOCOL = (
+    ("staircase", 1.5, 0.0),
+    ("chirp", 1.5, 0.0),
+    ("triangle", 1.5, 0.0),
+    ("mixed", 2.0, 0.0),
+    ("mixed", 2.0, 1.0),
+)
+"""The joint recordings of one seed (signal, duration in s, offset in s), in order: three fit,
+then the validation trial (the held-out gate), then the untouched test trial (the gap table):
+a step then a sine, and a sine then a step."""
+TAXEL_RECORDINGS = 4
+"""Press recordings per taxel seed: two fit, one validation, one test."""
 PAIRS = {
     "delay_and_lag": {"command_delay": 0.03, "servo_lag": 0.04},
     "coulomb_and_backlash": {"coulomb_friction": 0.4, "backlash": 0.04},
@@ -117,12 +130,14 @@ def run_case(
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
     # fit on a staircase (steps of every size: a torque limit is an amplitude dependence), a
-    # chirp and a triangle; hold out a step then a sine (a held-out trial that cannot show an
-    # effect cannot confirm it: a step shows a 40 ms servo lag at 1.8x the noise, a sine at 9.9x;
-    # a sine shows gravity at 2.5x, a step at 4.2x)
+    # chirp and a triangle; validate and test on a step and a sine (a held-out trial that cannot
+    # show an effect cannot confirm it: a step shows a 40 ms servo lag at 1.8x the noise, a sine
+    # at 9.9x; a sine shows gravity at 2.5x, a step at 4.2x)
     recs = [
-        record_joint_response(truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1)
-        for i, (s, d) in enumerate(JOINT_PROTOCOL)
+        record_joint_response(
+            truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
+        )
+        for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
     ]
     report = run_gap(recs, nominal, 2, progress=False, gain_prior_sd=gain_prior_sd)
     report["_truth"] = dict(effects)
@@ -131,7 +146,7 @@ def run_case(
 
 def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
     """Taxels: the shared curve (a, b, c) perturbed by up to 10% (refitted by the workflow),
-    the scenario's effects on one sensor (sensor seed = seed), three 8.8 s press recordings at
+    the scenario's effects on one sensor (sensor seed = seed), four 8.8 s press recordings at
     50 Hz (four presses with holds, every other on a patch; 2 mV noise, 0.5 mV rounding)."""
     rng = np.random.default_rng(seed)
     nominal = SimParams()
@@ -155,7 +170,7 @@ def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
             ar1=ar1,
             sensor_seed=seed,
         )  # fmt: skip
-        for i in range(3)
+        for i in range(TAXEL_RECORDINGS)
     ]
     report = run_gap(recs, nominal, max_effects=2, progress=False)
     report["_truth"] = dict(effects)

@@ -80,15 +80,19 @@ def record_joint_response(
     seed: int = 0,
     effects: dict[str, float] | None = None,
     ar1: float = 0.0,
+    offset: float = 0.0,
 ) -> JointResponse:
     """The fingers' response to `signal` (amplitude in rad) with the gains in `params`, plus
     hidden `effects` (library names, or `calibration.effects.OUT_OF_LIBRARY`, with values) and
-    measurement noise coloured as AR(1) with coefficient `ar1` (0: white)."""
+    measurement noise coloured as AR(1) with coefficient `ar1` (0: white). The excitation
+    starts `offset` s into its period (another trial of the same kind)."""
     rate = params.physics.control_hz
     t = np.arange(int(round(duration * rate)) + 1) / rate
     q_open = open_hand_q(params, 0.25)
     phase = np.arange(8) * 0.11  # s: joints not in lockstep
-    q_cmd = q_open + amplitude * np.stack([excitation(signal, t + p) for p in phase], axis=1)
+    q_cmd = q_open + amplitude * np.stack(
+        [excitation(signal, t + p + offset) for p in phase], axis=1
+    )
     effects = effects or {}
     library = load_library()
     _check_effects(effects, "joints", library)
@@ -114,6 +118,7 @@ def record_joint_response(
         "dropout": dropout,
         "amplitude": amplitude,
         "ar1": ar1,
+        "offset": offset,
         "effects": effects,
     }
     return JointResponse(t, q_cmd, q, FINGER_JOINTS, float(rate), signal, meta)

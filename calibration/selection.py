@@ -14,6 +14,31 @@ from calibration.effects import Effect
 AMBIGUOUS_DBIC = 6.0
 
 
+def split_trials(recs: list, kind: str) -> tuple[list, list, list]:
+    """(fit, validation, test) recordings of one subsystem, in the order given: the last is
+    the untouched test trial (only the final gap table and plots see it), the one before it
+    the validation trial (the held-out gate), the rest fit. With two recordings the second is
+    both validation and test (the report says so: `recordings.test_untouched` false)."""
+    if len(recs) < 2:
+        raise ValueError(
+            f"the gap workflow needs at least two {kind} recordings (one is held out); "
+            "three or more keep the last as an untouched test trial"
+        )
+    if len(recs) == 2:
+        return recs[:1], recs[1:], recs[1:]
+    return recs[:-2], recs[-2:-1], recs[-1:]
+
+
+def trial_counts(fit: list, validation: list, test: list) -> dict:
+    """The report's `recordings` entry for a `split_trials` split."""
+    return {
+        "fit": len(fit),
+        "validation": len(validation),
+        "test": len(test),
+        "test_untouched": test[0] is not validation[0],
+    }
+
+
 def judge_round(
     candidates: list[dict],
     library: dict[str, Effect],

@@ -28,7 +28,7 @@ import numpy as np
 
 from calibration.effects import Effect
 from calibration.recordings import TactilePress
-from calibration.selection import backward_rejection, judge_round
+from calibration.selection import backward_rejection, judge_round, split_trials, trial_counts
 from calibration.taxel_model import TaxelModel, press_voltage
 from writing_rl.params import SimParams
 
@@ -325,11 +325,12 @@ def run_tactile_gap(
     """The taxel half of `calibration.gap.run_gap` (same report keys)."""
     from tqdm import tqdm
 
-    if len(recs) < 2:
-        raise ValueError("the gap workflow needs at least two tactile recordings (one held out)")
+    fit_recs, held, test = split_trials(recs, "tactile")
     use, flags = usable_taxels(recs)
-    fit_recs, held = recs[:-1], recs[-1:]
     fit_data, held_data = PressData(fit_recs, use), PressData(held, use)
+    # every recording once: the fit trials, the validation trial, the test trial if distinct
+    all_recs = fit_recs + held + (test if test[0] is not held[0] else [])
+    extra = all_recs[len(fit_recs) :]
     names = [n for n in library if library[n].subsystem == "taxels"]
     tp = params.tactile
     x_given = np.array([math.log(tp.curve_a), math.log(tp.curve_b), tp.curve_c])
@@ -338,9 +339,8 @@ def run_tactile_gap(
         return TaxelFit(data, params, free, library, "taxel_gain_spread" in free)
 
     nominal = fitter([])
-    before_fit = nominal.simulate(x_given)
-    before_held = nominal.simulate(x_given, held)
-    diag_before = diagnostics(PressData(recs, use), before_fit + before_held, params)
+    before_all = nominal.simulate(x_given) + nominal.simulate(x_given, extra)
+    diag_before = diagnostics(PressData(all_recs, use), before_all, params)
     x_cur, info = nominal.fit(x_given)
     current: list[str] = []
     n = len(info["residual"])
@@ -436,18 +436,21 @@ def run_tactile_gap(
             rejected.append(backward_rejection(name, "taxels", d_bic))
     if len(current) > 1:
         x_cur = _refit_accepted(cur_fit, x_cur, current, accepted, held_data, held, n, effective_n)
-    after_fit = cur_fit.simulate(x_cur)
-    after_held = cur_fit.simulate(x_cur, held)
-    diag_after = diagnostics(PressData(recs, use), after_fit + after_held, params)
-    m = held_data.loaded[0]
-    res_b = (before_held[0] - held[0].voltage)[:, use][m]
-    res_a = (after_held[0] - held[0].voltage)[:, use][m]
-    floor = independent_floor([(after_held[0] - held[0].voltage)[:, use]], held_data.loaded)
+    after_all = cur_fit.simulate(x_cur) + cur_fit.simulate(x_cur, extra)
+    all_data = PressData(all_recs, use)
+    diag_after = diagnostics(all_data, after_all, params)
+    # the gap on the untouched test trial (the last recording)
+    before_test, after_test, measured = before_all[-1], after_all[-1], test[0].voltage
+    test_loaded = PressData(test, use).loaded
+    m = test_loaded[0]
+    res_b = (before_test - measured)[:, use][m]
+    res_a = (after_test - measured)[:, use][m]
+    floor = independent_floor([(after_test - measured)[:, use]], test_loaded)
     rmse_b, rmse_a = float(np.sqrt(np.mean(res_b**2))), float(np.sqrt(np.mean(res_a**2)))
-    channel = f"{held[0].finger}:taxels"
+    channel = f"{test[0].finger}:taxels"
     common = common_mode_ratio(
-        [(v - r.voltage)[:, use] for r, v in zip(recs, after_fit + after_held, strict=True)],
-        PressData(recs, use).loaded,
+        [(v - r.voltage)[:, use] for r, v in zip(all_recs, after_all, strict=True)],
+        all_data.loaded,
     )
     final, floor_all = diag_after["rmse_V"], diag_after["noise_floor_V"]
     model = cur_fit.model(x_cur)
@@ -478,12 +481,12 @@ def run_tactile_gap(
         "diagnostics": {"before": diag_before, "after": diag_after},
         "fitted": fitted,
         "taxel_flags": {f: int(sum(x == f for x in flags)) for f in ("ok", "dead", "stuck")},
-        "recordings": {"fit": len(fit_recs), "held_out": 1},
+        "recordings": trial_counts(fit_recs, held, test),
         "_traces": {
-            "before": before_held[0][:, use],
-            "after": after_held[0][:, use],
-            "measured": held[0].voltage[:, use],
-            "t": held[0].t,
+            "before": before_test[:, use],
+            "after": after_test[:, use],
+            "measured": measured[:, use],
+            "t": test[0].t,
         },
     }
 

@@ -12,6 +12,7 @@ from calibration.gap import run_gap, write_report
 from calibration.gap_benchmark import run_case
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, save_recording
+from calibration.selection import split_trials, trial_counts
 from writing_rl.cli import main
 from writing_rl.params import SimParams, load_params
 from writing_rl.rng import EnvRandom
@@ -56,6 +57,13 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
     assert not report["unexplained"]["structure_remains"]
     shrink = [g["shrink"] for g in report["gap"].values()]
     assert min(shrink) > 3.0
+    # five recordings: three fit, one validates (the gates), the last is the untouched test
+    assert report["recordings"]["joints"] == {
+        "fit": 3,
+        "validation": 1,
+        "test": 1,
+        "test_untouched": True,
+    }
     write_report(report, tmp_path / "gap", SimParams())
     saved = json.loads((tmp_path / "gap" / "report.json").read_text())
     assert {"effects", "rejected", "gap", "unexplained"} <= set(saved)
@@ -135,6 +143,16 @@ def test_the_mixed_excitation_alternates_a_step_and_a_sine_period():
     np.testing.assert_array_equal(mixed[t >= 2.0][:1000], mixed[:1000])  # period 2: repeats
     with pytest.raises(ValueError, match="unknown signal"):
         excitation("sawtooth", t)
+
+
+def test_trials_split_into_fit_validation_and_an_untouched_test():
+    fit, val, test = split_trials(["a", "b", "c", "d"], "joint")
+    assert (fit, val, test) == (["a", "b"], ["c"], ["d"])
+    fit, val, test = split_trials(["a", "b"], "joint")  # two: the second does both jobs
+    assert (fit, val, test) == (["a"], ["b"], ["b"])
+    assert not trial_counts(fit, val, test)["test_untouched"]
+    with pytest.raises(ValueError, match="at least two tactile recordings"):
+        split_trials(["a"], "tactile")
 
 
 def test_bad_inputs_are_refused(tmp_path, capsys):
