@@ -17,10 +17,9 @@ The joints:
 3. For every library effect (`calibration.effects`), fit it jointly with the gains (Levenberg-
    Marquardt on finite-difference Jacobians, every column one simulation of one batch; a
    multi-start over the effect's bounds from the current and the prior gains), and score
-   it: BIC on the effective sample size (n_eff = n (1 - rho1) / (1 + rho1) from the
-   residual's lag-1 autocorrelation), a 95%
-   interval from the Gauss-Newton covariance inflated by n / n_eff, and the RMSE on held-out
-   recordings.
+   it: BIC on the effective sample size (n_eff = n (1 - rho1) / (1 + rho1), rho1 the lag-1
+   autocorrelation in time of the candidate's own residual), a 95% interval from the
+   Gauss-Newton covariance inflated by n / n_eff, and the RMSE on the validation recording.
 4. Accept greedily, one effect per round, while the best candidate passes every gate: dBIC <=
    -10, its interval excludes the null value, held-out RMSE improves by >= 10%, not at a bound.
    A confounded runner-up within dBIC 6 makes the effect `ambiguous`, with the experiment
@@ -68,8 +67,15 @@ from calibration.effects import (
 )
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
-from calibration.recordings import JointResponse, TactilePress
-from calibration.selection import backward_rejection, judge_round, split_trials, trial_counts
+from calibration.recordings import JointResponse, TactilePress, held_frames
+from calibration.selection import (
+    backward_rejection,
+    delta_bic,
+    effective_n,
+    judge_round,
+    split_trials,
+    trial_counts,
+)
 from calibration.structure import joint_features, residual_structure
 from estimation.lm import LMConfig, solve
 from writing_rl.params import SimParams
@@ -165,9 +171,18 @@ class Simulator:
         return out
 
 
+def _observed(rec: JointResponse) -> np.ndarray:
+    """[T] bool: the frames a fit compares (not the first, which the replay starts from, and
+    not the dropouts the logger held: `held_frames`)."""
+    keep = ~held_frames(rec.q)
+    keep[0] = False
+    return keep
+
+
 def _residual(recs, sims_for_model):
+    """Simulated minus measured joint angles (rad), observed frames only, all recordings."""
     return np.concatenate(
-        [(s - r.q)[1:].ravel() for r, s in zip(recs, sims_for_model, strict=True)]
+        [(s - r.q)[_observed(r)].ravel() for r, s in zip(recs, sims_for_model, strict=True)]
     )
 
 
@@ -417,21 +432,21 @@ def run_joint_gap(
     # gains that its own refit would go on improving
     sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / sim.gain_prior_sd
     current, info = fit(sim, fit_recs, given, [], library, iterations=NOMINAL_ITERATIONS)
-    r0 = info["residual"]
-    n = len(r0)
-    rho = float(np.corrcoef(r0[1:], r0[:-1])[0, 1])
-    n_eff = max(10.0, n * (1 - rho) / (1 + rho))
+    n = len(info["residual"])
+    frames = [int(_observed(r).sum()) for r in fit_recs]
 
-    def bic(sse: float, k: int) -> float:
-        return n_eff * math.log(sse / n) + k * math.log(n_eff)
+    def n_eff_of(fi: dict) -> float:
+        """`effective_n` from a fit's own residual, in time per joint."""
+        per_rec = np.split(fi["residual"], np.cumsum([8 * m for m in frames])[:-1])
+        return effective_n(n, [r.reshape(-1, 8) for r in per_rec])
 
     def held_rmse(model: Model) -> float:
         s = sim.run(held, [model])[0][0]
-        return float(np.sqrt(np.mean((s - held[0].q)[1:] ** 2)))
+        return float(np.sqrt(np.mean((s - held[0].q)[_observed(held[0])] ** 2)))
 
     accepted, rejected = [], []
-    base_bic, base_held = bic(info["sse"], 6), held_rmse(current)
-    base_sse = info["sse"]
+    base_held, base_sse, base_k = held_rmse(current), info["sse"], 6
+    base_n_eff = n_eff_of(info)
     bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)
     for _ in range(max_effects):
         candidates = []
@@ -462,7 +477,8 @@ def run_joint_gap(
             free = [*current.effects, name]
             model, fi = fit_best(sim, fit_recs, starts, free, library)
             k = 6 + len(current.effects) + 1
-            d_bic = bic(fi["sse"], k) - base_bic
+            n_eff = n_eff_of(fi)
+            d_bic = delta_bic(fi["sse"], k, base_sse, base_k, n_eff)
             half = _half_width(fi, len(free) - 1, n_eff)
             value = model.effects[name]
             p = library[name].param
@@ -496,24 +512,25 @@ def run_joint_gap(
             break
         accepted.append(entry)
         current = best["model"]
-        base_bic, base_held = bic(best["sse"], best["k"]), best["held_rmse"]
-        base_sse = best["sse"]
+        base_held, base_sse, base_k = best["held_rmse"], best["sse"], best["k"]
+        base_n_eff = best["n_eff"]
     bar.close()
     # one backward pass: an effect that no longer earns its place beside the others is dropped
     for name in list(current.effects) if len(current.effects) > 1 else []:
         rest = [e for e in current.effects if e != name]
         start = Model(current.log_kp, current.log_kd, {e: current.effects[e] for e in rest})
         model, fi = fit(sim, fit_recs, start, rest, library)
-        k_with = 6 + len(current.effects)
-        d_bic = bic(base_sse, k_with) - bic(fi["sse"], k_with - 1)
+        # on the full model's effective sample size, as it was judged going forward
+        d_bic = delta_bic(base_sse, base_k, fi["sse"], base_k - 1, base_n_eff)
         if d_bic > -10:
-            current, base_sse = model, fi["sse"]
+            current, base_sse, base_k = model, fi["sse"], base_k - 1
+            base_n_eff = n_eff_of(fi)
             accepted = [e for e in accepted if e["name"] != name]
             rejected.append(backward_rejection(name, "joints", d_bic))
     # refit the accepted set (gains and effects together) and judge the aliased effects from
     # how far the refitted nominal parameters stray from the given ones
     current, final_fit = fit(sim, fit_recs, current, list(current.effects), library)
-    final_held = held_rmse(current)
+    final_held, n_eff = held_rmse(current), n_eff_of(final_fit)
     for i, name in enumerate(current.effects):  # the report gives the final values
         entry = next(e for e in accepted if e["name"] == name)
         ((pname, p),) = entry["params"].items()
@@ -537,10 +554,11 @@ def run_joint_gap(
     )
     # the gap on the untouched test trial (the last recording)
     before_test, after_test, measured = before_all[-1], after_all[-1], test[0].q
+    seen = _observed(test[0])
     gap = {}
     for j, joint in enumerate(test[0].joint_names):
-        b = float(np.sqrt(np.mean((before_test - measured)[1:, j] ** 2)))
-        a = float(np.sqrt(np.mean((after_test - measured)[1:, j] ** 2)))
+        b = float(np.sqrt(np.mean((before_test - measured)[seen, j] ** 2)))
+        a = float(np.sqrt(np.mean((after_test - measured)[seen, j] ** 2)))
         gap[joint] = {
             "held_out_rmse_before_rad": b,
             "held_out_rmse_after_rad": a,

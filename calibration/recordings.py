@@ -49,6 +49,15 @@ class JointResponse:
     kind: str = "joint_response"
 
 
+def held_frames(q: np.ndarray) -> np.ndarray:
+    """[T] bool: frames that repeat the one before on every channel of q [T, J]: a dropout the
+    logger filled by holding the last value (with encoder noise a real repeat on all channels
+    at once is rare). Fitting them biases timing: a held frame looks like a lag."""
+    out = np.zeros(len(q), dtype=bool)
+    out[1:] = np.all(q[1:] == q[:-1], axis=1)
+    return out
+
+
 @dataclass(frozen=True)
 class TactilePress:
     t: np.ndarray

@@ -9,9 +9,35 @@ it failed.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
 from calibration.effects import Effect
 
 AMBIGUOUS_DBIC = 6.0
+MIN_EFFECTIVE_N = 10.0
+
+
+def lag1(residuals: list[np.ndarray]) -> float:
+    """The lag-1 autocorrelation in time of residuals, each [T, channels], pooled."""
+    num = sum(float((r[1:] * r[:-1]).sum()) for r in residuals)
+    den = sum(float((r * r).sum()) for r in residuals)
+    return num / max(den, 1e-30)
+
+
+def effective_n(n: int, residuals: list[np.ndarray]) -> float:
+    """n (1 - rho1) / (1 + rho1) (at least `MIN_EFFECTIVE_N`), rho1 the `lag1` of a model's
+    own residuals: autocorrelated residuals carry fewer independent samples than they have,
+    and plain BIC over-selects on them. A model's own: the nominal model's residual is
+    autocorrelated by the very effect being looked for."""
+    rho = min(max(lag1(residuals), 0.0), 0.999)
+    return max(MIN_EFFECTIVE_N, n * (1 - rho) / (1 + rho))
+
+
+def delta_bic(sse: float, k: int, sse_base: float, k_base: int, n_eff: float) -> float:
+    """BIC(model) - BIC(base), both on the model's effective sample size n_eff."""
+    return n_eff * math.log(sse / sse_base) + (k - k_base) * math.log(n_eff)
 
 
 def split_trials(recs: list, kind: str) -> tuple[list, list, list]:

@@ -28,7 +28,15 @@ import numpy as np
 
 from calibration.effects import Effect
 from calibration.recordings import TactilePress
-from calibration.selection import backward_rejection, judge_round, split_trials, trial_counts
+from calibration.selection import (
+    backward_rejection,
+    delta_bic,
+    effective_n,
+    judge_round,
+    lag1,
+    split_trials,
+    trial_counts,
+)
 from calibration.taxel_model import TaxelModel, press_voltage
 from writing_rl.params import SimParams
 
@@ -234,7 +242,7 @@ def diagnostics(data: PressData, voltages: list[np.ndarray], params: SimParams) 
     r, df, f, v = (np.concatenate(a) for a in (rs, dfs, fs, vs))
     hold, nbdiff, tax = np.concatenate(holds), np.concatenate(nbd), np.concatenate(tax)
     flat = np.concatenate([x for x in rs])
-    rho1 = _lag1([(vv - rr.voltage)[:, data.use] for rr, vv in zip(data.recs, voltages,
+    rho1 = lag1([(vv - rr.voltage)[:, data.use] for rr, vv in zip(data.recs, voltages,
                                                                     strict=True)])  # fmt: skip
     loading, unloading = df > 1e-9, df < -1e-9
     in_hold = (hold > 0.2) & (f > 0)
@@ -309,12 +317,6 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a[sel], b[sel])[0, 1])
 
 
-def _lag1(residuals: list[np.ndarray]) -> float:
-    num = sum(float((r[1:] * r[:-1]).sum()) for r in residuals)
-    den = sum(float((r * r).sum()) for r in residuals)
-    return num / max(den, 1e-30)
-
-
 def run_tactile_gap(
     recs: list[TactilePress],
     params: SimParams,
@@ -345,16 +347,11 @@ def run_tactile_gap(
     current: list[str] = []
     n = len(info["residual"])
 
-    def effective_n(f: TaxelFit, x: np.ndarray) -> float:
-        """n (1 - rho1) / (1 + rho1) from the model's own residual (in time, per taxel): the
-        nominal model's residual is autocorrelated by the very effect being looked for."""
-        rho = _lag1([(v - r.voltage)[:, use] for r, v in zip(fit_recs, f.simulate(x),
-                                                             strict=True)])  # fmt: skip
-        return max(10.0, n * (1 - rho) / (1 + rho))
-
-    def delta_bic(sse: float, k: int, sse_base: float, k_base: int, n_eff: float) -> float:
-        """BIC(candidate) - BIC(base), both on the candidate's effective sample size."""
-        return n_eff * math.log(sse / sse_base) + (k - k_base) * math.log(n_eff)
+    def model_n_eff(f: TaxelFit, x: np.ndarray) -> float:
+        """`effective_n` from the model's own residual (in time, per taxel)."""
+        sims = f.simulate(x)
+        return effective_n(n, [(v - r.voltage)[:, use] for r, v in zip(fit_recs, sims,
+                                                                       strict=True)])  # fmt: skip
 
     def held_rmse(f: TaxelFit, x: np.ndarray) -> float:
         r = held_data.residual(f.simulate(x, held))
@@ -379,7 +376,7 @@ def run_tactile_gap(
             x0 = _start(f, cur_fit, x_cur, current, name, library)
             x, fi = _fit_with_line_search(f, x0, 3 + len(current))
             k = n_params(free)
-            n_eff = effective_n(f, x)
+            n_eff = model_n_eff(f, x)
             d_bic = delta_bic(fi["sse"], k, base_sse, base_k, n_eff)
             value, half = _value_and_interval(f, x, fi, name, n, n_eff)
             p = library[name].param
@@ -427,7 +424,7 @@ def run_tactile_gap(
         if f.gains:
             x0 = np.concatenate([x0, x_cur[g:]])
         x, fi = f.fit(x0)
-        n_eff = effective_n(cur_fit, x_cur)
+        n_eff = model_n_eff(cur_fit, x_cur)
         d_bic = delta_bic(base_sse, base_k, fi["sse"], n_params(rest), n_eff)
         if d_bic > -10:
             current, cur_fit, x_cur = rest, f, x
@@ -435,7 +432,7 @@ def run_tactile_gap(
             accepted = [e for e in accepted if e["name"] != name]
             rejected.append(backward_rejection(name, "taxels", d_bic))
     if len(current) > 1:
-        x_cur = _refit_accepted(cur_fit, x_cur, current, accepted, held_data, held, n, effective_n)
+        x_cur = _refit_accepted(cur_fit, x_cur, current, accepted, held_data, held, n, model_n_eff)
     after_all = cur_fit.simulate(x_cur) + cur_fit.simulate(x_cur, extra)
     all_data = PressData(all_recs, use)
     diag_after = diagnostics(all_data, after_all, params)
@@ -491,7 +488,7 @@ def run_tactile_gap(
     }
 
 
-def _refit_accepted(f, x, current, accepted, held_data, held, n, effective_n) -> np.ndarray:
+def _refit_accepted(f, x, current, accepted, held_data, held, n, model_n_eff) -> np.ndarray:
     """Step 5: the accepted set refitted together, each effect in turn given a bounded 1-D
     search (a greedy round can leave an earlier effect in a local minimum that a later one
     explains better: hysteresis fitted before creep), then LM on all; the accepted entries get
@@ -501,7 +498,7 @@ def _refit_accepted(f, x, current, accepted, held_data, held, n, effective_n) ->
         x, fi = _fit_with_line_search(f, x, 3 + i, width_share=0.5)
     if fi is None:
         return x
-    n_eff = effective_n(f, x)
+    n_eff = model_n_eff(f, x)
     h = float(np.sqrt(np.mean(held_data.residual(f.simulate(x, held)) ** 2)))
     for e, name in zip(accepted, current, strict=True):
         value, half = _value_and_interval(f, x, fi, name, n, n_eff)
