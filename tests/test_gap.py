@@ -11,7 +11,7 @@ from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
 from calibration.gap_benchmark import run_case
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
-from calibration.recordings import RecordingError, save_recording
+from calibration.recordings import RecordingError, held_frames, save_recording
 from calibration.selection import split_trials, trial_counts
 from writing_rl.cli import main
 from writing_rl.params import SimParams, load_params
@@ -143,6 +143,14 @@ def test_the_mixed_excitation_alternates_a_step_and_a_sine_period():
     np.testing.assert_array_equal(mixed[t >= 2.0][:1000], mixed[:1000])  # period 2: repeats
     with pytest.raises(ValueError, match="unknown signal"):
         excitation("sawtooth", t)
+
+
+def test_frames_the_logger_held_are_found_on_every_channel_only():
+    q = np.array([[0.1, 0.2], [0.1, 0.2], [0.1, 0.3], [0.1, 0.3], [0.1, 0.3]])
+    np.testing.assert_array_equal(held_frames(q), [False, True, False, True, True])
+    rec = record_joint_response(SimParams(), "sine", duration=2.0, dropout=0.05, seed=4)
+    held = held_frames(rec.q)
+    assert 0.02 < held.mean() < 0.09  # the 5% dropouts, and no frame more than chance allows
 
 
 def test_trials_split_into_fit_validation_and_an_untouched_test():
