@@ -693,7 +693,7 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     lines = ["# Gap report", ""]
     lines += [
         "| subsystem | effect | status | parameter | value | 95% CI | dBIC | "
-        "held-out RMSE before -> after |",
+        "validation RMSE before -> after |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for e in report["effects"]:
@@ -710,7 +710,14 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
             f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
             f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
         )
-    lines += ["", "| channel | held-out RMSE before | after | shrink | noise floor |"]
+    lines += ["", "The gap on the test trial (the last recording of each subsystem):", ""]
+    for name, counts in report.get("recordings", {}).items():
+        untouched = "untouched" if counts["test_untouched"] else "also the validation trial"
+        lines.append(
+            f"- {name}: {counts['fit']} fit, {counts['validation']} validation, "
+            f"{counts['test']} test ({untouched})"
+        )
+    lines += ["", "| channel | test RMSE before | after | shrink | noise floor |"]
     lines += ["|---|---|---|---|---|"]
     for ch, g in report["gap"].items():
         si = "rad" if "held_out_rmse_before_rad" in g else "V"
@@ -789,7 +796,7 @@ def _plot(traces: dict, path: Path, subsystem: str) -> None:
             ax.plot(t, r.mean(axis=1), lw=0.8, color="C0")
             ax.set_ylabel("residual / mV")
         ax.set_title(
-            f"{subsystem}: held-out residual (sim - measured), {key} the named effects",
+            f"{subsystem}: test-trial residual (sim - measured), {key} the named effects",
             fontsize=9,
         )
     axes[-1].set_xlabel("t / s")
