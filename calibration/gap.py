@@ -93,6 +93,12 @@ GAIN_PRIOR_LOG_SD = 0.25
 servo's overdamped regime (tiny inertia) scaling kp, kd and the torque limit together leaves the
 motion unchanged, so without a prior a torque limit is absorbed by gains several times too
 stiff; with it, a limit explains the data at plausible gains."""
+START_STEP_RAD = 0.002
+"""The replay would start at the first measured sample, noise and all; stiffer gains kill that
+start error sooner (and a saturated slew carries it along), so fitting it pulled a torque
+limit's gains 20-35% high (0.397 N m for 0.3 on one seed; 0.3009 with a noise-free first
+sample). Each replay therefore fits its start (per model, recording and joint) by one
+sensitivity replay from a start shifted by this much, twice the simulation."""
 GAIN_RANGE_SD = 3.0
 """The refitted gains stay within 3 prior sd (a factor of 2.1 by default) of the given ones:
 far outside it a fit is compensating for a missing effect (and exp() of an unbounded log gain
@@ -166,8 +172,15 @@ class Simulator:
             q0 = r.q[0][None, :] - bias[:, None]
             q, unstable = replay.replay(cmd, q0, kp, kd, hooks)
             self.unstable += int(unstable.sum())
-            q = q + bias[:, None, None]
-            out.append(q)
+            # profile out the start's noise: the replay from a start shifted by START_STEP_RAD
+            # gives each joint's sensitivity to its start; the least-squares start offset
+            # (observed frames) corrects the replay to first order
+            shifted, _ = replay.replay(cmd, q0 + START_STEP_RAD, kp, kd, hooks)
+            sens = (shifted - q) / START_STEP_RAD  # [n, T, 8]
+            keep = _observed(r)
+            g, res = sens[:, keep], (r.q[None] - bias[:, None, None] - q)[:, keep]
+            offset = (g * res).sum(1) / np.maximum((g * g).sum(1), 1e-12)  # [n, 8] rad
+            out.append(q + offset[:, None, :] * sens + bias[:, None, None])
         return out
 
 
