@@ -89,10 +89,12 @@ def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_alia
     # the servo is overdamped: scaling kp, kd and the limit together leaves the motion alike,
     # so without the gains' prior the limit hides in gains ~7x too stiff (and with it, the
     # limit's absolute scale is known only as well as the gains are: the interval says so)
-    sat = run_case({"torque_saturation": 0.3}, 0.0, seed=0)
+    # seed 1: replayed from its noisy first sample, the limit came back 0.397 (gains 20-35% too
+    # stiff, viscous friction named besides): each replay now fits its start
+    sat = run_case({"torque_saturation": 0.3}, 0.0, seed=1)
     assert [e["name"] for e in sat["effects"]] == ["torque_saturation"]
     (tau,) = sat["effects"][0]["params"].values()
-    assert tau["ci95"][0] < 0.3 < tau["ci95"][1] and tau["value"] == pytest.approx(0.3, rel=0.25)
+    assert tau["ci95"][0] < 0.3 < tau["ci95"][1] and tau["value"] == pytest.approx(0.3, rel=0.05)
     assert sat["fitted"]["joints"]["gains_at_bound"] == []
     # extra damping enters exactly as the servo's Kd does: named, ambiguous with it, and held
     # once by the calibration: in the effect (the gains known to 10%: Kd cannot stray far) or
