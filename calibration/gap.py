@@ -72,6 +72,7 @@ from calibration.selection import (
     backward_rejection,
     delta_bic,
     effective_n,
+    every_trial,
     judge_round,
     split_trials,
     trial_counts,
@@ -438,7 +439,7 @@ def run_joint_gap(
         {},
     )
     # every recording once: the fit trials, the validation trial, the test trial if distinct
-    all_recs = fit_recs + held + (test if test[0] is not held[0] else [])
+    all_recs = every_trial(fit_recs, held, test)
     before_all = [s[0] for s in sim.run(all_recs, [given])]
     diag_before = diagnostics(all_recs, before_all)
     # the nominal model converged: every candidate is judged against its best, not against

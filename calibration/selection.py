@@ -55,6 +55,11 @@ def split_trials(recs: list, kind: str) -> tuple[list, list, list]:
     return recs[:-2], recs[-2:-1], recs[-1:]
 
 
+def every_trial(fit: list, validation: list, test: list) -> list:
+    """Each recording of a `split_trials` split once: fit, validation, then test if distinct."""
+    return fit + validation + (test if test[0] is not validation[0] else [])
+
+
 def trial_counts(fit: list, validation: list, test: list) -> dict:
     """The report's `recordings` entry for a `split_trials` split."""
     return {

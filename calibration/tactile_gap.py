@@ -32,6 +32,7 @@ from calibration.selection import (
     backward_rejection,
     delta_bic,
     effective_n,
+    every_trial,
     judge_round,
     lag1,
     split_trials,
@@ -331,7 +332,7 @@ def run_tactile_gap(
     use, flags = usable_taxels(recs)
     fit_data, held_data = PressData(fit_recs, use), PressData(held, use)
     # every recording once: the fit trials, the validation trial, the test trial if distinct
-    all_recs = fit_recs + held + (test if test[0] is not held[0] else [])
+    all_recs = every_trial(fit_recs, held, test)
     extra = all_recs[len(fit_recs) :]
     names = [n for n in library if library[n].subsystem == "taxels"]
     tp = params.tactile
