@@ -179,25 +179,82 @@ def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
     return report
 
 
-def _summary(rep: dict) -> dict:
-    """What the table needs from one report (small: it crosses process boundaries)."""
+def _summary(rep: dict, seed: int) -> dict:
+    """One seed's row of a scenario (small: it crosses process boundaries, and it is kept in
+    the JSON so that runs over different seeds can be merged): the effects named with their
+    first parameter (value, unit, 95% interval), the truth, the medians over channels of the
+    test trial's shrink and of its RMSE after over the noise floor, and the unexplained flag."""
     return {
+        "seed": seed,
         "named": {e["name"]: next(iter(e["params"].values())) for e in rep["effects"]},
         "truth": rep["_truth"],
-        "shrink": [g["shrink"] for g in rep["gap"].values()],
-        "after_over_floor": [
-            g.get("held_out_rmse_after_rad", g.get("held_out_rmse_after_V"))
-            / max(g.get("noise_floor_rad", g.get("noise_floor_V")), 1e-12)
-            for g in rep["gap"].values()
-        ],
-        "unexplained": rep["unexplained"]["structure_remains"],
+        "shrink_median": float(np.median([g["shrink"] for g in rep["gap"].values()])),
+        "after_over_floor_median": float(
+            np.median(
+                [
+                    g.get("held_out_rmse_after_rad", g.get("held_out_rmse_after_V"))
+                    / max(g.get("noise_floor_rad", g.get("noise_floor_V")), 1e-12)
+                    for g in rep["gap"].values()
+                ]
+            )
+        ),
+        "unexplained": bool(rep["unexplained"]["structure_remains"]),
     }
 
 
 def _one(args: tuple) -> tuple:
     name, case, seed = args
     rep = run_case(case["effects"], case["ar1"], seed, case["subsystem"])
-    return name, seed, _summary(rep)
+    return name, _summary(rep, seed)
+
+
+def wilson95(successes: int, n: int) -> list[float]:
+    """The Wilson score 95% interval [low, high] of a rate from `successes` of `n` trials
+    (z = 1.96; at 10 of 10 it is [0.72, 1.0]: ten seeds cannot show a rate of 0.95)."""
+    if n == 0:
+        return [0.0, 1.0]
+    z = 1.959964
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
+
+
+def scenario_row(case: dict, rows: list[dict]) -> dict:
+    """A scenario's line of the table from its per-seed rows (`_summary`)."""
+    det, fp, errs, cover, unexplained = [], [], [], [], []
+    for r in rows:
+        named = r["named"]
+        in_lib = {k: v for k, v in r["truth"].items() if k in STRONG}
+        if in_lib:
+            det.append(all(k in named for k in in_lib))
+        fp.append(any(k not in in_lib for k in named))
+        for k, v in in_lib.items():
+            if k in named:
+                p = named[k]
+                errs.append(abs(p["value"] - v) / abs(v))
+                cover.append(p["ci95"][0] <= v <= p["ci95"][1])
+        unexplained.append(r["unexplained"])
+    n = len(rows)
+    return {
+        "seeds": n,
+        "seed_list": sorted(r["seed"] for r in rows),
+        "subsystem": case["subsystem"],
+        "effects": case["effects"],
+        "detection_rate": float(np.mean(det)) if det else None,
+        "detection_wilson95": wilson95(sum(det), n) if det else None,
+        "false_positive_rate": float(np.mean(fp)),
+        "false_positive_wilson95": wilson95(sum(fp), n),
+        "param_rel_err_median": float(np.median(errs)) if errs else None,
+        "param_rel_err_max": float(np.max(errs)) if errs else None,
+        "ci_coverage": float(np.mean(cover)) if cover else None,
+        "shrink_median": float(np.median([r["shrink_median"] for r in rows])),
+        "after_over_noise_floor_median": float(
+            np.median([r["after_over_floor_median"] for r in rows])
+        ),
+        "unexplained_rate": float(np.mean(unexplained)),
+        "per_seed": sorted(rows, key=lambda r: r["seed"]),
+    }
 
 
 def benchmark(
@@ -208,7 +265,8 @@ def benchmark(
     first_seed: int = 0,
 ) -> dict:
     """The protocol's table over `seeds` seeds (first_seed .. first_seed + seeds - 1) per
-    scenario, on `jobs` processes."""
+    scenario, on `jobs` processes. Each scenario keeps its per-seed rows (`per_seed`), so
+    that runs over other seeds can be joined with `merge`."""
     cases = scenarios()
     names = names or list(cases)
     unknown = set(names) - set(cases)
@@ -222,39 +280,71 @@ def benchmark(
 
         with ProcessPoolExecutor(jobs) as pool:
             it = pool.map(_one, work)
-            for name, _, summary in tqdm(it, total=len(work), desc="gap-benchmark",
-                                         disable=not progress):  # fmt: skip
+            for name, summary in tqdm(it, total=len(work), desc="gap-benchmark",
+                                      disable=not progress):  # fmt: skip
                 results[name].append(summary)
     else:
         for w in tqdm(work, desc="gap-benchmark", disable=not progress):
-            name, _, summary = _one(w)
+            name, summary = _one(w)
             results[name].append(summary)
-    table = {}
-    for name in names:
-        det, fp, errs, cover, shrink, floor, unexplained = [], [], [], [], [], [], []
-        for r in results[name]:
-            named = r["named"]
-            in_lib = {k: v for k, v in r["truth"].items() if k in STRONG}
-            det.append(all(k in named for k in in_lib) if in_lib else None)
-            fp.append(any(k not in in_lib for k in named))
-            for k, v in in_lib.items():
-                if k in named:
-                    p = named[k]
-                    errs.append(abs(p["value"] - v) / abs(v))
-                    cover.append(p["ci95"][0] <= v <= p["ci95"][1])
-            shrink.append(float(np.median(r["shrink"])))
-            floor.append(float(np.median(r["after_over_floor"])))
-            unexplained.append(r["unexplained"])
-        table[name] = {
-            "seeds": seeds,
-            "subsystem": cases[name]["subsystem"],
-            "effects": cases[name]["effects"],
-            "detection_rate": float(np.mean(det)) if det[0] is not None else None,
-            "false_positive_rate": float(np.mean(fp)),
-            "param_rel_err_median": float(np.median(errs)) if errs else None,
-            "ci_coverage": float(np.mean(cover)) if cover else None,
-            "shrink_median": float(np.median(shrink)),
-            "after_over_noise_floor_median": float(np.median(floor)),
-            "unexplained_rate": float(np.mean(unexplained)),
-        }
+    table = {name: scenario_row(cases[name], results[name]) for name in names}
     return {"scenarios": table, "seeds": seed_list}
+
+
+def merge(runs: list[dict]) -> dict:
+    """One table from benchmark results over different seeds (their `per_seed` rows joined per
+    scenario; a scenario in some runs only keeps the seeds it has). A seed twice in a scenario
+    is refused: it would count one recording set twice."""
+    cases = scenarios()
+    rows: dict[str, list] = {}
+    for i, run in enumerate(runs):
+        for name, row in run.get("scenarios", {}).items():
+            if name not in cases:
+                raise ValueError(f"run {i}: unknown scenario {name!r}")
+            if "per_seed" not in row:
+                raise ValueError(
+                    f"run {i}, scenario {name!r}: no per_seed rows (written by an older "
+                    "gap-benchmark); rerun it"
+                )
+            rows.setdefault(name, []).extend(row["per_seed"])
+    for name, rs in rows.items():
+        seen = [r["seed"] for r in rs]
+        twice = sorted({s for s in seen if seen.count(s) > 1})
+        if twice:
+            raise ValueError(f"scenario {name!r}: seeds {twice} are in more than one run")
+    table = {name: scenario_row(cases[name], rs) for name, rs in rows.items()}
+    all_seeds = sorted({r["seed"] for rs in rows.values() for r in rs})
+    return {"scenarios": table, "seeds": all_seeds}
+
+
+def markdown(result: dict) -> str:
+    """The table as Markdown: one line per scenario (rates with their Wilson 95% intervals)."""
+
+    def rate(row: dict, key: str) -> str:
+        v = row[key]
+        if v is None:
+            return "-"
+        lo, hi = row[key.replace("_rate", "_wilson95")]
+        return f"{v:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    def num(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3g}"
+
+    lines = [
+        "| scenario | seeds | detected [95%] | false pos. [95%] | param err (median, max) "
+        "| CI coverage | shrink | after / floor | unexplained |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in result["scenarios"].items():
+        err = (
+            "-"
+            if r["param_rel_err_median"] is None
+            else (f"{num(r['param_rel_err_median'])}, {num(r['param_rel_err_max'])}")
+        )
+        lines.append(
+            f"| {name} | {r['seeds']} | {rate(r, 'detection_rate')} "
+            f"| {rate(r, 'false_positive_rate')} | {err} | {num(r['ci_coverage'])} "
+            f"| {num(r['shrink_median'])} | {num(r['after_over_noise_floor_median'])} "
+            f"| {num(r['unexplained_rate'])} |"
+        )
+    return "\n".join(lines) + "\n"

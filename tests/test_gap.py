@@ -257,7 +257,7 @@ def test_the_tactile_signal_model_applies_the_calibrated_effects():
 
 
 def test_the_protocol_table_has_the_issue_keys_for_the_seeds_asked():
-    from calibration.gap_benchmark import benchmark
+    from calibration.gap_benchmark import benchmark, markdown, merge
 
     result = benchmark(1, ["taxel_control_white"], progress=False, first_seed=3)
     assert result["seeds"] == [3]
@@ -270,5 +270,33 @@ def test_the_protocol_table_has_the_issue_keys_for_the_seeds_asked():
         "shrink_median",
     } <= set(row)
     assert row["detection_rate"] is None and row["false_positive_rate"] == 0.0
+    assert [r["seed"] for r in row["per_seed"]] == [3]
     with pytest.raises(ValueError, match="unknown scenarios"):
         benchmark(1, ["gremlins"], progress=False)
+    # runs over other seeds join into one table; one seed twice is refused
+    other = json.loads(json.dumps(result))
+    other["scenarios"]["taxel_control_white"]["per_seed"][0].update(seed=4, named={"x": {}})
+    joined = merge([result, other])
+    row = joined["scenarios"]["taxel_control_white"]
+    assert joined["seeds"] == [3, 4] and row["seeds"] == 2
+    assert row["false_positive_rate"] == 0.5
+    assert "| taxel_control_white | 2 | - | 0.50 [0.09, 0.91] |" in markdown(joined)
+    with pytest.raises(ValueError, match=r"seeds \[3\] are in more than one run"):
+        merge([result, result])
+
+
+def test_wilson_interval_matches_the_score_formula():
+    from calibration.gap_benchmark import wilson95
+
+    assert wilson95(10, 10) == pytest.approx([0.7225, 1.0], abs=1e-4)
+    assert wilson95(0, 20) == pytest.approx([0.0, 0.1611], abs=1e-4)
+    assert wilson95(5, 10) == pytest.approx([0.2366, 0.7634], abs=1e-4)
+
+
+def test_gap_benchmark_merge_refuses_a_file_that_is_not_its_json(tmp_path, capsys):
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"scenarios": {"control_white": {"detection_rate": None}}}))
+    assert main(["gap-benchmark", "--merge", str(old)]) == 2
+    assert "no per_seed rows" in capsys.readouterr().err
+    assert main(["gap-benchmark", "--merge", str(tmp_path / "missing.json")]) == 2
+    assert "missing.json" in capsys.readouterr().err

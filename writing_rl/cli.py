@@ -281,18 +281,30 @@ def _gap(args: argparse.Namespace) -> int:
 
 
 def _gap_benchmark(args: argparse.Namespace) -> int:
-    from calibration.gap_benchmark import benchmark
+    from calibration.gap_benchmark import benchmark, markdown, merge
 
     try:
-        result = benchmark(
-            args.seeds,
-            args.scenarios,
-            progress=not args.quiet,
-            jobs=args.jobs,
-            first_seed=args.first_seed,
-        )
+        if args.merge:
+            runs = []
+            for path in args.merge:
+                try:
+                    runs.append(json.loads(Path(path).read_text()))
+                except (OSError, json.JSONDecodeError) as e:
+                    raise InhandError(f"--merge {path}: not a gap-benchmark JSON ({e})") from None
+            result = merge(runs)
+        else:
+            result = benchmark(
+                args.seeds,
+                args.scenarios,
+                progress=not args.quiet,
+                jobs=args.jobs,
+                first_seed=args.first_seed,
+            )
     except ValueError as e:
         raise InhandError(str(e)) from None
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(result))
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
@@ -509,6 +521,14 @@ def make_parser() -> argparse.ArgumentParser:
     gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
     gapb.add_argument("--quiet", action="store_true", help="no progress bar")
     gapb.add_argument("--json", action="store_true", help="one line of JSON")
+    gapb.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="JSON",
+        default=None,
+        help="join earlier runs over different seeds into one table (runs nothing)",
+    )
+    gapb.add_argument("--markdown", metavar="MD", default=None, help="also write the table here")
     gapb.set_defaults(func=_gap_benchmark)
 
     strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
