@@ -398,6 +398,10 @@ def run_gap(
     if not parts:
         raise ValueError("the gap workflow needs joint-response or tactile-press recordings")
     unexplained = {k: p["unexplained"] for k, p in parts.items()}
+    for p in parts.values():
+        for e in p["effects"]:
+            # named, but not a clean fit: it may be the library's nearest to an effect outside it
+            e["residual_structure_remains"] = bool(p["unexplained"]["structure_remains"])
     return {
         "effects": [e for p in parts.values() for e in p["effects"]],
         "rejected": [r for p in parts.values() for r in p["rejected"]],
@@ -717,6 +721,11 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
         lines.append(
             f"| {e['subsystem']} | {e['name']} | {e['status']}"
             + (f" (vs {e['competing']}: {e['experiment']})" if "competing" in e else "")
+            + (
+                "; structure remains after it: it may stand in for an effect outside the library"
+                if e.get("residual_structure_remains")
+                else ""
+            )
             + f" | {pname} ({p['unit']}) | {p['value']:.4g} | "
             f"[{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | "
             + ("-" if ev["delta_bic"] is None else f"{ev['delta_bic']:.1f}")

@@ -55,6 +55,7 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
     assert tau["value"] == pytest.approx(0.03, rel=0.1)
     assert tau["ci95"][0] < 0.03 < tau["ci95"][1] or abs(tau["value"] - 0.03) < 0.003
     assert not report["unexplained"]["structure_remains"]
+    assert report["effects"][0]["residual_structure_remains"] is False
     shrink = [g["shrink"] for g in report["gap"].values()]
     assert min(shrink) > 3.0
     # five recordings: three fit, one validates (the gates), the last is the untouched test
@@ -212,13 +213,18 @@ def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
     assert "| taxels | taxel_crosstalk | accepted |" in (tmp_path / "gap" / "report.md").read_text()
 
 
-def test_a_taxel_control_names_nothing_and_a_drift_is_unexplained():
+def test_a_taxel_control_names_nothing_and_a_drift_is_unexplained(tmp_path):
     control = run_case({}, 0.9, seed=1, subsystem="taxels")  # coloured noise
     assert control["effects"] == []
     assert not control["unexplained"]["structure_remains"]
     drift = run_case({"taxel_drift": 0.005}, 0.0, seed=2, subsystem="taxels")
     taxels = drift["unexplained"]["subsystems"]["taxels"]
     assert taxels["structure_remains"] and taxels["common_mode_ratio"] > 10
+    # what it names in its place (creep, the nearest) is flagged as no clean fit
+    assert all(e["residual_structure_remains"] for e in drift["effects"])
+    write_report(drift, tmp_path / "drift", SimParams())
+    md = (tmp_path / "drift" / "report.md").read_text()
+    assert md.count("structure remains after it") == len(drift["effects"])
 
 
 def test_the_tactile_signal_model_applies_the_calibrated_effects():
