@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -77,3 +78,21 @@ def test_console_script_is_installed():
         [sys.executable, "-m", "writing_rl.cli", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0 and "sim-demo" in proc.stdout and "bench" in proc.stdout
+
+
+def test_a_misspelt_boolean_option_is_refused_not_read_as_false(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", "--run", str(tmp_path / "r"), "--evaluate", "ture"])
+    assert exit_.value.code == 2
+    assert "'ture' is not a boolean" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_evaluate_never_rewrites_the_shipped_evaluation(tmp_path):
+    from writing_rl.cli import evaluation_path
+    from writing_rl.evaluate import SHIPPED
+
+    assert evaluation_path(SHIPPED, None) == Path("runs/evaluate-shipped/evaluate.json")
+    assert evaluation_path(SHIPPED, "x/e.json") == Path("x/e.json")
+    ckpt = tmp_path / "run" / "policy.torchrl"
+    assert evaluation_path(ckpt, None) == tmp_path / "run" / "evaluate.json"

@@ -121,3 +121,23 @@ def test_the_controller_accepts_voltages(exported):
         np.zeros((3, 128)), np.full(8, 0.5), np.zeros(3), 0.0, np.zeros(5), voltages=True
     )
     assert out.finger_targets.shape == (8,) and np.isfinite(out.finger_targets).all()
+
+
+def test_a_moved_checkpoint_or_a_privileged_policy_is_refused_clearly(exported, tmp_path):
+    _, folder = exported
+    moved = tmp_path / "moved"
+    shutil.copytree(folder, moved)
+    m = json.loads((moved / "manifest.json").read_text())
+    m["checkpoint"] = str(tmp_path / "gone" / "checkpoint.pt")
+    (moved / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(InhandError, match="needs the training run's config.json"):
+        replay(moved, "circle_small", "onnx")
+    with pytest.raises(InhandError, match="eager backend reloads the exported checkpoint"):
+        PolicyRunner(moved, "eager")
+    m["pose_source"] = "privileged"
+    (moved / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(InhandError, match="privileged pose"):
+        Controller(moved, "onnx")
+    m["pose_source"] = "estimator:paper"
+    (moved / "manifest.json").write_text(json.dumps(m))
+    assert Controller(moved, "onnx").source.name == "estimator:paper"

@@ -180,12 +180,35 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _boolean(text: str) -> bool:
+    """A command-line boolean: true/false, yes/no, 1/0 (any case); anything else is refused."""
+    v = text.strip().lower()
+    if v in ("1", "true", "yes"):
+        return True
+    if v in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean: use true or false")
+
+
+def evaluation_path(checkpoint: Path, json_arg: str | None) -> Path:
+    """Where `inhand evaluate` writes its JSON (the .md and .png go beside it): `--json`, else
+    beside a run's checkpoint; the shipped policy's committed evaluation is never rewritten."""
+    from writing_rl.evaluate import SHIPPED
+
+    if json_arg:
+        return Path(json_arg)
+    if checkpoint.resolve() == SHIPPED.resolve():
+        return Path("runs/evaluate-shipped/evaluate.json")
+    return checkpoint.parent / "evaluate.json"
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from writing_rl.evaluate import SHIPPED, evaluate_checkpoint, write_report
 
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
     report, runs = evaluate_checkpoint(path, text=args.text, progress=not args.quiet)
-    out = Path(args.json) if args.json else path.parent / "evaluate.json"
+    out = evaluation_path(path, args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_report(report, runs, out.with_suffix(""))
     print(json.dumps(report["shapes"], indent=2))
     print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}", file=sys.stderr)
@@ -340,7 +363,7 @@ def _add_train_options(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(
                 flag,
                 dest=f"set_{f.name}",
-                type=lambda v: v.lower() in ("1", "true", "yes"),
+                type=_boolean,
                 default=None,
                 metavar="BOOL",
                 help=f"(default: {default})",
@@ -431,7 +454,12 @@ def make_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "checkpoint", nargs="?", default=None, help="(default: the shipped policy)"
     )
-    evaluate.add_argument("--json", default=None, help="(default: beside the checkpoint)")
+    evaluate.add_argument(
+        "--json",
+        default=None,
+        help="also writes .md and .png beside it (default: beside the checkpoint; for the "
+        "shipped policy runs/evaluate-shipped/evaluate.json)",
+    )
     evaluate.add_argument("--text", default="hello 42")
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)

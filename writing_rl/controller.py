@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from writing_rl.errors import InhandError
 from writing_rl.estimator_source import EstimatorSource
 from writing_rl.export import PolicyRunner
 from writing_rl.model import ModelIndex, make_model
@@ -43,10 +44,24 @@ class ControllerOutput:
 
 
 class Controller:
-    def __init__(self, export_dir: str | Path, backend: str = "onnx", formulation: str = "default"):
+    def __init__(
+        self, export_dir: str | Path, backend: str = "onnx", formulation: str | None = None
+    ):
+        """`formulation`: the estimator's (default: the one the policy was trained with, from
+        the manifest's `pose_source`). A policy trained on the simulator's own pose
+        (`privileged`) is refused: the hand has only touch."""
         folder = Path(export_dir)
         self.runner = PolicyRunner(folder, backend)
         self.manifest = self.runner.manifest
+        source = self.manifest.get("pose_source", "estimator")
+        if source == "privileged":
+            raise InhandError(
+                f"{folder}: the policy was trained on the simulator's privileged pose "
+                "(pose_source = privileged); a controller has only the tactile estimator: "
+                "export a policy trained with pose_source estimator"
+            )
+        if formulation is None:
+            formulation = source.partition(":")[2] or "default"
         self.params = load_params(folder / self.manifest["params_file"])
         p = self.params
         model = make_model(p)
@@ -182,6 +197,12 @@ def replay(
     for f in (ckpt.parent, ckpt.parent.parent):
         if (f / "config.json").exists():
             saved = json.loads((f / "config.json").read_text())
+    if saved is None:
+        raise InhandError(
+            f"{folder / 'manifest.json'}: replay needs the training run's config.json beside "
+            f"the exported checkpoint {ckpt} (or one folder up), and there is none: export "
+            "again from where the checkpoint is now"
+        )
     config = config_from_dict(saved["train"])
     import dataclasses
 

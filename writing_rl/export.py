@@ -152,7 +152,14 @@ class PolicyRunner:
         else:
             from writing_rl.evaluate import load_policy
 
-            actor, _, _ = load_policy(self.manifest["checkpoint"])
+            ckpt = Path(self.manifest["checkpoint"])
+            if not ckpt.is_file():
+                raise InhandError(
+                    f"{folder / 'manifest.json'}: the eager backend reloads the exported "
+                    f"checkpoint {ckpt}, which is not there (use onnx or torchscript, or "
+                    "export again)"
+                )
+            actor, _, _ = load_policy(ckpt)
             self._module = MeanPolicy(actor).eval()
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
