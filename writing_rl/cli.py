@@ -527,10 +527,15 @@ def make_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=_replay)
 
     gap = sub.add_parser("gap", help="find the effect the simulator is missing")
-    gap.add_argument("recordings", nargs="+", help="joint-response .npz (the last is held out)")
+    gap.add_argument(
+        "recordings",
+        nargs="+",
+        help="joint-response and/or tactile-press .npz (per subsystem: the last is the "
+        "untouched test trial, the one before it validates, the rest fit)",
+    )
     gap.add_argument("--out", required=True, help="folder for report.json, report.md, PNGs")
     gap.add_argument("--params", default=None, help="the current model (a calibration file)")
-    gap.add_argument("--max-effects", type=int, default=3)
+    gap.add_argument("--max-effects", type=int, default=3, help="per subsystem (default: 3)")
     gap.add_argument(
         "--gain-prior-sd",
         type=float,
