@@ -96,3 +96,13 @@ def test_evaluate_never_rewrites_the_shipped_evaluation(tmp_path):
     assert evaluation_path(SHIPPED, "x/e.json") == Path("x/e.json")
     ckpt = tmp_path / "run" / "policy.torchrl"
     assert evaluation_path(ckpt, None) == tmp_path / "run" / "evaluate.json"
+
+
+def test_resume_refuses_settings_that_would_be_ignored(tmp_path, capsys):
+    run = str(tmp_path / "r")
+    assert main(["train", "--resume", run, "--preset", "paper"]) == 2
+    assert "not --preset" in capsys.readouterr().err
+    assert main(["train", "--resume", run, "--lr", "0.001"]) == 2
+    assert "not lr" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--preset", "papr"])

@@ -141,6 +141,8 @@ def _train(args: argparse.Namespace) -> int:
             if f.name not in ("preset", "total_frames")
             and getattr(args, f"set_{f.name}") is not None
         ]
+        if args.preset is not None:
+            given.append("--preset")
         if given or args.params or args.init_from:
             raise InhandError(
                 f"--resume continues a run with its saved settings; only --total-frames may "
@@ -163,8 +165,9 @@ def _train(args: argparse.Namespace) -> int:
             value = getattr(args, f"set_{f.name}")
             if value is not None:
                 overrides[f.name] = tuple(value) if f.name == "strokes" else value
-        config = make_config(args.preset, **overrides)
-        run = Path(args.run) if args.run else Path("runs") / f"train-{args.preset}"
+        preset = args.preset or "default"
+        config = make_config(preset, **overrides)
+        run = Path(args.run) if args.run else Path("runs") / f"train-{preset}"
         trainer = train_main(
             config,
             load_params(args.params),
@@ -432,7 +435,13 @@ def make_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="PPO training (the main job)")
     train.add_argument("--run", default=None, help="run folder (default: runs/train-PRESET)")
-    train.add_argument("--preset", default="default", help="default | paper")
+    train.add_argument(
+        "--preset",
+        default=None,
+        choices=["default", "paper"],
+        help="the settings the options change (default: default; the defaults shown below "
+        "are the default preset's)",
+    )
     train.add_argument(
         "--resume",
         default=None,
