@@ -306,3 +306,14 @@ def test_gap_benchmark_merge_refuses_a_file_that_is_not_its_json(tmp_path, capsy
     assert "no per_seed rows" in capsys.readouterr().err
     assert main(["gap-benchmark", "--merge", str(tmp_path / "missing.json")]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+def test_the_same_seed_gives_a_byte_identical_report():
+    def report_json(seed: int) -> str:
+        rep = run_case({"taxel_creep": 0.2}, 0.0, seed=seed, subsystem="taxels")
+        rep.pop("_traces")
+        return json.dumps(rep, sort_keys=True)
+
+    first = report_json(5)
+    assert '"name": "taxel_creep"' in first  # a report with a fit in it, not an empty one
+    assert report_json(5) == first
