@@ -699,8 +699,9 @@ def _gains_at_bound(model: Model, sim: Simulator) -> list[str]:
 
 def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     """DIR/report.json, DIR/report.md, DIR/residuals_<subsystem>.png and DIR/calibration.json
-    (the refitted gains and taxel curve, and every named effect in its `SimParams` field: the
-    simulator loads them with `--params DIR/calibration.json`)."""
+    (the model the workflow started from, `params`, with the refitted gains and taxel curve and
+    every named effect in its `SimParams` field; the simulator loads it with `--params
+    DIR/calibration.json`; an earlier run's file there is replaced, not merged)."""
     from calibration.files import write_calibration
 
     out = Path(out)
@@ -792,7 +793,14 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
         update = _merge_update(update, {"tactile": curve})
         update = _merge_update(update, params_update(t, library))
         details["taxel_effects"] = t
-    write_calibration(out / "calibration.json", update, "gap_effects", details, [])
+    # the whole updated model: the one the workflow started from (`params`) with this run's
+    # refits and effects, never merged with an earlier run's file in the same folder
+    from writing_rl.params import params_to_dict
+
+    full = {k: v for k, v in params_to_dict(params).items() if isinstance(v, dict)}
+    cal = out / "calibration.json"
+    cal.unlink(missing_ok=True)
+    write_calibration(cal, _merge_update(full, update), "gap_effects", details, [])
     report["_traces"] = traces
 
 

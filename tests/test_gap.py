@@ -205,11 +205,18 @@ def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
     (gap,) = report["gap"].values()
     assert gap["shrink"] > 3.0
     assert gap["held_out_rmse_after_V"] < 1.2 * gap["noise_floor_V"]
-    write_report(report, tmp_path / "gap", SimParams())
+    # an earlier run's file in the folder must not leak into this run's model
+    (tmp_path / "gap").mkdir()
+    stale = {"kind": "inhand-calibration", "version": 1, "params": {"hand": {"backlash": 0.03}}}
+    (tmp_path / "gap" / "calibration.json").write_text(json.dumps(stale))
+    started_from = SimParams().replace(pen={"pad_friction": 0.8})
+    write_report(report, tmp_path / "gap", started_from)
     assert (tmp_path / "gap" / "residuals_taxels.png").read_bytes()[:4] == b"\x89PNG"
-    # the calibration file puts the effect into the simulator's tactile model
+    # the calibration file puts the effect into the simulator's tactile model, on top of the
+    # model the workflow started from
     params = load_params(tmp_path / "gap" / "calibration.json")
     assert params.tactile.crosstalk == pytest.approx(0.1, rel=0.05)
+    assert params.pen.pad_friction == 0.8 and params.hand.backlash == 0.0
     assert "| taxels | taxel_crosstalk | accepted |" in (tmp_path / "gap" / "report.md").read_text()
 
 
