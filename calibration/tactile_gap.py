@@ -374,8 +374,11 @@ def run_tactile_gap(
         for name in [n for n in names if n not in current]:
             free = current + [name]
             f = fitter(free)
-            x0 = _start(f, cur_fit, x_cur, current, name, library)
-            x, fi = _fit_with_line_search(f, x0, 3 + len(current))
+            fits = [
+                _fit_with_line_search(f, x0, 3 + len(current))
+                for x0 in _starts(f, cur_fit, x_cur, current, name, library)
+            ]
+            x, fi = min(fits, key=lambda xf: xf[1]["sse"])
             k = n_params(free)
             n_eff = model_n_eff(f, x)
             d_bic = delta_bic(fi["sse"], k, base_sse, base_k, n_eff)
@@ -541,8 +544,19 @@ def _fit_with_line_search(
     return x, fi
 
 
-def _start(f: TaxelFit, cur: TaxelFit, x_cur: np.ndarray, current: list[str], name, library):
-    """The current fit's values for the effects kept, the best of a grid for the new one."""
+THRESHOLD_STARTS = 3
+"""Starts fitted for a threshold effect (a saturation, a dead zone): the best grid points. The
+curve trades off against a threshold (a dead zone against c) and its SSE is a staircase in
+it, so from one start the fit keeps the grid point it started at: a 0.05 N dead zone came back
+0.033 N (the grid point below) on one seed of ten, with structure left."""
+
+
+def _starts(
+    f: TaxelFit, cur: TaxelFit, x_cur: np.ndarray, current: list[str], name, library
+) -> list[np.ndarray]:
+    """Starts for fitting the new effect `name` with the kept ones: the current fit's values
+    for those, and for the new one the best of a grid (a threshold: the best
+    `THRESHOLD_STARTS` grid points, each with the curve briefly refitted)."""
     g_cur = 3 + len(current)
     x0 = np.concatenate([x_cur[:g_cur], [library[name].param.null]])
     if f.gains:
@@ -551,11 +565,11 @@ def _start(f: TaxelFit, cur: TaxelFit, x_cur: np.ndarray, current: list[str], na
     p = library[name].param
     if name == "taxel_gain_spread":
         x0[g_cur] = p.null
-        return x0
+        return [x0]
     # a grid over the bounds; for thresholds each point with the curve refitted briefly (they
     # trade off against it: a dead zone against c, a saturation against a and b)
     threshold = library[name].hook in ("voltage_clip", "force_deadband")
-    best, best_sse = x0, math.inf
+    scored = []
     for v in np.linspace(p.lo, p.hi, 13):
         if abs(v - p.null) < 1e-12:
             continue
@@ -566,9 +580,9 @@ def _start(f: TaxelFit, cur: TaxelFit, x_cur: np.ndarray, current: list[str], na
             sse = fi["sse"]
         else:
             sse = float(np.sum(f.residual(x) ** 2))
-        if sse < best_sse:
-            best, best_sse = x, sse
-    return best
+        scored.append((sse, len(scored), x))
+    scored.sort(key=lambda t: (t[0], t[1]))
+    return [x for _, _, x in scored[: THRESHOLD_STARTS if threshold else 1]]
 
 
 def _value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):

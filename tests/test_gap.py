@@ -324,3 +324,12 @@ def test_the_same_seed_gives_a_byte_identical_report():
     first = report_json(5)
     assert '"name": "taxel_creep"' in first  # a report with a fit in it, not an empty one
     assert report_json(5) == first
+
+
+def test_a_dead_zone_is_found_where_the_grid_start_below_it_scores_best():
+    # seed 9: from the best coarse grid point (0.033 N) alone the fit stayed there, 33% low
+    report = run_case({"taxel_dead_zone": 0.05}, 0.0, seed=9, subsystem="taxels")
+    assert [e["name"] for e in report["effects"]] == ["taxel_dead_zone"]
+    (delta,) = report["effects"][0]["params"].values()
+    assert delta["value"] == pytest.approx(0.05, rel=0.05)
+    assert not report["unexplained"]["structure_remains"]
