@@ -210,8 +210,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
     report, runs = evaluate_checkpoint(path, text=args.text, progress=not args.quiet)
-    out = evaluation_path(path, args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
     print(json.dumps(report["shapes"], indent=2))
     print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}", file=sys.stderr)
