@@ -33,12 +33,18 @@ def _merge(a: dict, b: dict) -> dict:
 
 
 def write_calibration(
-    path: str | Path, params_update: dict, section: str, details: dict, recordings: list[str]
+    path: str | Path,
+    params_update: dict,
+    section: str,
+    details: dict,
+    recordings: list[str],
+    merge: bool = True,
 ) -> dict:
-    """Merge `params_update` (SimParams nesting) and the fit's `details` into the file."""
+    """Merge `params_update` (SimParams nesting) and the fit's `details` into the file
+    (`merge=False`: replace it; the old file stays until the new one is written whole)."""
     path = Path(path)
     doc = {"kind": CALIBRATION_KIND, "version": CALIBRATION_VERSION, "params": {}}
-    if path.exists():
+    if merge and path.exists():
         doc = json.loads(path.read_text())
     doc["params"] = _merge(doc.get("params", {}), params_update)
     params_from_dict(doc["params"])  # the result must be a valid parameter set

@@ -79,7 +79,7 @@ from calibration.selection import (
 )
 from calibration.structure import joint_features, residual_structure
 from estimation.lm import LMConfig, solve
-from writing_rl.params import SimParams
+from writing_rl.params import SimParams, params_to_dict
 
 GROUPS = GROUPINGS["per_group"]
 ALIAS_COMPETITOR = {"kd": "servo Kd (nominal gain)"}
@@ -795,12 +795,8 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
         details["taxel_effects"] = t
     # the whole updated model: the one the workflow started from (`params`) with this run's
     # refits and effects, never merged with an earlier run's file in the same folder
-    from writing_rl.params import params_to_dict
-
-    full = {k: v for k, v in params_to_dict(params).items() if isinstance(v, dict)}
-    cal = out / "calibration.json"
-    cal.unlink(missing_ok=True)
-    write_calibration(cal, _merge_update(full, update), "gap_effects", details, [])
+    model = _merge_update(params_to_dict(params), update)
+    write_calibration(out / "calibration.json", model, "gap_effects", details, [], merge=False)
     report["_traces"] = traces
 
 
