@@ -28,7 +28,7 @@ from writing_rl.export import PolicyRunner
 from writing_rl.model import ModelIndex, make_model
 from writing_rl.params import load_params
 from writing_rl.tactile import curve_force
-from writing_rl.task import NUM_ACTIONS, assemble_observation
+from writing_rl.task import NUM_ACTIONS, assemble_observation, estimator_formulation
 from writing_rl.wrist import CompliantWrist
 
 FLEXION = [0, 1, 3, 4, 6, 7]  # in the eight finger joints
@@ -61,7 +61,7 @@ class Controller:
                 "export a policy trained with pose_source estimator"
             )
         if formulation is None:
-            formulation = source.partition(":")[2] or "default"
+            formulation = estimator_formulation(source)
         self.params = load_params(folder / self.manifest["params_file"])
         p = self.params
         model = make_model(p)

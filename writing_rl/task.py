@@ -46,6 +46,12 @@ NUM_ACTIONS = 6
 POSE_SOURCES = ("estimator", "estimator:paper", "privileged")
 
 
+def estimator_formulation(pose_source: str) -> str:
+    """The estimator formulation a pose source names ("estimator" -> "default",
+    "estimator:paper" -> "paper")."""
+    return pose_source.partition(":")[2] or "default"
+
+
 @dataclass(frozen=True, kw_only=True)
 class TaskConfig:
     """Everything about the writing task that is not the simulator's physics."""
@@ -299,7 +305,7 @@ class WritingTask:
             return PrivilegedSource()
         from writing_rl.estimator_source import EstimatorSource
 
-        return EstimatorSource(self.sim, name.partition(":")[2] or "default", kin=self.kin)
+        return EstimatorSource(self.sim, estimator_formulation(name), kin=self.kin)
 
     # --- episodes --------------------------------------------------------------------------
 
