@@ -55,9 +55,14 @@ class TrainConfig:
     """Every training setting; each is also a command-line option (`--num-envs 64`, ...)."""
 
     preset: str = "default"
-    num_envs: int = 32
-    frames_per_batch: int = 4096
-    total_frames: int = 3_000_000
+    num_envs: int = 256
+    """256 environments, 32 steps each per batch: at equal frames (3M, seed 0) this trained to
+    half the tracking error of 32 environments x 128 steps, at 1.3x the frames per second
+    (README, "The default training configuration")."""
+    frames_per_batch: int = 8192
+    total_frames: int = 8_000_000
+    """About 45 min on 2 cores; at 3M frames the default run still drew only 10 of the line's
+    40 mm, at 8M it tracks Table I's shapes to 2.4 mm (mean of the 12 cells)."""
     strokes: tuple[str, ...] = tuple(SHAPES)
     """Trained strokes: all shapes (one policy, conditioned on the target), or one shape
     (the paper's per-shape mode)."""
