@@ -216,3 +216,25 @@ def test_the_shipped_policy_loads_and_writes(tmp_path):
     out = tmp_path / "one.png"
     assert main(["write", "1", "--out", str(out), "--quiet"]) == 0
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_save_actor_writes_the_shipped_form_with_the_same_actions(tiny_run, tmp_path):
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from writing_rl.evaluate import save_actor
+    from writing_rl.task import OBS_DIM
+
+    checkpoint = sorted((tiny_run / "checkpoints").iterdir())[-1]
+    out = save_actor(checkpoint, tmp_path / "shipped")
+    assert out.stat().st_size < checkpoint.stat().st_size  # no optimizer, critic, RNG state
+    assert (tmp_path / "shipped" / "config.json").read_text() == (
+        tiny_run / "config.json"
+    ).read_text()
+    original, config, _ = load_policy(checkpoint)
+    shipped, shipped_config, _ = load_policy(out)
+    assert shipped_config == config
+    obs = TensorDict({"observation": torch.randn(16, OBS_DIM)}, [16])
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        a, b = original(obs.clone())["action"], shipped(obs.clone())["action"]
+    assert torch.equal(a, b) and a.abs().max() > 0

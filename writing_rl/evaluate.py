@@ -66,6 +66,26 @@ def load_policy(path: str | Path):
     return actor, config, params_from_dict(saved["params"])
 
 
+def save_actor(checkpoint: str | Path, folder: str | Path) -> Path:
+    """Write a run's policy as it is shipped: `folder/policy.torchrl` holding the actor alone
+    (its observation normalization included; weights only, no optimizer, critic or random
+    state) and the run's `config.json` beside it, so that `load_policy` reads it back."""
+    from torchrl.checkpoint import Checkpoint
+
+    checkpoint, folder = Path(checkpoint), Path(folder)
+    actor, _, _ = load_policy(checkpoint)
+    config = next(
+        f / "config.json"
+        for f in (checkpoint.parent, checkpoint.parent.parent)
+        if (f / "config.json").exists()
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / "policy.torchrl"
+    Checkpoint(actor=actor).save(out)
+    (folder / "config.json").write_text(config.read_text())
+    return out
+
+
 def new_trace() -> dict[str, list]:
     """An empty per-step trace for `trace_step` (`metrics` reads it, stacked)."""
     return {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
