@@ -227,7 +227,7 @@ def test_save_actor_writes_the_shipped_form_with_the_same_actions(tiny_run, tmp_
 
     checkpoint = sorted((tiny_run / "checkpoints").iterdir())[-1]
     out = save_actor(checkpoint, tmp_path / "shipped")
-    assert out.stat().st_size < checkpoint.stat().st_size  # no optimizer, critic, RNG state
+    assert out.is_file() and out.stat().st_size < checkpoint.stat().st_size  # actor alone
     assert (tmp_path / "shipped" / "config.json").read_text() == (
         tiny_run / "config.json"
     ).read_text()

@@ -81,7 +81,7 @@ def save_actor(checkpoint: str | Path, folder: str | Path) -> Path:
     )
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "policy.torchrl"
-    Checkpoint(actor=actor).save(out)
+    Checkpoint(format="archive", actor=actor).save(out)
     (folder / "config.json").write_text(config.read_text())
     return out
 
