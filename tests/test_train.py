@@ -226,11 +226,15 @@ def test_save_actor_writes_the_shipped_form_with_the_same_actions(tiny_run, tmp_
     from writing_rl.task import OBS_DIM
 
     checkpoint = sorted((tiny_run / "checkpoints").iterdir())[-1]
-    out = save_actor(checkpoint, tmp_path / "shipped")
+    out = save_actor(checkpoint, tmp_path / "shipped", history="two tiny batches")
     assert out.is_file() and out.stat().st_size < checkpoint.stat().st_size  # actor alone
-    assert (tmp_path / "shipped" / "config.json").read_text() == (
-        tiny_run / "config.json"
-    ).read_text()
+    run_config = json.loads((tiny_run / "config.json").read_text())
+    shipped_config = json.loads((tmp_path / "shipped" / "config.json").read_text())
+    assert shipped_config.pop("shipped_from") == {
+        "checkpoint": str(checkpoint),
+        "history": "two tiny batches",
+    }
+    assert shipped_config == run_config
     original, config, _ = load_policy(checkpoint)
     shipped, shipped_config, _ = load_policy(out)
     assert shipped_config == config

@@ -41,6 +41,15 @@ TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the er
 SHIPPED = Path(__file__).parent / "shipped" / "policy.torchrl"
 
 
+def run_config_path(checkpoint: Path) -> Path:
+    """The run's `config.json` for a checkpoint: beside it (a run's `policy.torchrl`, the
+    shipped policy) or one folder up (a file under `checkpoints/`)."""
+    for folder in (checkpoint.parent, checkpoint.parent.parent):
+        if (folder / "config.json").exists():
+            return folder / "config.json"
+    raise InhandError(f"no config.json beside {checkpoint} or in its parent folder")
+
+
 def load_policy(path: str | Path):
     """The actor of a training checkpoint (weights only) and the run's configuration
     (`config.json` beside the checkpoint or one folder up)."""
@@ -51,12 +60,7 @@ def load_policy(path: str | Path):
     path = Path(path)
     if not path.exists():
         raise InhandError(f"checkpoint {path} does not exist")
-    for folder in (path.parent, path.parent.parent):
-        if (folder / "config.json").exists():
-            saved = json.loads((folder / "config.json").read_text())
-            break
-    else:
-        raise InhandError(f"no config.json beside {path} or in its parent folder")
+    saved = json.loads(run_config_path(path).read_text())
     config = config_from_dict(saved["train"])
     actor, critic, _ = make_networks(config.hidden, config.layers, config.init_scale)
     try:
@@ -66,23 +70,21 @@ def load_policy(path: str | Path):
     return actor, config, params_from_dict(saved["params"])
 
 
-def save_actor(checkpoint: str | Path, folder: str | Path) -> Path:
+def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") -> Path:
     """Write a run's policy as it is shipped: `folder/policy.torchrl` holding the actor alone
     (its observation normalization included; weights only, no optimizer, critic or random
-    state) and the run's `config.json` beside it, so that `load_policy` reads it back."""
+    state) and the run's `config.json` beside it, so that `load_policy` reads it back. The
+    config gets `shipped_from`: the source checkpoint and `history` (how the run came to be)."""
     from torchrl.checkpoint import Checkpoint
 
     checkpoint, folder = Path(checkpoint), Path(folder)
     actor, _, _ = load_policy(checkpoint)
-    config = next(
-        f / "config.json"
-        for f in (checkpoint.parent, checkpoint.parent.parent)
-        if (f / "config.json").exists()
-    )
+    saved = json.loads(run_config_path(checkpoint).read_text())
+    saved["shipped_from"] = {"checkpoint": str(checkpoint), "history": history}
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "policy.torchrl"
     Checkpoint(format="archive", actor=actor).save(out)
-    (folder / "config.json").write_text(config.read_text())
+    (folder / "config.json").write_text(json.dumps(saved, indent=2) + "\n")
     return out
 
 
