@@ -445,13 +445,16 @@ def bench_train(
         (256, 8192, 2),
         (256, 32768, 2),
     ),
-    batches: int = 3,
+    batches: int = 5,
     params: SimParams | None = None,
 ) -> dict:
     """End-to-end PPO frames per second (collection + update) beside collection-only frames per
     second with the same collector and policy, per (num_envs, frames_per_batch, MuJoCo
     threads; with 2 MuJoCo threads the update gets 2 torch threads too); medians over `batches`
-    batches after one warm-up batch. The top-level keys are the training default's
+    batches after one warm-up batch, with the slowest and fastest batch's end-to-end rate
+    (`end_to_end_range`) and the share of collection spent inside MuJoCo's batched step
+    (`physics_share_of_collect`: what no Python-side work can win back). The policy is a
+    fresh one, as at the start of training. The top-level keys are the training default's
     (`TrainConfig`)."""
     import tempfile
     from pathlib import Path
@@ -485,8 +488,11 @@ def bench_train(
                 auto_register_policy_transforms=False,
             )
             collect, update = [], []
+            timings = trainer.env.task.timings
             it = iter(collector)
             for k in range(batches + 1):
+                if k == 1:
+                    timings.clear()
                 t0 = time.perf_counter()
                 batch = next(it)
                 t1 = time.perf_counter()
@@ -497,6 +503,7 @@ def bench_train(
                     update.append(t2 - t1)
             collector.shutdown()
         c, u = statistics.median(collect), statistics.median(update)
+        per_batch = [fpb / (a + b) for a, b in zip(collect, update, strict=True)]
         results.append(
             {
                 "num_envs": num_envs,
@@ -505,6 +512,8 @@ def bench_train(
                 "end_to_end_frames_per_s": fpb / (c + u),
                 "collect_only_frames_per_s": fpb / c,
                 "update_share": u / (c + u),
+                "end_to_end_range": [min(per_batch), max(per_batch)],
+                "physics_share_of_collect": timings["physics"] / sum(collect),
             }
         )
     default = make_config()

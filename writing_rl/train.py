@@ -236,7 +236,8 @@ class Trainer:
             critic_coeff=c.critic_coeff,
             loss_critic_type="smooth_l1",
         )
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
+        # fused: one kernel for all parameters (5% of the update on 2 cores, same algorithm)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=True)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(c.frames_per_batch),
             sampler=SamplerWithoutReplacement(),
