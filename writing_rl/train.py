@@ -56,9 +56,9 @@ class TrainConfig:
 
     preset: str = "default"
     num_envs: int = 256
-    """256 environments, 32 steps each per batch: at equal frames (3M, seed 0) this trained to
-    half the tracking error of 32 environments x 128 steps, at 1.3x the frames per second
-    (README, "The default training configuration")."""
+    """256 environments, 32 steps each per batch: 1.25x the frames per second of 32 environments
+    x 128 steps and at 3M frames no worse per frame (Table I mean 6.6 against 8.2 mm over four
+    seeds, with a larger spread between seeds; README, "The default training configuration")."""
     frames_per_batch: int = 8192
     total_frames: int = 8_000_000
     """About 45 min on 2 cores; at 3M frames the default run still drew only 10 of the line's
