@@ -1,4 +1,4 @@
-"""The calibration commands' work, for `writing_rl.cli`: record-sim, calibrate, bench."""
+"""The calibration commands' work, for `writing_rl.apps.cli`: record-sim, calibrate, bench."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from calibration.joint_fit import fit_joints, plot_fit
 from calibration.record_sim import record_joint_response, record_tactile_press
 from calibration.recordings import JointResponse, RecordingError, TactilePress, load_recording
 from calibration.tactile_fit import fit_tactile
-from writing_rl.params import SimParams
+from writing_rl.sim.params import SimParams
 
 
 def _load_all(paths: list[str], kind: type) -> list:

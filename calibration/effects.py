@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.errors import CalibrationError
+
 HOOKS = (
     "frictionloss",
     "damping",
@@ -78,7 +80,7 @@ class Effect:
     experiment: str
     description: str
     field: str = ""
-    """Where the simulator carries it: `section.name` of `writing_rl.params.SimParams`."""
+    """Where the simulator carries it: `section.name` of `writing_rl.sim.params.SimParams`."""
     alias: str = ""
     """A nominal parameter that enters the model exactly as this effect does (`ALIASES`), so
     no recording of the joint's motion tells them apart: the workflow judges the effect by
@@ -271,7 +273,7 @@ OUT_OF_LIBRARY = {
 def _is_param_field(path: str) -> bool:
     from dataclasses import fields
 
-    from writing_rl.params import SimParams
+    from writing_rl.sim.params import SimParams
 
     section, _, name = path.partition(".")
     sections = {f.name: f.default_factory for f in fields(SimParams)}
@@ -295,13 +297,13 @@ def subsystem_of(name: str, library: dict[str, Effect]) -> str:
         return library[name].subsystem
     if name in OUT_OF_LIBRARY:
         return OUT_OF_LIBRARY[name]["subsystem"]
-    raise KeyError(
+    raise LibraryError(
         f"unknown effect {name!r}: expected one of {sorted(library) + sorted(OUT_OF_LIBRARY)}"
     )
 
 
-class LibraryError(ValueError):
-    pass
+class LibraryError(CalibrationError):
+    """An effect library entry or lookup is invalid (a name, a parameter, a range)."""
 
 
 def load_library(data: list[dict] | None = None) -> dict[str, Effect]:

@@ -1,5 +1,5 @@
 """The calibration file: one versioned JSON that the simulator, the environment and the export
-load by path (`writing_rl.params.load_params` accepts it wherever a parameter file goes).
+load by path (`writing_rl.sim.params.load_params` accepts it wherever a parameter file goes).
 
     {"kind": "inhand-calibration", "version": 1,
      "params": {"hand": {"kp": [...], "kd": [...]},
@@ -18,7 +18,7 @@ import json
 import time
 from pathlib import Path
 
-from writing_rl.params import (
+from writing_rl.sim.params import (
     CALIBRATION_KIND,
     CALIBRATION_VERSION,
     params_from_dict,

@@ -65,6 +65,7 @@ from calibration.effects import (
     model_hooks,
     params_update,
 )
+from calibration.errors import CalibrationError
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, TactilePress, held_frames
@@ -79,7 +80,7 @@ from calibration.selection import (
 )
 from calibration.structure import joint_features, residual_structure
 from estimation.lm import LMConfig, solve
-from writing_rl.params import SimParams, params_to_dict
+from writing_rl.sim.params import SimParams, params_to_dict
 
 GROUPS = GROUPINGS["per_group"]
 ALIAS_COMPETITOR = {"kd": "servo Kd (nominal gain)"}
@@ -131,7 +132,7 @@ class Simulator:
         gain_prior_sd: float = GAIN_PRIOR_LOG_SD,
     ):
         if not gain_prior_sd > 0:
-            raise ValueError(f"gain_prior_sd must be > 0 (log scale), got {gain_prior_sd}")
+            raise CalibrationError(f"gain_prior_sd must be > 0 (log scale), got {gain_prior_sd}")
         self.params = params
         self.gain_prior_sd = float(gain_prior_sd)
         """The gains' prior sd (log scale)."""
@@ -396,7 +397,7 @@ def run_gap(
     if taxels:
         parts["taxels"] = run_tactile_gap(taxels, params, library, max_effects, progress)
     if not parts:
-        raise ValueError("the gap workflow needs joint-response or tactile-press recordings")
+        raise CalibrationError("the gap workflow needs joint-response or tactile-press recordings")
     unexplained = {k: p["unexplained"] for k, p in parts.items()}
     for p in parts.values():
         for e in p["effects"]:
@@ -645,7 +646,7 @@ def _alias_entry(
     Kd: more damping than the given gains' tolerance allows. The refitted Kd already holds it:
     the calibration file does not add it again (`held`: the model's held-out RMSE, rad)."""
     if effect.alias != "kd":
-        raise ValueError(f"effect {name}: unknown alias {effect.alias!r}")
+        raise CalibrationError(f"effect {name}: unknown alias {effect.alias!r}")
     counts = np.array([len(g) for g in GROUPS], dtype=float)
     kd_fit = np.exp(model.log_kd)
     kd_given = np.exp(sim.prior_log_gains[3:6])

@@ -29,9 +29,10 @@ import numpy as np
 from tqdm import tqdm
 
 from calibration.effects import load_library, subsystem_of
+from calibration.errors import CalibrationError
 from calibration.gap import run_gap
 from calibration.record_sim import record_joint_response, record_tactile_press
-from writing_rl.params import SimParams
+from writing_rl.sim.params import SimParams
 
 STRONG = {
     "coulomb_friction": 0.4,
@@ -271,7 +272,9 @@ def benchmark(
     names = names or list(cases)
     unknown = set(names) - set(cases)
     if unknown:
-        raise ValueError(f"unknown scenarios {sorted(unknown)}: expected some of {list(cases)}")
+        raise CalibrationError(
+            f"unknown scenarios {sorted(unknown)}: expected some of {list(cases)}"
+        )
     seed_list = list(range(first_seed, first_seed + seeds))
     work = [(n, cases[n], seed) for n in names for seed in seed_list]
     results: dict[str, list] = {n: [] for n in names}
@@ -300,9 +303,9 @@ def merge(runs: list[dict]) -> dict:
     for i, run in enumerate(runs):
         for name, row in run.get("scenarios", {}).items():
             if name not in cases:
-                raise ValueError(f"run {i}: unknown scenario {name!r}")
+                raise CalibrationError(f"run {i}: unknown scenario {name!r}")
             if "per_seed" not in row:
-                raise ValueError(
+                raise CalibrationError(
                     f"run {i}, scenario {name!r}: no per_seed rows (written by an older "
                     "gap-benchmark); rerun it"
                 )
@@ -311,7 +314,7 @@ def merge(runs: list[dict]) -> dict:
         seen = [r["seed"] for r in rs]
         twice = sorted({s for s in seen if seen.count(s) > 1})
         if twice:
-            raise ValueError(f"scenario {name!r}: seeds {twice} are in more than one run")
+            raise CalibrationError(f"scenario {name!r}: seeds {twice} are in more than one run")
     table = {name: scenario_row(cases[name], rs) for name, rs in rows.items()}
     all_seeds = sorted({r["seed"] for rs in rows.values() for r in rs})
     return {"scenarios": table, "seeds": all_seeds}

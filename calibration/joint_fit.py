@@ -15,9 +15,10 @@ import cma
 import numpy as np
 from tqdm import tqdm
 
+from calibration.errors import CalibrationError
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse
-from writing_rl.params import FINGER_JOINTS, SimParams
+from writing_rl.sim.params import FINGER_JOINTS, SimParams
 
 GROUPINGS = {
     "per_joint": [[j] for j in range(8)],
@@ -52,7 +53,7 @@ def fit_joints(
 ) -> dict:
     """Fitted gains, RMSE before and after (rad), and the simulated responses for plots."""
     if grouping not in GROUPINGS:
-        raise ValueError(f"grouping = {grouping!r}: expected one of {sorted(GROUPINGS)}")
+        raise CalibrationError(f"grouping = {grouping!r}: expected one of {sorted(GROUPINGS)}")
     groups = GROUPINGS[grouping]
     replay = JointReplay(params, popsize)
     start = np.log(

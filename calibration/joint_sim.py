@@ -14,8 +14,8 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from writing_rl.model import ModelIndex, make_model
-from writing_rl.params import SimParams
+from writing_rl.sim.model import ModelIndex, make_model
+from writing_rl.sim.params import SimParams
 
 
 class JointReplay:

@@ -25,10 +25,12 @@ from calibration.effects import (
     model_hooks,
     subsystem_of,
 )
+from calibration.errors import CalibrationError
 from calibration.joint_sim import JointReplay
 from calibration.recordings import TAXELS, JointResponse, TactilePress
-from writing_rl.params import FINGER_JOINTS, SimParams
-from writing_rl.sim import open_hand_q
+from writing_rl.errors import SimulationInstabilityError
+from writing_rl.sim.params import FINGER_JOINTS, SimParams
+from writing_rl.sim.simulator import open_hand_q
 
 SIGNALS = ("step", "triangle", "sine", "chirp", "staircase", "mixed")
 STAIRCASE_LEVELS = (0.04, 0.12, 0.35, 1.0)
@@ -39,12 +41,9 @@ steps of every size, so a torque limit shows as an amplitude dependence the gain
 def _check_effects(effects: dict, subsystem: str, library: dict) -> None:
     """Every effect named must exist (in the library or outside it) and act on `subsystem`."""
     for name in effects:
-        try:
-            sub = subsystem_of(name, library)
-        except KeyError as e:
-            raise ValueError(e.args[0]) from None
+        sub = subsystem_of(name, library)  # LibraryError for an unknown name
         if sub != subsystem:
-            raise ValueError(f"effect {name!r} acts on the {sub}, not on the {subsystem}")
+            raise CalibrationError(f"effect {name!r} acts on the {sub}, not on the {subsystem}")
 
 
 def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
@@ -66,7 +65,7 @@ def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
     if signal == "chirp":  # 0.5 Hz to 5 Hz over the recording
         f0, f1, dur = 0.5, 5.0, max(float(t[-1]), 1e-9)
         return np.sin(2 * math.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / dur))
-    raise ValueError(f"unknown signal {signal!r}: expected one of {SIGNALS}")
+    raise CalibrationError(f"unknown signal {signal!r}: expected one of {SIGNALS}")
 
 
 def record_joint_response(
@@ -106,7 +105,7 @@ def record_joint_response(
         model_hooks(effects, library),
     )
     if unstable.any():
-        raise RuntimeError("the simulation went unstable while recording")
+        raise SimulationInstabilityError("the simulation went unstable while recording")
     q = q[0] + measurement_bias(effects, library)
     q = measure(q, noise_std, quantization, dropout, np.random.default_rng(seed), ar1)
     meta = {
@@ -169,7 +168,7 @@ def press_profile(
         profile = max_force * (0.5 - 0.5 * np.cos(2 * math.pi * presses * t / duration))
         return np.repeat(profile[:, None], k, axis=1)
     if pattern != "gap":
-        raise ValueError(f"unknown press pattern {pattern!r}: expected one of {PATTERNS}")
+        raise CalibrationError(f"unknown press pattern {pattern!r}: expected one of {PATTERNS}")
     r, c = np.divmod(np.arange(k), cols)
     patch = ((r // 2 + c // 2) % 2 == 0).astype(float)
     period = 2.2

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from writing_rl.errors import InhandError
+from calibration.errors import CalibrationError
 
 TAXELS = 128
 
 
-class RecordingError(InhandError, ValueError):
+class RecordingError(CalibrationError):
     """A recording that cannot be used, with the file and key it concerns."""
 
 

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from calibration.effects import Effect
+from calibration.errors import CalibrationError
 
 AMBIGUOUS_DBIC = 6.0
 MIN_EFFECTIVE_N = 10.0
@@ -46,7 +47,7 @@ def split_trials(recs: list, kind: str) -> tuple[list, list, list]:
     the validation trial (the held-out gate), the rest fit. With two recordings the second is
     both validation and test (the report says so: `recordings.test_untouched` false)."""
     if len(recs) < 2:
-        raise ValueError(
+        raise CalibrationError(
             f"the gap workflow needs at least two {kind} recordings (one is held out); "
             "three or more keep the last as an untouched test trial"
         )

@@ -39,7 +39,7 @@ from calibration.selection import (
     trial_counts,
 )
 from calibration.taxel_model import TaxelModel, press_voltage
-from writing_rl.params import SimParams
+from writing_rl.sim.params import SimParams
 
 GAIN_BOUNDS = (0.5, 2.0)
 
@@ -219,7 +219,7 @@ class TaxelFit:
 
 def diagnostics(data: PressData, voltages: list[np.ndarray], params: SimParams) -> dict:
     """Residual statistics pooled over the recordings' loaded samples (see the module doc)."""
-    from writing_rl.tactile import neighbour_matrix
+    from writing_rl.sim.tactile import neighbour_matrix
 
     t = params.tactile
     nb = neighbour_matrix(t.rows, t.cols)

@@ -3,7 +3,7 @@ forces [T, K], with one shared curve and the library's taxel effects. `inhand re
 tactile` writes data with it (effects hidden in it) and the gap workflow fits it
 (`calibration.tactile_gap`).
 
-Per frame, in this order (the operators are `writing_rl.tactile`'s, so the simulator's signal
+Per frame, in this order (the operators are `writing_rl.sim.tactile`'s, so the simulator's signal
 model applies a calibrated effect the same way):
 
     f  = g_k F                        per-taxel gains (taxel_gain_spread; 1 without it)
@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from writing_rl.tactile import CreepHysteresis, crosstalk_mix, curve_voltage, neighbour_matrix
+from writing_rl.sim.tactile import CreepHysteresis, crosstalk_mix, curve_voltage, neighbour_matrix
 
 CREEP_TIME = 1.0  # s: creep's time constant (the library fits its share, not its time)
 

@@ -27,6 +27,7 @@ P = 5  # unknowns: axis u (3), tip x, y (2)
 LOSSES = {"squared": 0, "huber": 1, "cauchy": 2}
 _RUNNING, _CONVERGED, _MAX_ITER = int(Status.RUNNING), int(Status.CONVERGED), int(Status.MAX_ITER)
 _NO_IMPROVEMENT, _NON_FINITE = int(Status.NO_IMPROVEMENT), int(Status.NON_FINITE)
+_HELD = int(Status.HELD)
 
 # floating-point freedoms for the compiler: reassociation, contraction, reciprocals; never
 # "no NaN / no inf" (the kernels test finiteness)
@@ -424,7 +425,7 @@ def _default_range(
                 contact_force[e, f, c] = out_fint[k, f, c]
         first_state[e] = False
         out_held[k] = held
-        st = _NO_IMPROVEMENT if held else status
+        st = _HELD if held else status
         out_status[k] = _NON_FINITE if any_bad else st
 
 

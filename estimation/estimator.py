@@ -23,6 +23,7 @@ import torch
 
 from estimation import compiled, paper
 from estimation import default as dflt
+from estimation.errors import EstimationError
 from estimation.lm import LMConfig, LMResult, Status
 from estimation.measurements import ContactMeasurement, contact_measurement
 
@@ -54,17 +55,19 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         if self.formulation not in FORMULATIONS:
-            raise ValueError(f"formulation = {self.formulation!r}: expected one of {FORMULATIONS}")
+            raise EstimationError(
+                f"formulation = {self.formulation!r}: expected one of {FORMULATIONS}"
+            )
         if self.window < 1:
-            raise ValueError(f"window = {self.window} must be >= 1")
+            raise EstimationError(f"window = {self.window} must be >= 1")
         if self.formulation == "paper" and self.window != 1:
-            raise ValueError("the paper formulation is solved one step at a time (window = 1)")
+            raise EstimationError("the paper formulation is solved one step at a time (window = 1)")
         if self.threads < 1:
-            raise ValueError(f"threads = {self.threads} must be >= 1")
+            raise EstimationError(f"threads = {self.threads} must be >= 1")
         if self.backend not in BACKENDS:
-            raise ValueError(f"backend = {self.backend!r}: expected one of {BACKENDS}")
+            raise EstimationError(f"backend = {self.backend!r}: expected one of {BACKENDS}")
         if self.backend == "compiled" and not self.compiled_applies:
-            raise ValueError(
+            raise EstimationError(
                 "backend = 'compiled' runs the default formulation with window = 1 only "
                 f"(got formulation {self.formulation!r}, window {self.window})"
             )
@@ -119,7 +122,7 @@ class Estimator:
             config.backend != "torch" and config.compiled_applies and dtype == torch.float64
         )
         if config.backend == "compiled" and not self.compiled:
-            raise ValueError("backend = 'compiled' needs dtype float64")
+            raise EstimationError("backend = 'compiled' needs dtype float64")
         if self.compiled:  # numpy views of the state (shared memory, updated in place)
             names = ("contact_pos", "contact_force", "tip_force", "first", "axis_prior",
                      "x_before", "win_x", "win_a", "win_n", "win_g", "win_first", "axis",
@@ -417,9 +420,7 @@ class Estimator:
         self.axis[ids], self.tip[ids], self.tip_force[ids] = u, tip, f_ext
         self.contact_pos[ids], self.contact_force[ids] = x_int, f_int
         self.last_result = result
-        status = torch.where(
-            held, torch.full_like(result.status, Status.NO_IMPROVEMENT), result.status
-        )
+        status = torch.where(held, torch.full_like(result.status, Status.HELD), result.status)
         return Estimate(
             axis=u,
             tip=tip,

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from estimation.errors import UnknownFactorError
+
 
 @dataclass(frozen=True)
 class FactorSpec:
@@ -78,4 +80,4 @@ def sigma(name: str) -> float:
     for f in FACTORS:
         if f.name == name:
             return f.sigma
-    raise KeyError(f"no factor named {name!r}")
+    raise UnknownFactorError(f"no factor named {name!r}")

@@ -17,7 +17,8 @@ otherwise (lambda_b *= `up`). Every element keeps its own damping and its own st
 - NO_IMPROVEMENT: `max_rejects` consecutive rejected steps (a local minimum or a bad model);
 - NON_FINITE: the residual or Jacobian was NaN or infinite at the start or during the solve;
   that element stops iterating and keeps its last finite x (a non-finite x0's entries are
-  zeroed): the output is never NaN, the status says what happened.
+  zeroed): the output is never NaN, the status says what happened;
+- HELD (the estimator's, not the solver's): nothing to estimate from, the last estimate held.
 
 Jacobians are the caller's (`jac`, [B, M, P]) or come from forward-mode automatic
 differentiation (`torch.func.jacfwd`). `check_jacobian` compares them with central finite
@@ -32,6 +33,8 @@ from enum import IntEnum
 
 import torch
 
+from estimation.errors import EstimationError
+
 Residual = Callable[[torch.Tensor], torch.Tensor]
 Jacobian = Callable[[torch.Tensor], torch.Tensor]
 
@@ -42,6 +45,9 @@ class Status(IntEnum):
     MAX_ITER = 2
     NO_IMPROVEMENT = 3
     NON_FINITE = 4
+    HELD = 5
+    """Not solved: no fingertip in contact, the estimate holds its last value (set by the
+    estimator, never by the LM)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,9 +64,9 @@ class LMConfig:
 
     def __post_init__(self) -> None:
         if self.loss not in ("squared", "huber", "cauchy"):
-            raise ValueError(f"loss = {self.loss!r}: expected squared, huber or cauchy")
+            raise EstimationError(f"loss = {self.loss!r}: expected squared, huber or cauchy")
         if not self.loss_scale > 0:
-            raise ValueError(f"loss_scale = {self.loss_scale!r} must be > 0")
+            raise EstimationError(f"loss_scale = {self.loss_scale!r} must be > 0")
 
 
 @dataclass

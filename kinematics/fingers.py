@@ -21,6 +21,8 @@ from collections.abc import Sequence
 import pytorch_kinematics as pk
 import torch
 
+from kinematics.errors import KinematicsError
+
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
     """Cross-product matrices [..., 3, 3] of vectors [..., 3]."""
@@ -60,7 +62,7 @@ class FusedHandFK:
                 path.append(int(parent[path[-1]]))
             path = path[::-1]
             if path[0] != root_idx or len(path) != 4:
-                raise ValueError(f"{tip!r}: expected root -> base -> proximal -> distal")
+                raise KinematicsError(f"{tip!r}: expected root -> base -> proximal -> distal")
             rot0.append(offsets[path[1:], :3, :3])
             pos0.append(offsets[path[1:], :3, 3])
             a, k = [], []
@@ -74,7 +76,7 @@ class FusedHandFK:
                     a.append(axes[j])
                     k.append(names.index(chain_joints[j]))
                 else:
-                    raise ValueError(f"{tip!r}: only hinge joints are supported")
+                    raise KinematicsError(f"{tip!r}: only hinge joints are supported")
             axis.append(torch.stack(a))
             q_index.append(k)
         root_offset = offsets[root_idx]

@@ -18,6 +18,8 @@ import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 
+from kinematics.errors import KinematicsError
+
 
 def _patch_joint_types() -> None:
     table = pk_mjcf.JOINT_TYPE_MAP
@@ -34,5 +36,5 @@ def build_chain(mjcf: str, root: str, dtype: torch.dtype = torch.float64) -> pk.
     _patch_joint_types()
     model = mujoco.MjModel.from_xml_string(mjcf)
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root) < 0:
-        raise ValueError(f"the MJCF has no body named {root!r}")
+        raise KinematicsError(f"the MJCF has no body named {root!r}")
     return pk.build_chain_from_mjcf(mjcf, body=root).to(dtype=dtype)

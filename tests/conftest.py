@@ -3,9 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from writing_rl.grasp import run_grasp
-from writing_rl.params import SimParams
-from writing_rl.sim import HandSim
+from writing_rl.sim.grasp import run_grasp
+from writing_rl.sim.params import SimParams
+from writing_rl.sim.simulator import HandSim
 
 
 @pytest.fixture(scope="module")

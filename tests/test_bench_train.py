@@ -2,7 +2,7 @@
 
 import pytest
 
-from writing_rl.bench import bench_train
+from writing_rl.apps.bench import bench_train
 
 
 def test_bench_train_reports_both_rates_and_the_update_share():

@@ -13,7 +13,7 @@ from calibration.joint_sim import JointReplay
 from calibration.record_sim import record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, load_recording, save_recording
 from calibration.tactile_fit import fit_tactile
-from writing_rl.params import SimParams, load_params
+from writing_rl.sim.params import SimParams, load_params
 
 TRUE_KP = (36.0, 31.0, 30.0, 36.0, 31.0, 30.0, 36.0, 31.0)  # mcp, pip, spread groups
 TRUE_KD = (2.9, 2.4, 2.5, 2.9, 2.4, 2.5, 2.9, 2.4)

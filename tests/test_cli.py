@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from writing_rl.cli import main
+from writing_rl.apps.cli import main
 
 
 def test_sim_demo_writes_picture_and_summary(tmp_path, capsys):
@@ -75,7 +75,7 @@ def test_bad_parameter_file_fails_before_work(tmp_path, capsys):
 
 def test_console_script_is_installed():
     proc = subprocess.run(
-        [sys.executable, "-m", "writing_rl.cli", "--help"], capture_output=True, text=True
+        [sys.executable, "-m", "writing_rl.apps.cli", "--help"], capture_output=True, text=True
     )
     assert proc.returncode == 0 and "sim-demo" in proc.stdout and "bench" in proc.stdout
 
@@ -89,8 +89,8 @@ def test_a_misspelt_boolean_option_is_refused_not_read_as_false(tmp_path, capsys
 
 
 def test_evaluate_never_rewrites_the_shipped_evaluation(tmp_path):
-    from writing_rl.cli import evaluation_path
-    from writing_rl.evaluate import SHIPPED
+    from writing_rl.apps.cli import evaluation_path
+    from writing_rl.learn.evaluate import SHIPPED
 
     assert evaluation_path(SHIPPED, None) == Path("runs/evaluate-shipped/evaluate.json")
     assert evaluation_path(SHIPPED, "x/e.json") == Path("x/e.json")

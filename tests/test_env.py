@@ -9,12 +9,13 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import check_env_specs
 
-from writing_rl.env import WritingEnv
-from writing_rl.reward import TERMS, RewardConfig, reward_terms
-from writing_rl.sources import PoseEstimate
-from writing_rl.task import (
+from writing_rl.task.env import WritingEnv
+from writing_rl.task.reward import TERMS, RewardConfig, reward_terms
+from writing_rl.task.sources import PoseEstimate
+from writing_rl.task.writing_task import (
     OBS_SOURCE_KEYS,
     OBSERVATION_LAYOUT,
+    TARGET,
     TaskConfig,
     WritingTask,
     observation_slices,
@@ -235,7 +236,7 @@ def test_the_pen_lifts_between_paths_and_writes_again():
     task = WritingTask(config=cfg, num_envs=1, seed=0)
     task.reset()
     n = task.stroke_len[0]
-    pen_down = task._target[0, :n, 4] > 0.5
+    pen_down = task.stroke_targets[0, :n, TARGET["pen_down"]][:, 0] > 0.5
     z, f = [], []
     for _ in range(n - 1):
         r = task.step(np.zeros((1, 6)))

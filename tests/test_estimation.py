@@ -163,6 +163,7 @@ def test_contact_loss_is_gated_and_total_loss_holds_the_estimate():
     assert torch.equal(after.contact_pos[0, 1], before.contact_pos[0, 1])  # held
     assert (after.axis[0] - before.axis[0]).abs().max() < 1e-6  # two contacts still suffice
     assert after.held.tolist() == [False, True]
+    assert after.status[1] == Status.HELD and after.status[0] != Status.HELD
     assert torch.equal(after.axis[1], before.axis[1]) and torch.equal(after.tip[1], before.tip[1])
 
 
@@ -259,7 +260,7 @@ def test_the_compiled_backend_equals_the_torch_reference(loss, with_force):
                 )
             for name in ("in_contact", "status", "iterations", "held"):
                 assert torch.equal(getattr(out, name), getattr(ref, name)), name
-    assert {Status.NON_FINITE, Status.NO_IMPROVEMENT} <= statuses  # the edge cases happened
+    assert {Status.NON_FINITE, Status.HELD} <= statuses  # the edge cases happened
 
 
 def test_the_compiled_backend_is_refused_where_it_does_not_apply():

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 from conftest import TINY_TRAIN
 
-from writing_rl.controller import Controller, replay
+from writing_rl.deploy.controller import Controller, replay
+from writing_rl.deploy.export import BACKENDS, PolicyRunner, export
 from writing_rl.errors import InhandError
-from writing_rl.evaluate import load_policy, metrics, rollout
-from writing_rl.export import BACKENDS, PolicyRunner, export
-from writing_rl.params import SimParams
-from writing_rl.task import OBS_DIM, TaskConfig, WritingTask, observation_slices
-from writing_rl.train import Trainer, make_config
+from writing_rl.learn.config import make_config
+from writing_rl.learn.evaluate import load_policy, metrics, rollout
+from writing_rl.learn.train import Trainer
+from writing_rl.sim.params import SimParams
+from writing_rl.task.writing_task import OBS_DIM, TaskConfig, WritingTask, observation_slices
 
 
 @pytest.fixture(scope="module")

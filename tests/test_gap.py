@@ -13,10 +13,10 @@ from calibration.gap_benchmark import run_case
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, held_frames, save_recording
 from calibration.selection import split_trials, trial_counts
-from writing_rl.cli import main
-from writing_rl.params import SimParams, load_params
-from writing_rl.rng import EnvRandom
-from writing_rl.tactile import TactileSignalModel
+from writing_rl.apps.cli import main
+from writing_rl.sim.params import SimParams, load_params
+from writing_rl.sim.rng import EnvRandom
+from writing_rl.sim.tactile import TactileSignalModel
 
 
 def test_the_library_loader_validates_entries():

@@ -8,8 +8,8 @@ import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 
 from kinematics import FusedHandFK, build_chain
-from writing_rl.model import FINGERS, ModelIndex, make_spec, taxel_frames_body
-from writing_rl.params import FINGER_JOINTS, SimParams
+from writing_rl.sim.model import FINGERS, ModelIndex, make_spec, taxel_frames_body
+from writing_rl.sim.params import FINGER_JOINTS, SimParams
 
 TIPS = tuple(f"{f}_distal" for f in FINGERS)
 

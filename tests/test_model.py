@@ -5,8 +5,8 @@ import math
 import mujoco
 import numpy as np
 
-from writing_rl.model import FINGERS, ModelIndex, grasp_pose, make_model, taxel_frames_body
-from writing_rl.params import FINGER_JOINTS, SPREAD_JOINTS, WRIST_JOINTS, SimParams
+from writing_rl.sim.model import FINGERS, ModelIndex, grasp_pose, make_model, taxel_frames_body
+from writing_rl.sim.params import FINGER_JOINTS, SPREAD_JOINTS, WRIST_JOINTS, SimParams
 
 
 def test_actuators_joints_and_taxels(params):

@@ -5,7 +5,13 @@ import json
 import pytest
 
 from writing_rl.errors import ParameterError
-from writing_rl.params import FINGER_JOINTS, SimParams, load_params, params_from_dict, save_params
+from writing_rl.sim.params import (
+    FINGER_JOINTS,
+    SimParams,
+    load_params,
+    params_from_dict,
+    save_params,
+)
 
 
 def test_defaults_are_the_papers_gains():

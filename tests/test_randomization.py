@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from writing_rl.errors import ParameterError
-from writing_rl.params import SimParams, params_to_dict
-from writing_rl.pool import build_pool
-from writing_rl.randomization import randomization_ranges, randomization_table, sample_params
-from writing_rl.task import TaskConfig, WritingTask
+from writing_rl.sim.params import SimParams, params_to_dict
+from writing_rl.sim.pool import build_pool
+from writing_rl.sim.randomization import randomization_ranges, randomization_table, sample_params
+from writing_rl.task.writing_task import TaskConfig, WritingTask
 
 PAPER_SET = {  # Sec. IV-C.3: pen mass, geometry, grasp position, frictions; joint gains
     "pen.mass",

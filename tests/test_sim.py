@@ -2,10 +2,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from writing_rl.grasp import descend, run_grasp
-from writing_rl.params import SimParams
-from writing_rl.sim import HandSim
-from writing_rl.wrist import CompliantWrist, WristMode
+from writing_rl.sim.grasp import descend, run_grasp
+from writing_rl.sim.params import SimParams
+from writing_rl.sim.simulator import HandSim
+from writing_rl.sim.wrist import CompliantWrist, WristMode
 
 
 def test_grasp_holds_the_pen_for_two_seconds(grasped):
@@ -107,7 +107,7 @@ def test_instability_is_reported_not_absorbed(grasped):
 
 def test_the_servo_command_path_applies_the_gap_workflows_operators():
     from calibration.effects import effective_command, load_library
-    from writing_rl.servo import ServoCommand
+    from writing_rl.sim.servo import ServoCommand
 
     rate = 250.0
     rng = np.random.default_rng(0)

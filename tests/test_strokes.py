@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from writing_rl.errors import ParameterError
-from writing_rl.strokes import (
+from writing_rl.task.strokes import (
     DEFAULT_SPEED,
     DIGITS,
     SHAPES,
@@ -14,7 +14,7 @@ from writing_rl.strokes import (
     text_stroke,
 )
 
-TABLE_I = {  # m; the line's 0.004 m is read as a misprint of 0.040 m (see writing_rl.strokes)
+TABLE_I = {  # m; the line's 0.004 m is read as a misprint of 0.040 m (see writing_rl.task.strokes)
     "circle_small": 0.094,
     "circle_big": 0.126,
     "line": 0.040,
@@ -61,7 +61,7 @@ def test_unknown_stroke_and_bad_speed_are_errors():
 
 
 def test_plot_of_every_stroke(tmp_path):
-    from writing_rl.strokes import plot_strokes
+    from writing_rl.task.strokes import plot_strokes
 
     plot_strokes(tmp_path / "strokes.png")
     assert (tmp_path / "strokes.png").read_bytes()[:4] == b"\x89PNG"
@@ -113,7 +113,7 @@ def test_bad_text_is_an_error():
 
 
 def test_practice_strokes_lift_the_pen_between_their_paths():
-    from writing_rl.strokes import PRACTICE
+    from writing_rl.task.strokes import PRACTICE
 
     for name in PRACTICE:
         stroke = make_stroke(name)

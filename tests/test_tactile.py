@@ -4,11 +4,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from writing_rl.model import grasp_pose
-from writing_rl.params import TactileParams
-from writing_rl.rng import EnvRandom
-from writing_rl.sim import HandSim
-from writing_rl.tactile import (
+from writing_rl.sim.model import grasp_pose
+from writing_rl.sim.params import TactileParams
+from writing_rl.sim.rng import EnvRandom
+from writing_rl.sim.simulator import HandSim
+from writing_rl.sim.tactile import (
     TactileSignalModel,
     contact_features,
     curve_force,

@@ -15,9 +15,10 @@ from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from writing_rl.errors import InhandError
-from writing_rl.evaluate import load_policy, metrics, rollout
-from writing_rl.params import SimParams
-from writing_rl.train import Trainer, make_config
+from writing_rl.learn.config import make_config
+from writing_rl.learn.evaluate import load_policy, metrics, rollout
+from writing_rl.learn.train import Trainer
+from writing_rl.sim.params import SimParams
 
 
 def _scalars(run: Path) -> dict[str, list]:
@@ -50,8 +51,10 @@ def test_a_two_iteration_run_writes_config_events_and_a_checkpoint(tiny_run):
         "reward/r_ext",
         "track/x_err_mm",
         "track/y_err_mm",
-        "contact/f_ext_mean",
-        "contact/f_ext_std",
+        "contact/true_tip_force_mean",
+        "contact/true_tip_force_std",
+        "contact/f_ext_estimate_mean",
+        "contact/f_ext_estimate_std",
         "perf/frames_per_s",
         "sim/unstable_count",
     ):
@@ -208,8 +211,8 @@ def test_a_short_run_on_a_trivial_target_improves_the_return(tmp_path):
 
 
 def test_the_shipped_policy_loads_and_writes(tmp_path):
-    from writing_rl.cli import main
-    from writing_rl.evaluate import SHIPPED
+    from writing_rl.apps.cli import main
+    from writing_rl.learn.evaluate import SHIPPED
 
     actor, config, params = load_policy(SHIPPED)
     assert config.num_envs >= 1
@@ -222,8 +225,8 @@ def test_save_actor_writes_the_shipped_form_with_the_same_actions(tiny_run, tmp_
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from writing_rl.evaluate import save_actor
-    from writing_rl.task import OBS_DIM
+    from writing_rl.learn.evaluate import save_actor
+    from writing_rl.task.writing_task import OBS_DIM
 
     checkpoint = sorted((tiny_run / "checkpoints").iterdir())[-1]
     out = save_actor(checkpoint, tmp_path / "shipped", history="two tiny batches")

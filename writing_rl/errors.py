@@ -1,10 +1,14 @@
-"""The project's exceptions: one base, specific subclasses that say what went wrong."""
+"""The project's exceptions: one base, specific subclasses that say what went wrong.
+
+The base `InhandError` lives in `kinematics.errors` (the lowest package, so that `estimation`
+and `calibration` raise subclasses of it too); it is re-exported here.
+"""
 
 from __future__ import annotations
 
+from kinematics.errors import InhandError
 
-class InhandError(Exception):
-    """Base of every error the project raises on purpose."""
+__all__ = ["InhandError", "ParameterError", "SimulationInstabilityError"]
 
 
 class ParameterError(InhandError, ValueError):

@@ -1,0 +1,670 @@
+"""The `inhand` command: the one place that sees every package (subcommands import lazily).
+
+inhand sim-demo [--out DIR] [--params FILE]   grasp, descend, hold 0.5 N, scripted circle
+inhand bench sim [--json]                     raw physics vs the full step with touch
+inhand bench env [--json] [--num-envs 1 12 64 256]   the TorchRL environment vs raw physics
+inhand strokes [--out PNG] [NAME ...]         plot target strokes (shapes, digits, text:...)
+inhand estimate [--json OUT] [--plot PNG]     the tactile estimator against ground truth
+inhand train [--run DIR] [--preset P] [--<setting> V ...] | --resume DIR   PPO (TorchRL)
+inhand evaluate [CKPT] [--json OUT]           a policy on Table I's shapes, digits and text
+inhand write TEXT [--checkpoint CKPT] --out PNG   the hand writes TEXT in simulation
+inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
+inhand bench train [--json]                   PPO frames/s end to end vs collection only
+inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
+inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
+inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
+inhand gap REC... --out DIR                   name the effect the simulator is missing
+inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
+inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
+inhand bench controller [--json]              per-step latency of each backend
+inhand gap-benchmark [--seeds N] [--first-seed S] [--json]  the gap workflow's test protocol
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from writing_rl.errors import InhandError
+
+
+def _sim_demo(args: argparse.Namespace) -> int:
+    from writing_rl.apps.demo import DemoConfig, run_demo, write_demo
+    from writing_rl.sim.params import load_params, save_params
+
+    params = load_params(args.params)
+    config = DemoConfig(circle_radius=args.circle_radius, circles=args.circles, seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_params(params, out / "params.json")  # the resolved parameters, before any work
+    summary = write_demo(run_demo(params, config, progress=not args.quiet), out)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {out / 'summary.json'} and {out / 'sim_demo.png'}", file=sys.stderr)
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from writing_rl.sim.params import load_params
+
+    params = load_params(args.params)
+    if args.target == "sim":
+        from writing_rl.apps.bench import bench_sim
+
+        result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+    elif args.target == "controller":
+        from writing_rl.apps.bench import bench_controller
+
+        result = bench_controller(params)
+    elif args.target == "calibrate":
+        from calibration.commands import bench_calibrate
+
+        result = bench_calibrate(params)
+    elif args.target == "train":
+        from writing_rl.apps.bench import bench_train
+
+        result = bench_train(params=params)
+    elif args.target == "estimator":
+        from writing_rl.apps.bench import bench_estimator
+
+        result = bench_estimator(params=params)
+    elif args.target == "env":
+        from writing_rl.apps.bench import bench_env
+
+        result = bench_env(
+            params,
+            num_envs=tuple(args.num_envs),
+            env_steps=args.env_steps,
+            repeats=args.repeats,
+            pool_size=args.pool_size,
+            progress=not args.json,
+        )
+    else:  # argparse restricts the choices
+        raise AssertionError(args.target)
+    if args.json:
+        print(json.dumps(result))
+    elif "results" in result:
+        print(json.dumps(result, indent=2))
+    else:
+        for key, value in result.items():
+            print(f"{key:28s} {value:.6g}" if isinstance(value, float) else f"{key:28s} {value}")
+    return 0
+
+
+def _strokes(args: argparse.Namespace) -> int:
+    from writing_rl.task.strokes import make_stroke, plot_strokes
+
+    names = args.names or None
+    for name in names or []:
+        make_stroke(name)  # unknown names fail before plotting
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_strokes(out, names)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from writing_rl.apps.estimate_eval import SCENARIOS, evaluate, plot
+    from writing_rl.sim.params import load_params
+
+    params = load_params(args.params)
+    scenarios = tuple(args.scenarios or SCENARIOS)
+    for name in scenarios:
+        if name not in SCENARIOS:
+            raise InhandError(f"unknown scenario {name!r}: expected one of {list(SCENARIOS)}")
+    report, runs = evaluate(
+        params, scenarios=scenarios, max_steps=args.steps, progress=not args.quiet
+    )
+    text = json.dumps(report, indent=2)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot(runs, args.plot, scenario=scenarios[0])
+    print(text)
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from dataclasses import fields
+
+    from writing_rl.learn.config import TrainConfig, make_config
+    from writing_rl.learn.train import train_main
+    from writing_rl.sim.params import load_params
+
+    if args.resume:
+        given = [
+            f.name
+            for f in fields(TrainConfig)
+            if f.name not in ("preset", "total_frames")
+            and getattr(args, f"set_{f.name}") is not None
+        ]
+        if args.preset is not None:
+            given.append("--preset")
+        if given or args.params or args.init_from:
+            raise InhandError(
+                f"--resume continues a run with its saved settings; only --total-frames may "
+                f"change (to extend it), not "
+                f"{', '.join(given) or ('--params' if args.params else '--init-from')}"
+            )
+        trainer = train_main(
+            None,
+            None,
+            Path(args.resume),
+            resume=True,
+            progress=not args.quiet,
+            total_frames=args.set_total_frames,
+        )
+    else:
+        overrides = {}
+        for f in fields(TrainConfig):
+            if f.name == "preset":
+                continue
+            value = getattr(args, f"set_{f.name}")
+            if value is not None:
+                overrides[f.name] = tuple(value) if f.name == "strokes" else value
+        preset = args.preset or "default"
+        config = make_config(preset, **overrides)
+        run = Path(args.run) if args.run else Path("runs") / f"train-{preset}"
+        trainer = train_main(
+            config,
+            load_params(args.params),
+            run,
+            progress=not args.quiet,
+            init_from=Path(args.init_from) if args.init_from else None,
+        )
+    print(
+        json.dumps(
+            {"run": str(trainer.run_dir), "frames": trainer.frames, "iterations": trainer.iteration}
+        )
+    )
+    return 0
+
+
+def _boolean(text: str) -> bool:
+    """A command-line boolean: true/false, yes/no, 1/0 (any case); anything else is refused."""
+    v = text.strip().lower()
+    if v in ("1", "true", "yes"):
+        return True
+    if v in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean: use true or false")
+
+
+def evaluation_path(checkpoint: Path, json_arg: str | None) -> Path:
+    """Where `inhand evaluate` writes its JSON (the .md and .png go beside it): `--json`, else
+    beside a run's checkpoint; the shipped policy's committed evaluation is never rewritten."""
+    from writing_rl.learn.evaluate import SHIPPED
+
+    if json_arg:
+        return Path(json_arg)
+    if checkpoint.resolve() == SHIPPED.resolve():
+        return Path("runs/evaluate-shipped/evaluate.json")
+    return checkpoint.parent / "evaluate.json"
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from writing_rl.learn.evaluate import SHIPPED, evaluate_checkpoint, write_report
+
+    path = Path(args.checkpoint) if args.checkpoint else SHIPPED
+    report, runs = evaluate_checkpoint(path, text=args.text, progress=not args.quiet)
+    out = evaluation_path(path, args.json)  # write_report makes its folder
+    write_report(report, runs, out.with_suffix(""))
+    print(json.dumps(report["shapes"], indent=2))
+    print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}", file=sys.stderr)
+    return 0
+
+
+def _write(args: argparse.Namespace) -> int:
+    from writing_rl.learn.evaluate import SHIPPED, load_policy, metrics, plot_runs, rollout
+
+    actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
+    run = rollout(actor, params, config, (f"text:{args.text}",), progress=not args.quiet)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_runs({"text": run}, out)
+    print(json.dumps(metrics(run), indent=2))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _record_sim(args: argparse.Namespace) -> int:
+    from calibration.commands import record
+    from writing_rl.sim.params import load_params
+
+    effects = {}
+    for item in args.effect or []:
+        name, _, value = item.partition("=")
+        try:
+            effects[name] = float(value)
+        except ValueError:
+            raise InhandError(f"--effect {item!r}: expected NAME=VALUE") from None
+    path = record(
+        args.kind,
+        args.out,
+        load_params(args.params),
+        args.signal,
+        args.seed,
+        effects,
+        args.ar1,
+        pattern=args.pattern,
+        sensor_seed=args.sensor_seed,
+    )
+    print(json.dumps({"recording": path}))
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from calibration.commands import calibrate_joints, calibrate_tactile
+    from writing_rl.sim.params import load_params
+
+    params = load_params(args.params)
+    if args.kind == "tactile":
+        result = calibrate_tactile(args.recordings, args.out, params)
+    else:
+        result = calibrate_joints(
+            args.recordings,
+            args.out,
+            params,
+            args.grouping,
+            args.generations,
+            args.plot,
+            progress=not args.quiet,
+        )
+    print(json.dumps(result))
+    return 0
+
+
+def _gap(args: argparse.Namespace) -> int:
+    from calibration.gap import run_gap, write_report
+    from calibration.recordings import RecordingError, TactilePress, load_recording
+    from writing_rl.sim.params import load_params
+
+    params = load_params(args.params)
+    recs = [load_recording(p) for p in args.recordings]
+    fingers = {r.finger for r in recs if isinstance(r, TactilePress)}
+    if len(fingers) > 1:
+        raise RecordingError(
+            f"tactile presses of several fingertips {sorted(fingers)}: one fingertip per call"
+        )
+    try:
+        report = run_gap(
+            recs,
+            params,
+            max_effects=args.max_effects,
+            progress=not args.quiet,
+            gain_prior_sd=args.gain_prior_sd,
+        )
+    except ValueError as e:
+        raise InhandError(str(e)) from None
+    write_report(report, args.out, params)
+    report.pop("_traces", None)
+    print(json.dumps({k: report[k] for k in ("effects", "rejected", "gap", "unexplained")}))
+    return 0
+
+
+def _gap_benchmark(args: argparse.Namespace) -> int:
+    from calibration.gap_benchmark import benchmark, markdown, merge
+
+    try:
+        if args.merge:
+            runs = []
+            for path in args.merge:
+                try:
+                    runs.append(json.loads(Path(path).read_text()))
+                except (OSError, json.JSONDecodeError) as e:
+                    raise InhandError(f"--merge {path}: not a gap-benchmark JSON ({e})") from None
+            result = merge(runs)
+        else:
+            result = benchmark(
+                args.seeds,
+                args.scenarios,
+                progress=not args.quiet,
+                jobs=args.jobs,
+                first_seed=args.first_seed,
+            )
+    except ValueError as e:
+        raise InhandError(str(e)) from None
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(result))
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from writing_rl.deploy.export import export
+    from writing_rl.learn.evaluate import SHIPPED
+
+    manifest = export(Path(args.checkpoint) if args.checkpoint else SHIPPED, args.out)
+    print(json.dumps(manifest))
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from writing_rl.deploy.controller import replay
+
+    print(json.dumps(replay(args.export_dir, args.stroke, args.backend, args.seed), indent=2))
+    return 0
+
+
+def _add_train_options(parser: argparse.ArgumentParser) -> None:
+    from dataclasses import MISSING, fields
+    from typing import Literal, get_args, get_origin, get_type_hints
+
+    from writing_rl.learn.config import TrainConfig
+
+    hints = get_type_hints(TrainConfig)
+    for f in fields(TrainConfig):
+        if f.name == "preset":
+            continue
+        default = f.default if f.default is not MISSING else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        kind = type(default)
+        if get_origin(hints[f.name]) is Literal:  # a choice: refused by argparse, before work
+            parser.add_argument(
+                flag,
+                dest=f"set_{f.name}",
+                choices=get_args(hints[f.name]),
+                default=None,
+                help=f"(default: {default})",
+            )
+            continue
+        if kind is bool:
+            parser.add_argument(
+                flag,
+                dest=f"set_{f.name}",
+                type=_boolean,
+                default=None,
+                metavar="BOOL",
+                help=f"(default: {default})",
+            )
+        elif kind is tuple:
+            parser.add_argument(
+                flag,
+                dest=f"set_{f.name}",
+                nargs="+",
+                default=None,
+                help=f"(default: {' '.join(default)})",
+            )
+        else:
+            parser.add_argument(
+                flag, dest=f"set_{f.name}", type=kind, default=None, help=f"(default: {default})"
+            )
+
+
+def _parser_sim_demo(sub) -> None:
+    """`inhand sim-demo`."""
+    demo = sub.add_parser("sim-demo", help="grasp, descend, hold 0.5 N, draw a scripted circle")
+    demo.add_argument("--out", default="runs/sim-demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--params", default=None, help="JSON parameter file (default: built-in)")
+    demo.add_argument(
+        "--circle-radius", type=float, default=0.0015, help="m (default: %(default)s)"
+    )
+    demo.add_argument("--circles", type=int, default=2)
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_sim_demo)
+
+
+def _parser_bench(sub) -> None:
+    """`inhand bench`."""
+    bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
+    bench.add_argument(
+        "target", choices=["sim", "env", "estimator", "train", "calibrate", "controller"]
+    )
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--params", default=None)
+    bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
+    bench.add_argument("--repeats", type=int, default=7)
+    bench.add_argument(
+        "--num-envs", type=int, nargs="+", default=[1, 12, 64, 256], help="env: batch sizes"
+    )
+    bench.add_argument(
+        "--env-steps", type=int, default=4096, help="env: environment steps per timed block"
+    )
+    bench.add_argument("--pool-size", type=int, default=32, help="env: grasped variants")
+    bench.set_defaults(func=_bench)
+
+
+def _parser_estimate(sub) -> None:
+    """`inhand estimate`."""
+    estimate = sub.add_parser("estimate", help="the tactile estimator against ground truth")
+    estimate.add_argument("--json", default=None, help="write the report here")
+    estimate.add_argument("--plot", default=None, help="a Fig. 6-style PNG")
+    estimate.add_argument("--params", default=None)
+    estimate.add_argument("--steps", type=int, default=200, help="policy steps per episode")
+    estimate.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=None,
+        help="nominal contact_loss spikes randomized (default: all)",
+    )
+    estimate.add_argument("--quiet", action="store_true", help="no progress bar")
+    estimate.set_defaults(func=_estimate)
+
+
+def _parser_train(sub) -> None:
+    """`inhand train`."""
+    train = sub.add_parser("train", help="PPO training (the main job)")
+    train.add_argument("--run", default=None, help="run folder (default: runs/train-PRESET)")
+    train.add_argument(
+        "--preset",
+        default=None,
+        choices=["default", "paper"],
+        help="the settings the options change (default: default; the defaults shown below "
+        "are the default preset's)",
+    )
+    train.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN",
+        help="continue a killed run (with --total-frames: train a finished one on)",
+    )
+    train.add_argument("--params", default=None, help="JSON parameter file")
+    train.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CKPT",
+        help="a new run starts from this checkpoint's networks (fine-tuning)",
+    )
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_train_options(train)
+    train.set_defaults(func=_train)
+
+
+def _parser_evaluate(sub) -> None:
+    """`inhand evaluate`."""
+    evaluate = sub.add_parser("evaluate", help="a policy on Table I's shapes, digits, text")
+    evaluate.add_argument(
+        "checkpoint", nargs="?", default=None, help="(default: the shipped policy)"
+    )
+    evaluate.add_argument(
+        "--json",
+        default=None,
+        help="also writes .md and .png beside it (default: beside the checkpoint; for the "
+        "shipped policy runs/evaluate-shipped/evaluate.json)",
+    )
+    evaluate.add_argument("--text", default="hello 42")
+    evaluate.add_argument("--quiet", action="store_true")
+    evaluate.set_defaults(func=_evaluate)
+
+
+def _parser_write(sub) -> None:
+    """`inhand write`."""
+    write = sub.add_parser("write", help="the hand writes TEXT in simulation")
+    write.add_argument("text")
+    write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
+    write.add_argument("--out", default="runs/write.png")
+    write.add_argument("--quiet", action="store_true")
+    write.set_defaults(func=_write)
+
+
+def _parser_record_sim(sub) -> None:
+    """`inhand record-sim`."""
+    rec = sub.add_parser("record-sim", help="a recording from the simulator")
+    rec.add_argument("kind", choices=["joint", "tactile"])
+    rec.add_argument("--out", required=True, help=".npz file")
+    rec.add_argument(  # calibration.record_sim.SIGNALS (not imported here: a fast --help)
+        "--signal",
+        default="step",
+        choices=["step", "triangle", "sine", "chirp", "staircase", "mixed"],
+    )
+    rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument(
+        "--effect",
+        action="append",
+        metavar="NAME=VALUE",
+        help="add a hidden library effect of the recording's subsystem (repeatable)",
+    )
+    rec.add_argument("--ar1", type=float, default=0.0, help="AR(1) coloured noise coefficient")
+    rec.add_argument(
+        "--pattern",
+        default="even",
+        choices=["even", "gap"],
+        help="tactile: even presses, or the gap workflow's presses with holds and patches",
+    )
+    rec.add_argument(
+        "--sensor-seed", type=int, default=0, help="tactile: the sensor's per-taxel draws"
+    )
+    rec.set_defaults(func=_record_sim)
+
+
+def _parser_calibrate(sub) -> None:
+    """`inhand calibrate`."""
+    cal = sub.add_parser("calibrate", help="fit the simulator to recordings")
+    cal.add_argument("kind", choices=["tactile", "joints"])
+    cal.add_argument("recordings", nargs="+")
+    cal.add_argument("--out", required=True, help="calibration file (JSON; merged if present)")
+    cal.add_argument("--params", default=None, help="the starting parameters")
+    cal.add_argument(
+        "--grouping", default="per_group", choices=["per_group", "per_joint", "shared"]
+    )
+    cal.add_argument("--generations", type=int, default=150, help="joints: CMA-ES generations")
+    cal.add_argument("--plot", default=None, help="joints: PNG of responses before and after")
+    cal.add_argument("--quiet", action="store_true")
+    cal.set_defaults(func=_calibrate)
+
+
+def _parser_export(sub) -> None:
+    """`inhand export`."""
+    exp = sub.add_parser("export", help="the policy as ONNX and TorchScript, with a manifest")
+    exp.add_argument("checkpoint", nargs="?", default=None, help="(default: the shipped one)")
+    exp.add_argument("--out", required=True)
+    exp.set_defaults(func=_export)
+
+
+def _parser_replay(sub) -> None:
+    """`inhand replay`."""
+    rep = sub.add_parser("replay", help="the exported controller in closed loop in simulation")
+    rep.add_argument("export_dir")
+    rep.add_argument("--stroke", default="circle_small")
+    rep.add_argument("--backend", default="onnx", choices=["onnx", "torchscript", "eager"])
+    rep.add_argument(
+        "--seed", type=int, default=None, help="(default: the episode inhand evaluate runs)"
+    )
+    rep.set_defaults(func=_replay)
+
+
+def _parser_gap(sub) -> None:
+    """`inhand gap`."""
+    gap = sub.add_parser("gap", help="find the effect the simulator is missing")
+    gap.add_argument(
+        "recordings",
+        nargs="+",
+        help="joint-response and/or tactile-press .npz (per subsystem: the last is the "
+        "untouched test trial, the one before it validates, the rest fit)",
+    )
+    gap.add_argument("--out", required=True, help="folder for report.json, report.md, PNGs")
+    gap.add_argument("--params", default=None, help="the current model (a calibration file)")
+    gap.add_argument("--max-effects", type=int, default=3, help="per subsystem (default: 3)")
+    gap.add_argument(
+        "--gain-prior-sd",
+        type=float,
+        default=0.25,  # calibration.gap.GAIN_PRIOR_LOG_SD (not imported here: a fast --help)
+        help="how well the given servo gains are known: 1 sd on a log scale (0.25: about 25%%)",
+    )
+    gap.add_argument("--quiet", action="store_true")
+    gap.set_defaults(func=_gap)
+
+
+def _parser_gap_benchmark(sub) -> None:
+    """`inhand gap-benchmark`."""
+    gapb = sub.add_parser("gap-benchmark", help="the gap workflow's test protocol")
+    gapb.add_argument("--seeds", type=int, default=5)
+    gapb.add_argument(
+        "--first-seed", type=int, default=0, help="seeds FIRST .. FIRST + SEEDS - 1 (default: 0)"
+    )
+    gapb.add_argument("--scenarios", nargs="+", default=None, help="(default: all)")
+    gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
+    gapb.add_argument("--quiet", action="store_true", help="no progress bar")
+    gapb.add_argument("--json", action="store_true", help="one line of JSON")
+    gapb.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="JSON",
+        default=None,
+        help="join earlier runs over different seeds into one table (runs nothing)",
+    )
+    gapb.add_argument("--markdown", metavar="MD", default=None, help="also write the table here")
+    gapb.set_defaults(func=_gap_benchmark)
+
+
+def _parser_strokes(sub) -> None:
+    """`inhand strokes`."""
+    strokes = sub.add_parser("strokes", help="plot target strokes to a PNG")
+    strokes.add_argument(
+        "names", nargs="*", help="shapes, digits 0-9 or text:<string> (default: shapes, digits)"
+    )
+    strokes.add_argument("--out", default="docs/strokes.png", help="(default: %(default)s)")
+    strokes.set_defaults(func=_strokes)
+
+
+SUBCOMMANDS = (
+    _parser_sim_demo,
+    _parser_bench,
+    _parser_estimate,
+    _parser_train,
+    _parser_evaluate,
+    _parser_write,
+    _parser_record_sim,
+    _parser_calibrate,
+    _parser_export,
+    _parser_replay,
+    _parser_gap,
+    _parser_gap_benchmark,
+    _parser_strokes,
+)
+"""Each adds its subcommand's parser (options and handler) to the subparsers."""
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="inhand", description="A three-finger hand that writes with a pen using touch alone."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    import os
+
+    # torchrl logs to stdout at INFO on import: keep stdout machine-readable (JSON)
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
+    args = make_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InhandError as e:
+        print(f"inhand: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""`inhand export CKPT --out DIR`: the policy as ONNX and TorchScript, with a manifest.
+
+The exported module maps the observation [B, 49] (layout in the manifest) to the mean action
+[B, 6] in [-1, 1]: the training run's observation normalization, the MLP, tanh (the TanhNormal's
+deterministic action) and a final clip. What the action means (offset or delta mode, its scale
+in rad) is in the manifest, with the simulator parameters (or calibration) the policy was
+trained on, as a file beside it and its SHA-256. `PolicyRunner` runs any backend and rejects
+non-finite observations before inference, naming the offending entries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from writing_rl.errors import InhandError
+from writing_rl.sim.params import params_to_dict
+from writing_rl.task.writing_task import OBS_DIM, observation_slices
+
+BACKENDS = ("eager", "torchscript", "onnx")
+
+
+class MeanPolicy(nn.Module):
+    """Observation [B, 49] -> mean action [B, 6] (normalization, MLP, tanh, clip)."""
+
+    def __init__(self, actor):
+        super().__init__()
+        net = actor.module[0].module  # Sequential(RunningNorm, MLP, NormalParamExtractor)
+        self.norm, self.mlp = net[0], net[1]
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        out = self.mlp(self.norm(observation))
+        loc = out[..., : out.shape[-1] // 2]
+        return torch.clamp(torch.tanh(loc), -1.0, 1.0)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def export(checkpoint: str | Path, out: str | Path) -> dict:
+    """Write DIR/policy.onnx, DIR/policy.ts, DIR/params.json and DIR/manifest.json."""
+    import mujoco
+    import onnx
+    import onnxruntime
+
+    from writing_rl.learn.config import git_revision
+    from writing_rl.learn.evaluate import load_policy
+
+    actor, config, params = load_policy(checkpoint)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    module = MeanPolicy(actor).eval()
+    example = torch.zeros(1, OBS_DIM)
+    with torch.no_grad():
+        traced = torch.jit.trace(module, example)
+    traced.save(str(out / "policy.ts"))
+    torch.onnx.export(
+        module,
+        (example,),
+        str(out / "policy.onnx"),
+        input_names=["observation"],
+        output_names=["action"],
+        dynamic_axes={"observation": {0: "batch"}, "action": {0: "batch"}},
+        dynamo=False,
+    )
+    onnx.checker.check_model(onnx.load(str(out / "policy.onnx")))
+    (out / "params.json").write_text(json.dumps(params_to_dict(params), indent=2))
+    task = config.task()
+    manifest = {
+        "format": "inhand-policy-export",
+        "version": 1,
+        "checkpoint": str(checkpoint),
+        "observation": {
+            "dim": OBS_DIM,
+            "dtype": "float32",
+            "layout": {k: [s.start, s.stop] for k, s in observation_slices().items()},
+        },
+        "action": {
+            "dim": 6,
+            "range": [-1.0, 1.0],
+            "mode": task.action_mode,
+            "scale_rad": task.action_scale if task.action_mode == "offset" else task.delta_scale,
+            "max_offset_rad": task.max_offset,
+            "joints": ["f1_mcp", "f1_pip", "f2_mcp", "f2_pip", "f3_mcp", "f3_pip"],
+        },
+        "pose_source": task.pose_source,
+        "params_file": "params.json",
+        "params_sha256": _sha256(out / "params.json"),
+        "files": {name: _sha256(out / name) for name in ("policy.onnx", "policy.ts")},
+        "versions": {
+            "torch": torch.__version__,
+            "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__,
+            "mujoco": mujoco.__version__,
+            "git_revision": git_revision(),
+        },
+        "policy_hz": params.physics.policy_hz,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+class PolicyRunner:
+    """One backend of an export folder: `runner(obs [B, 49] float32) -> action [B, 6]`."""
+
+    def __init__(
+        self, folder: str | Path, backend: str = "onnx", params_file: str | Path | None = None
+    ):
+        folder = Path(folder)
+        if backend not in BACKENDS:
+            raise InhandError(f"backend {backend!r}: expected one of {BACKENDS}")
+        path = folder / "manifest.json"
+        if not path.exists():
+            raise InhandError(f"{folder} is not a policy export (no manifest.json)")
+        self.manifest = json.loads(path.read_text())
+        layout = {k: tuple(v) for k, v in self.manifest["observation"]["layout"].items()}
+        expected = {k: (s.start, s.stop) for k, s in observation_slices().items()}
+        if layout != expected:
+            raise InhandError(
+                f"{folder}: the export's observation layout {layout} does not "
+                f"match this code's {expected}"
+            )
+        for name, digest in self.manifest["files"].items():
+            if _sha256(folder / name) != digest:
+                raise InhandError(f"{folder / name}: does not match the manifest's SHA-256")
+        if (
+            params_file is not None
+            and _sha256(Path(params_file)) != (self.manifest["params_sha256"])
+        ):
+            raise InhandError(
+                f"{params_file}: not the parameter / calibration file the policy "
+                f"was exported with ({self.manifest['params_file']})"
+            )
+        self.backend = backend
+        if backend == "onnx":
+            import onnxruntime as ort
+
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 1
+            opts.inter_op_num_threads = 1
+            self._session = ort.InferenceSession(
+                str(folder / "policy.onnx"), opts, providers=["CPUExecutionProvider"]
+            )
+        elif backend == "torchscript":
+            self._module = torch.jit.load(str(folder / "policy.ts"))
+        else:
+            from writing_rl.learn.evaluate import load_policy
+
+            ckpt = Path(self.manifest["checkpoint"])
+            if not ckpt.is_file():
+                raise InhandError(
+                    f"{folder / 'manifest.json'}: the eager backend reloads the exported "
+                    f"checkpoint {ckpt}, which is not there (use onnx or torchscript, or "
+                    "export again)"
+                )
+            actor, _, _ = load_policy(ckpt)
+            self._module = MeanPolicy(actor).eval()
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float32)
+        if obs.ndim == 1:
+            obs = obs[None]
+        if obs.shape[-1] != OBS_DIM:
+            raise InhandError(f"observation has {obs.shape[-1]} entries, expected {OBS_DIM}")
+        bad = ~np.isfinite(obs)
+        if bad.any():
+            cols = sorted(set(np.flatnonzero(bad.any(axis=0)).tolist()))
+            names = [
+                k
+                for k, s in observation_slices().items()
+                if any(s.start <= c < s.stop for c in cols)
+            ]
+            raise InhandError(
+                f"observation is not finite in {names} (entries {cols}); refusing to run the policy"
+            )
+        if self.backend == "onnx":
+            return self._session.run(None, {"observation": obs})[0]
+        with torch.no_grad():
+            return self._module(torch.from_numpy(obs)).numpy()
+
+
+__all__ = ["BACKENDS", "MeanPolicy", "PolicyRunner", "export"]

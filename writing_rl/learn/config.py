@@ -1,0 +1,161 @@
+"""Training settings: `TrainConfig`, its presets, its JSON form, and the git revision.
+
+Read by the trainer, by evaluation (a run's `config.json` rebuilds its task), by export and by
+the controller; living apart from the trainer keeps `learn.evaluate` and `deploy/` from
+importing it (and broke the old train <-> evaluate import cycle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from writing_rl.errors import ParameterError
+from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Every training setting; each is also a command-line option (`--num-envs 64`, ...)."""
+
+    preset: str = "default"
+    num_envs: int = 256
+    """256 environments, 32 steps each per batch: 1.25x the frames per second of 32 environments
+    x 128 steps and at 3M frames no worse per frame (Table I mean 6.6 against 8.2 mm over four
+    seeds, with a larger spread between seeds; README, "The default training configuration")."""
+    frames_per_batch: int = 8192
+    total_frames: int = 8_000_000
+    """About 45 min on 2 cores; at 3M frames the default run still drew only 10 of the line's
+    40 mm, at 8M it tracks Table I's shapes to 2.4 mm (mean of the 12 cells)."""
+    strokes: tuple[str, ...] = TaskConfig.strokes
+    """Trained strokes: all shapes (one policy, conditioned on the target), or one shape
+    (the paper's per-shape mode)."""
+    speed: float = TaskConfig.speed  # m/s along the strokes
+    centre_strokes: bool = TaskConfig.centre_strokes
+    """Centre each stroke on the start point (`TaskConfig.centre_strokes`): half the reach."""
+    action_mode: ActionMode = TaskConfig.action_mode
+    """`TaskConfig.action_mode` (its default is the one default)."""
+    randomize: float = TaskConfig.randomize
+    pool_size: int = TaskConfig.pool_size
+    pose_source: PoseSourceName = TaskConfig.pose_source
+    lr: float = 3e-4
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    epochs: int = 4
+    minibatch: int = 1024
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 256
+    layers: int = 2
+    init_scale: float = 0.3
+    seed: int = 0
+    physics_threads: int = 2
+    """MuJoCo's threads for the batched simulation (collection); 2 for this 2-core machine:
+    the results do not depend on it (`mujoco.batch` is bit-identical across thread counts)."""
+    update_threads: int = 2
+    """torch's threads for the PPO update (collection runs the policy on one)."""
+    checkpoint_minutes: float = 5.0
+    keep_checkpoints: int = 3
+    evaluate: bool = True
+
+    def __post_init__(self) -> None:
+        positive = (
+            "num_envs",
+            "frames_per_batch",
+            "total_frames",
+            "epochs",
+            "minibatch",
+            "hidden",
+            "layers",
+            "lr",
+            "pool_size",
+            "physics_threads",
+            "update_threads",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ParameterError(f"train.{name} = {getattr(self, name)!r} must be > 0")
+        if self.frames_per_batch % self.num_envs:
+            raise ParameterError(
+                f"train.frames_per_batch = {self.frames_per_batch} must be a multiple of "
+                f"train.num_envs = {self.num_envs}"
+            )
+        for name in ("gamma", "lmbda"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ParameterError(f"train.{name} = {getattr(self, name)!r}: allowed (0, 1]")
+        self.task()  # the task's own checks (strokes, action mode, pose source, pool), before work
+
+    def task(self) -> TaskConfig:
+        return TaskConfig(
+            strokes=self.strokes,
+            speed=self.speed,
+            centre_strokes=self.centre_strokes,
+            action_mode=self.action_mode,
+            randomize=self.randomize,
+            pool_size=self.pool_size,
+            pose_source=self.pose_source,
+        )
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    # the paper's setup: 12 environments, 8e6 frames, one policy per shape (here: the small
+    # circle; pass --strokes NAME for another), the estimator's observations, eq. 3's terms
+    "paper": {
+        "num_envs": 12,
+        "frames_per_batch": 12 * 256,
+        "total_frames": 8_000_000,
+        "strokes": ("circle_small",),
+    },
+}
+
+
+def make_config(preset: str = "default", **overrides: Any) -> TrainConfig:
+    if preset not in PRESETS:
+        raise ParameterError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    names = {f.name for f in fields(TrainConfig)}
+    unknown = set(values) - names
+    if unknown:
+        raise ParameterError(f"unknown training settings {sorted(unknown)}")
+    return TrainConfig(preset=preset, **values)
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    d["strokes"] = list(config.strokes)
+    return d
+
+
+def config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    d = dict(d)
+    d["strokes"] = tuple(d["strokes"])
+    return TrainConfig(**d)
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            timeout=10,
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            timeout=10,
+        ).stdout.strip()
+        return (
+            out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"

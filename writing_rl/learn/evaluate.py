@@ -1,0 +1,232 @@
+"""`inhand evaluate` and `inhand write`: a policy writing strokes, measured like Table I.
+
+Each stroke runs in its own environment of one batch (nominal simulator, no randomization),
+with the policy's mean action, until the stroke ends or the episode terminates. Metrics, over
+the pen-down steps (Table I's definitions): `x_err_mm`, `y_err_mm` (mean absolute error of the
+pen tip against the target along x and y), `rmse_mm`, `perimeter_m` (the length the tip
+actually drew), `f_ext_mean_N`, `f_ext_std_N` (tip force), `contact_fraction` (pen-down steps
+with the tip on the paper), `completed` (the stroke reached its end), and the policy's own
+view: `estimate_x_err_mm`, `estimate_y_err_mm`, the mean absolute error of the tip position in
+its observation (the pose source's estimate) against the true tip. A policy that closes the
+loop on that estimate can track no better than it, on average, unless the estimate's error is
+a constant offset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
+
+from writing_rl.errors import InhandError
+from writing_rl.learn.networks import make_networks
+from writing_rl.sim.params import SimParams, params_from_dict
+from writing_rl.task.strokes import DIGITS, SHAPES
+from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
+
+TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
+    "circle_small": {"perimeter_m": 0.094, "x_err_mm": 0.087, "y_err_mm": 0.074},
+    "circle_big": {"perimeter_m": 0.126, "x_err_mm": 0.845, "y_err_mm": 0.515},
+    "line": {"perimeter_m": 0.004, "x_err_mm": 0.063, "y_err_mm": 1.726},
+    "heart": {"perimeter_m": 0.093, "x_err_mm": 0.613, "y_err_mm": 1.162},
+    "eight": {"perimeter_m": 0.122, "x_err_mm": 3.624, "y_err_mm": 3.039},
+    "spiral": {"perimeter_m": 0.631, "x_err_mm": 3.227, "y_err_mm": 3.247},
+}
+SHIPPED = Path(__file__).resolve().parents[1] / "shipped" / "policy.torchrl"
+
+
+def run_config_path(checkpoint: Path) -> Path:
+    """The run's `config.json` for a checkpoint: beside it (a run's `policy.torchrl`, the
+    shipped policy) or one folder up (a file under `checkpoints/`)."""
+    for folder in (checkpoint.parent, checkpoint.parent.parent):
+        if (folder / "config.json").exists():
+            return folder / "config.json"
+    raise InhandError(f"no config.json beside {checkpoint} or in its parent folder")
+
+
+def load_policy(path: str | Path):
+    """The actor of a training checkpoint (weights only) and the run's configuration
+    (`config.json` beside the checkpoint or one folder up)."""
+    from torchrl.checkpoint import Checkpoint
+
+    from writing_rl.learn.config import config_from_dict
+
+    path = Path(path)
+    if not path.exists():
+        raise InhandError(f"checkpoint {path} does not exist")
+    saved = json.loads(run_config_path(path).read_text())
+    config = config_from_dict(saved["train"])
+    actor, critic, _ = make_networks(config.hidden, config.layers, config.init_scale)
+    try:
+        Checkpoint(actor=actor).load(path, components=["actor"])
+    except Exception as e:  # corrupt, truncated or tampered archives
+        raise InhandError(f"cannot load checkpoint {path}: {e}") from None
+    return actor, config, params_from_dict(saved["params"])
+
+
+def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") -> Path:
+    """Write a run's policy as it is shipped: `folder/policy.torchrl` holding the actor alone
+    (its observation normalization included; weights only, no optimizer, critic or random
+    state) and the run's `config.json` beside it, so that `load_policy` reads it back. The
+    config gets `shipped_from`: the source checkpoint and `history` (how the run came to be)."""
+    from torchrl.checkpoint import Checkpoint
+
+    checkpoint, folder = Path(checkpoint), Path(folder)
+    actor, _, _ = load_policy(checkpoint)
+    saved = json.loads(run_config_path(checkpoint).read_text())
+    saved["shipped_from"] = {"checkpoint": str(checkpoint), "history": history}
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / "policy.torchrl"
+    Checkpoint(format="archive", actor=actor).save(out)
+    (folder / "config.json").write_text(json.dumps(saved, indent=2) + "\n")
+    return out
+
+
+def new_trace() -> dict[str, list]:
+    """An empty per-step trace for `trace_step` (`metrics` reads it, stacked)."""
+    return {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
+
+
+def trace_step(rec: dict[str, list], r, now: np.ndarray, active: np.ndarray) -> None:
+    """Append one step of a `WritingTask` result `r`: the true tip, the tip the policy observes
+    (its pose source's estimate, stroke frame), the target now (`now` [n, 6]), the pen state,
+    the tip force and which environments are still running."""
+    rec["tip"].append(r.truth["tip_pos"].copy())
+    rec["estimate"].append(r.observation[:, observation_slices()["ext_pos"]].copy())
+    rec["target"].append(now[:, TARGET["pos"]].copy())
+    rec["pen_down"].append(now[:, TARGET["pen_down"]][:, 0] > 0.5)
+    rec["force"].append(r.truth["tip_force"][:, 0].copy())
+    rec["active"].append(active)
+
+
+def rollout(
+    actor,
+    params: SimParams,
+    config,
+    strokes: tuple[str, ...],
+    seed: int = 0,
+    progress: bool = False,
+) -> dict:
+    """Every stroke once, one environment each, with the training run's task settings
+    (`config`: a TrainConfig) but no randomization; per-step traces [N, T, ...]."""
+    cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    n = len(strokes)
+    task = WritingTask(params, cfg, n, seed=seed)
+    r = task.reset(strokes=np.arange(n))
+    steps = int(task.stroke_len.max()) - 1
+    active = np.ones(n, dtype=bool)
+    rec = new_trace()
+    for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
+        obs = torch.from_numpy(r.observation)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(TensorDict({"observation": obs}, [n]))["action"].numpy()
+        r = task.step(action)
+        trace_step(rec, r, task.targets(), active.copy())
+        active &= ~(r.terminated | r.truncated)
+        if not active.any():
+            break
+    out = {k: np.stack(v, axis=1) for k, v in rec.items()}
+    out["completed"] = task.t >= task.stroke_len[task.stroke] - 1
+    out["strokes"] = strokes
+    out["touch_force"] = cfg.touch_force
+    return out
+
+
+def metrics(run: dict) -> dict[str, dict[str, float]]:
+    nan = float("nan")
+    out = {}
+    for i, name in enumerate(run["strokes"]):
+        m = run["active"][i] & run["pen_down"][i]
+        tip, tg = run["tip"][i][m], run["target"][i][m]
+        err = (tip[:, :2] - tg) * 1000
+        est_err = (run["estimate"][i][m][:, :2] - tip[:, :2]) * 1000
+        both = m[1:] & m[:-1]
+        drawn = np.linalg.norm(np.diff(run["tip"][i][:, :2], axis=0), axis=1)[both].sum()
+        f = run["force"][i][m]
+        out[name] = {
+            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,
+            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else nan,
+            "rmse_mm": float(np.sqrt((err**2).sum(1).mean())) if len(err) else nan,
+            "perimeter_m": float(drawn),
+            "f_ext_mean_N": float(f.mean()) if len(f) else nan,
+            "f_ext_std_N": float(f.std()) if len(f) else nan,
+            "contact_fraction": float((f > run["touch_force"]).mean()) if len(f) else 0.0,
+            "completed": bool(run["completed"][i]),
+            "estimate_x_err_mm": float(np.abs(est_err[:, 0]).mean()) if len(err) else nan,
+            "estimate_y_err_mm": float(np.abs(est_err[:, 1]).mean()) if len(err) else nan,
+        }
+    return out
+
+
+def evaluate_checkpoint(path: str | Path, text: str = "hello 42", progress: bool = True):
+    """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`."""
+    actor, config, params = load_policy(path)
+    runs = {
+        "shapes": rollout(actor, params, config, tuple(SHAPES), progress=progress),
+        "digits": rollout(actor, params, config, DIGITS, progress=progress),
+        "text": rollout(actor, params, config, (f"text:{text}",), progress=progress),
+    }
+    report = {k: metrics(v) for k, v in runs.items()}
+    report["checkpoint"] = str(path)
+    report["table_i"] = TABLE_I
+    return report, runs
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        "| shape | x_err mm (ours) | x_err mm (paper) | y_err mm (ours) | y_err mm (paper) "
+        "| rmse mm | perimeter m | f_ext N | contact | completed | estimate x/y err mm |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in report["shapes"].items():
+        p = TABLE_I.get(name, {})
+        lines.append(
+            f"| {name} | {m['x_err_mm']:.3f} | {p.get('x_err_mm', float('nan')):.3f} | "
+            f"{m['y_err_mm']:.3f} | {p.get('y_err_mm', float('nan')):.3f} | {m['rmse_mm']:.3f} | "
+            f"{m['perimeter_m']:.3f} | {m['f_ext_mean_N']:.2f} +- {m['f_ext_std_N']:.2f} | "
+            f"{m['contact_fraction']:.2f} | {m['completed']} | "
+            f"{m['estimate_x_err_mm']:.3f} / {m['estimate_y_err_mm']:.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_runs(runs: dict, path: str | Path, columns: int = 6) -> None:
+    """Fig. 5 style: target (red) and the tip's path (blue), pen-down steps, one panel each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(run, i) for run in runs.values() for i in range(len(run["strokes"]))]
+    cols = min(columns, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.6 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
+    for ax, (run, i) in zip(axes.flat, panels, strict=False):
+        down = run["pen_down"][i] & run["active"][i]
+        tg = np.where(down[:, None], run["target"][i], np.nan) * 1000
+        tip = np.where(down[:, None], run["tip"][i][:, :2], np.nan) * 1000
+        ax.plot(tg[:, 0], tg[:, 1], color="tab:red", lw=1.2)
+        ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(run["strokes"][i].removeprefix("text:"), fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(report: dict, runs: dict, prefix: str | Path) -> None:
+    """`prefix`.json, `prefix`.md (beside Table I) and `prefix`.png."""
+    prefix = Path(prefix)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    prefix.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    prefix.with_suffix(".md").write_text(markdown(report))
+    plot_runs(runs, prefix.with_suffix(".png"))

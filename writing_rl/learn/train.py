@@ -1,0 +1,358 @@
+"""`inhand train`: PPO with TorchRL on the batched writing environment (Sec. IV-B.1, V-A).
+
+One in-process `Collector` over `WritingEnv` (N environments in one MuJoCo batch), `GAE`,
+`ClipPPOLoss`, a TanhNormal `ProbabilisticActor` and a separate value network
+(`writing_rl.learn.networks`), observation normalization saved with the policy.
+
+The run folder `runs/<run>/` gets, before any work, `config.json` (the resolved `TrainConfig`,
+the simulator parameters and the git revision); then TensorBoard event files (`tb/`; the global
+step is environment frames, continuous across resumes), rotated checkpoints
+(`checkpoints/`, TorchRL archives, atomic, weights only: optimizer, step counter,
+normalization, global and per-environment random state included), and at the end
+`policy.torchrl` (the final checkpoint) and the evaluation (`evaluate.json`, `evaluate.md`,
+`evaluate.png`). `inhand train --resume runs/<run>` continues a killed run from its last
+checkpoint; SIGINT / SIGTERM finish the batch, save, and exit.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import (
+    Checkpoint,
+    CheckpointRotation,
+    GlobalRNGState,
+    StopOnSignal,
+    resolve_checkpoint_path,
+)
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tqdm import tqdm
+
+from writing_rl.errors import InhandError
+from writing_rl.learn.config import TrainConfig, config_from_dict, config_to_dict, git_revision
+from writing_rl.learn.networks import make_networks
+from writing_rl.sim.params import SimParams, params_from_dict, params_to_dict
+from writing_rl.task.env import WritingEnv
+from writing_rl.task.reward import TERMS
+from writing_rl.task.writing_task import observation_slices
+
+
+class _JSONState:
+    """A checkpoint component holding JSON-able values (step counter, numpy RNG states)."""
+
+    def __init__(self, get, set_):
+        self._get, self._set = get, set_
+
+    def state_dict(self) -> dict[str, str]:
+        return {"json": json.dumps(self._get())}
+
+    def load_state_dict(self, state: dict[str, str]) -> None:
+        self._set(json.loads(state["json"]))
+
+
+OBS = observation_slices()
+
+
+@dataclass
+class Trainer:
+    """Everything a run holds; built by `Trainer.create` or `Trainer.resume`."""
+
+    config: TrainConfig
+    params: SimParams
+    run_dir: Path
+    env: WritingEnv = field(init=False)
+    frames: int = 0
+    iteration: int = 0
+
+    def __post_init__(self) -> None:
+        c = self.config
+        torch.manual_seed(c.seed)
+        torch.set_num_threads(1)
+        self.env = WritingEnv(
+            c.num_envs, self.params, c.task(), seed=c.seed, nthread=c.physics_threads
+        )
+        self.actor, self.critic, self.norm = make_networks(c.hidden, c.layers, c.init_scale)
+        self.advantage = GAE(
+            gamma=c.gamma, lmbda=c.lmbda, value_network=self.critic, average_gae=True
+        )
+        self.loss = ClipPPOLoss(
+            self.actor,
+            self.critic,
+            clip_epsilon=c.clip_epsilon,
+            entropy_coeff=c.entropy_coeff,
+            critic_coeff=c.critic_coeff,
+            loss_critic_type="smooth_l1",
+        )
+        # fused: one kernel for all parameters (5% of the update on 2 cores, same algorithm)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=True)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(c.frames_per_batch),
+            sampler=SamplerWithoutReplacement(),
+            batch_size=c.minibatch,
+        )
+        self.rng_state = GlobalRNGState()
+        task = self.env.task
+
+        def env_rng_get():
+            return [g.bit_generator.state for g in task.rng.generators]
+
+        def env_rng_set(states):
+            for g, s in zip(task.rng.generators, states, strict=True):
+                g.bit_generator.state = s
+
+        def run_get():
+            return {"frames": self.frames, "iteration": self.iteration}
+
+        def run_set(d):
+            self.frames, self.iteration = int(d["frames"]), int(d["iteration"])
+
+        self.checkpoint = Checkpoint(
+            format="archive",
+            actor=self.actor,
+            critic=self.critic,
+            optim=self.optim,
+            rng=self.rng_state,
+            env_rng=_JSONState(env_rng_get, env_rng_set),
+            run=_JSONState(run_get, run_set),
+        )
+        self.rotation = CheckpointRotation(
+            self.run_dir / "checkpoints", keep_last=c.keep_checkpoints
+        )
+
+    # --- runs ------------------------------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls,
+        config: TrainConfig,
+        params: SimParams,
+        run_dir: Path,
+        init_from: Path | None = None,
+    ) -> Trainer:
+        """A new run; `init_from` starts its networks (and the observation normalization they
+        hold) from another run's checkpoint (fine-tuning: new settings, fresh optimizer)."""
+        run_dir = Path(run_dir)
+        if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
+            raise InhandError(f"{run_dir} already holds a run: resume it with --resume {run_dir}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(
+            json.dumps(
+                {
+                    "train": config_to_dict(config),
+                    "params": params_to_dict(params),
+                    "git_revision": git_revision(),
+                    **({"init_from": str(init_from)} if init_from else {}),
+                },
+                indent=2,
+            )
+        )
+        trainer = cls(config, params, run_dir)
+        if init_from is not None:
+            trainer.initialize_from(Path(init_from))
+        return trainer
+
+    def initialize_from(self, path: Path) -> None:
+        """Load the actor (and the critic, where the checkpoint has one) from `path`."""
+        from torchrl.checkpoint import Checkpoint
+
+        try:
+            Checkpoint(actor=self.actor).load(path, components=["actor"])
+        except Exception as e:
+            raise InhandError(f"cannot initialize from {path}: {e}") from None
+        try:
+            Checkpoint(critic=self.critic).load(path, components=["critic"])
+        except Exception:  # an actor-only checkpoint (the shipped policy): a fresh critic
+            pass
+
+    @classmethod
+    def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
+        """Continue `run_dir` from its last checkpoint; `total_frames` extends its budget (a
+        finished run trains on), recorded in its config.json under `extended`."""
+        run_dir = Path(run_dir)
+        cfg_path = run_dir / "config.json"
+        if not cfg_path.exists():
+            raise InhandError(f"{run_dir} is not a training run (no config.json)")
+        saved = json.loads(cfg_path.read_text())
+        if total_frames is not None and total_frames != saved["train"]["total_frames"]:
+            if total_frames < saved["train"]["total_frames"]:
+                raise InhandError(
+                    f"--total-frames {total_frames} is below the run's budget "
+                    f"{saved['train']['total_frames']}: a resume can only extend it"
+                )
+            saved.setdefault("extended", []).append(
+                {"from": saved["train"]["total_frames"], "to": total_frames}
+            )
+            saved["train"]["total_frames"] = total_frames
+            tmp = cfg_path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(saved, indent=2))
+            tmp.replace(cfg_path)
+        trainer = cls(config_from_dict(saved["train"]), params_from_dict(saved["params"]), run_dir)
+        try:
+            path = resolve_checkpoint_path(run_dir / "checkpoints")
+        except FileNotFoundError:  # killed before its first checkpoint: nothing to lose
+            return trainer
+        trainer.load(path)
+        return trainer
+
+    def load(self, path: Path) -> None:
+        try:
+            self.checkpoint.load(path)
+        except Exception as e:  # torchrl's CheckpointError and torch's unpickling errors
+            raise InhandError(f"cannot load checkpoint {path}: {e}") from None
+
+    def save(self) -> Path:
+        return self.rotation.save(self.checkpoint, step=self.frames)
+
+    # --- training --------------------------------------------------------------------------
+
+    def train(self, progress: bool = True, max_iterations: int | None = None) -> dict:
+        """Train to `total_frames` (or `max_iterations` more batches); returns the last stats."""
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        c = self.config
+        logger = TensorboardLogger(exp_name="tb", log_dir=str(self.run_dir))
+        remaining = c.total_frames - self.frames
+        if remaining <= 0:
+            return {}
+        collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=c.frames_per_batch,
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+            auto_register_policy_transforms=False,
+        )
+        bar = tqdm(
+            total=c.total_frames,
+            initial=self.frames,
+            unit="frame",
+            disable=not progress,
+            desc="train",
+            dynamic_ncols=True,
+        )
+        last_save = time.monotonic()
+        stats: dict = {}
+        t_start = time.perf_counter()
+        try:
+            with StopOnSignal() as stop:
+                for batch in collector:
+                    t_batch = time.perf_counter()
+                    stats = self._update(batch)
+                    self.frames += batch.numel()
+                    self.iteration += 1
+                    stats["perf/frames_per_s"] = batch.numel() / max(
+                        time.perf_counter() - t_start, 1e-9
+                    )
+                    t_start = time.perf_counter()
+                    stats["perf/update_s"] = t_start - t_batch
+                    stats["sim/unstable_count"] = float(self.env.unstable_count)
+                    for k, v in stats.items():
+                        logger.log_scalar(k, v, step=self.frames)
+                    bar.update(batch.numel())
+                    bar.set_postfix(
+                        x_err_mm=f"{stats['track/x_err_mm']:.2f}",
+                        y_err_mm=f"{stats['track/y_err_mm']:.2f}",
+                    )
+                    done = self.frames >= c.total_frames or (
+                        max_iterations is not None and self.iteration >= max_iterations
+                    )
+                    due = time.monotonic() - last_save > 60 * c.checkpoint_minutes
+                    if done or due or stop.requested:
+                        self.save()
+                        last_save = time.monotonic()
+                    if done or stop.requested:
+                        break
+        finally:
+            collector.shutdown()
+            bar.close()
+            logger.experiment.flush()
+        return stats
+
+    def _update(self, batch: TensorDict) -> dict[str, float]:
+        torch.set_num_threads(self.config.update_threads)
+        try:
+            return self._update_on(batch)
+        finally:
+            torch.set_num_threads(1)
+
+    def _update_on(self, batch: TensorDict) -> dict[str, float]:
+        c = self.config
+        self.norm.update(batch["observation"])
+        with torch.no_grad():
+            self.advantage(batch)
+        self.buffer.empty()
+        self.buffer.extend(batch.reshape(-1))
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(c.epochs):
+            for _ in range(max(1, c.frames_per_batch // c.minibatch)):
+                mb = self.buffer.sample()
+                out = self.loss(mb)
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                self.optim.zero_grad()
+                total.backward()
+                grad = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
+                self.optim.step()
+                for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx"):
+                    if k in out.keys():
+                        sums[k] = sums.get(k, 0.0) + float(out[k].detach().mean())
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad)
+                count += 1
+        stats = {f"train/{k}": v / count for k, v in sums.items()}
+        stats["train/lr"] = self.optim.param_groups[0]["lr"]
+        nxt = batch["next"]
+        for t in TERMS:
+            stats[f"reward/{t}"] = float(nxt["reward_terms", t].mean())
+        stats["reward/total"] = float(nxt["reward"].mean())
+        err = nxt["truth", "track_err"].abs() * 1000
+        stats["track/x_err_mm"] = float(err[..., 0].mean())
+        stats["track/y_err_mm"] = float(err[..., 1].mean())
+        # the pen-tip force: the simulator's truth, and f_ext as the policy observes it (its
+        # pose source's estimate), named apart
+        f = nxt["truth", "tip_force"]
+        stats["contact/true_tip_force_mean"] = float(f.mean())
+        stats["contact/true_tip_force_std"] = float(f.std())
+        f_est = nxt["observation"][..., OBS["ext_force"]]
+        stats["contact/f_ext_estimate_mean"] = float(f_est.mean())
+        stats["contact/f_ext_estimate_std"] = float(f_est.std())
+        done = nxt["done"]
+        stats["episode/done_fraction"] = float(done.float().mean())
+        stats["episode/terminated"] = float(nxt["terminated"].float().sum())
+        return stats
+
+
+def train_main(
+    config: TrainConfig | None,
+    params: SimParams | None,
+    run_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+    total_frames: int | None = None,
+    init_from: Path | None = None,
+) -> Trainer:
+    """Create or resume a run (a resume may extend the budget to `total_frames`; a new run may
+    start from another's networks, `init_from`), train it, evaluate it (if configured)."""
+    if resume:
+        trainer = Trainer.resume(run_dir, total_frames)
+    else:
+        trainer = Trainer.create(config, params, run_dir, init_from)
+    trainer.train(progress=progress)
+    final = trainer.run_dir / "policy.torchrl"
+    if trainer.frames >= trainer.config.total_frames:
+        trainer.checkpoint.save(final)
+        if trainer.config.evaluate:
+            from writing_rl.learn.evaluate import evaluate_checkpoint, write_report
+
+            report, runs = evaluate_checkpoint(final, progress=progress)
+            write_report(report, runs, trainer.run_dir / "evaluate")
+    return trainer

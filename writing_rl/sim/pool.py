@@ -1,0 +1,101 @@
+"""A pool of grasped starting states: grasp once per model variant, start many episodes.
+
+The scripted grasp and the wrist's descent to the paper take ~450 control cycles (1.8 s of
+simulated time), ten times a typical episode's own length, so episodes do not repeat them: a
+`GraspedPool` draws `size` model variants (domain randomization, `writing_rl.sim.randomization`),
+runs the grasp and the descent for all of them in one batch, and keeps each variant's model and
+its state with the pen on the paper in force mode. An environment reset then assigns a variant
+and copies its state (`HandSim.restore`): microseconds instead of seconds.
+
+Pools are cached per process by (parameters, size, seed, scale), so environments built with the
+same settings share one.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from writing_rl.errors import InhandError
+from writing_rl.sim.grasp import descend, run_grasp
+from writing_rl.sim.params import SimParams, params_to_dict
+from writing_rl.sim.randomization import sample_params
+from writing_rl.sim.simulator import HandSim
+
+_MAX_ROUNDS = 4
+
+
+@dataclass(frozen=True)
+class GraspedPool:
+    """`size` variants: their parameters, models, sensor-less twins and grasped states."""
+
+    params: tuple[SimParams, ...]
+    models: tuple[mujoco.MjModel, ...]
+    quiet_models: tuple[mujoco.MjModel, ...]
+    states: dict[str, np.ndarray]  # HandSim.snapshot of the grasped states, rows = variants
+
+    @property
+    def size(self) -> int:
+        return len(self.params)
+
+
+_CACHE: dict[tuple, GraspedPool] = {}
+
+
+def grasped_pool(
+    params: SimParams, size: int, seed: int = 0, scale: float = 1.0, nthread: int = 1
+) -> GraspedPool:
+    """The pool for these settings (built on first use, then cached)."""
+    key = (json.dumps(params_to_dict(params), sort_keys=True), size, seed, scale)
+    if key not in _CACHE:
+        _CACHE[key] = build_pool(params, size, seed, scale, nthread)
+    return _CACHE[key]
+
+
+def build_pool(
+    params: SimParams, size: int, seed: int = 0, scale: float = 1.0, nthread: int = 1
+) -> GraspedPool:
+    """Draw `size` variants (variant 0 is `params` itself), grasp, descend, keep the states.
+
+    A variant whose grasp fails or whose simulation goes unstable is redrawn (a few rounds);
+    if some still fail, raises `InhandError` naming the parameters of one that failed.
+    """
+    if size < 1:
+        raise InhandError(f"pool size = {size} must be >= 1")
+    rng = np.random.default_rng(seed)
+    variants = [params] + [sample_params(params, rng, scale) for _ in range(size - 1)]
+    kept: dict[int, tuple] = {}
+    for _ in range(_MAX_ROUNDS):
+        todo = [k for k in range(size) if k not in kept]
+        sim = HandSim(
+            params, len(todo), seed=seed, nthread=nthread, variants=[variants[k] for k in todo]
+        )
+        grasp = run_grasp(sim)
+        on_paper = descend(sim)
+        ok = grasp.closed & ~grasp.unstable & on_paper
+        snap = sim.snapshot()
+        for row, k in enumerate(todo):
+            if ok[row]:
+                model, quiet = sim.models_of(row)
+                kept[k] = (variants[k], model, quiet, {f: v[row] for f, v in snap.items()})
+            else:
+                failed = variants[k]
+                variants[k] = sample_params(params, rng, scale)
+        if len(kept) == size:
+            break
+    else:
+        raise InhandError(
+            f"{size - len(kept)} of {size} pool variants never grasped the pen and reached the "
+            f"paper; last failure: {params_to_dict(failed)['pen']}"
+        )
+    rows = [kept[k] for k in range(size)]
+    states = {f: np.stack([r[3][f] for r in rows]) for f in rows[0][3]}
+    return GraspedPool(
+        params=tuple(r[0] for r in rows),
+        models=tuple(r[1] for r in rows),
+        quiet_models=tuple(r[2] for r in rows),
+        states=states,
+    )
