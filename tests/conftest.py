@@ -34,5 +34,6 @@ TINY_TRAIN = dict(
     pool_size=2,
     evaluate=False,
     checkpoint_minutes=60.0,
+    picture_minutes=0.0,
 )
 """A training configuration small enough for tests (two iterations are 128 frames)."""

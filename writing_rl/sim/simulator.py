@@ -374,6 +374,18 @@ class HandSim:
             rows[:, self.index.finger_ctrl] = q
             self.ctrl[sel] = rows
 
+    def set_wrist_xy(self, xy: np.ndarray, ids: np.ndarray | None = None) -> None:
+        """Command the wrist stage's x and y [N, 2] (m, from the stage's start): the arm
+        carrying the hand over the paper (stiff position servos; z is the compliant wrist's)."""
+        sel = slice(None) if ids is None else ids
+        rows = self.ctrl[sel]
+        rows[:, self.index.wrist_ctrl[:2]] = xy
+        self.ctrl[sel] = rows
+
+    def wrist_xy(self) -> np.ndarray:
+        """The wrist stage's measured x and y [N, 2] (m, from the stage's start)."""
+        return self.qpos[:, self.index.wrist_qpos[:2]].copy()
+
     def finger_targets(self) -> np.ndarray:
         """The commanded finger positions [N, 8] (rad)."""
         return self._command.copy()

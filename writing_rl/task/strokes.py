@@ -34,6 +34,8 @@ import numpy as np
 from writing_rl.errors import ParameterError
 
 DEFAULT_SPEED = 0.094 / (140 / 50.0)  # m/s: the small circle in 140 steps at 50 Hz
+GLYPH_SIZE = 0.015
+"""m: the cap height of the digits, of text strokes and of `inhand write`'s glyphs."""
 _DENSE = 4001  # points of a shape's defining polyline
 
 
@@ -184,7 +186,7 @@ def text_stroke(
     text: str,
     *,
     font: str = "futural",
-    height: float = 0.015,
+    height: float = GLYPH_SIZE,
     max_extent: float = 0.040,
     name: str | None = None,
 ) -> Stroke:
@@ -217,6 +219,60 @@ def text_stroke(
     scale = min(scale, max_extent / max(float((hi - lo).max()), 1e-12))
     centre = 0.5 * (lo + hi)
     return Stroke(name or f"{TEXT_PREFIX}{text}", tuple((p - centre) * scale for p in paths))
+
+
+@dataclass(frozen=True)
+class Glyph:
+    """One character of a line of text: its pen-down paths centred on their bounding box
+    (`stroke`, m) and where that centre sits on the line (`centre` [2], m, the line's frame:
+    x along the line from the first glyph's left edge, y up from the baseline)."""
+
+    char: str
+    stroke: Stroke
+    centre: np.ndarray
+
+
+def glyph_line(text: str, *, size: float = GLYPH_SIZE, font: str = "futural") -> list[Glyph]:
+    """`text` as one line of glyphs in a Hershey single-line font at cap height `size` (m),
+    glyph by glyph (spaces advance the line and draw nothing), for a writer that moves the
+    hand along the line and writes each glyph where the fingers reach best: every glyph is
+    centred on the origin, and `centre` says where it belongs. No squeezing: a long word is
+    as long as it is."""
+    from HersheyFonts import HersheyFonts
+
+    if not (math.isfinite(size) and size > 0):
+        raise ParameterError(f"glyph size = {size!r} must be a positive number of m")
+    if not text.strip():
+        raise ParameterError(f"text {text!r} has nothing to write")
+    fonts = HersheyFonts()
+    if font not in fonts.default_font_names:
+        raise ParameterError(
+            f"unknown Hershey font {font!r}: expected one of {sorted(fonts.default_font_names)}"
+        )
+    fonts.load_default_font(font)
+    cap = [pt for line in fonts.strokes_for_text("H") for pt in line]
+    scale = size / (max(p[1] for p in cap) - min(p[1] for p in cap))
+    baseline = max(p[1] for p in cap)  # the font's y axis points down: the bottom of "H"
+    glyphs, drawn = [], 0
+    for k, char in enumerate(text):
+        lines = list(fonts.strokes_for_text(text[: k + 1]))
+        new, drawn = lines[drawn:], len(lines)  # a prefix's strokes end with this glyph's
+        paths = []
+        for line in new:
+            pts = (np.array(line, dtype=float) - [0.0, baseline]) * [scale, -scale]
+            keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 0])
+            if keep.sum() >= 2:
+                paths.append(pts[keep])
+        if not paths:
+            continue
+        allpts = np.concatenate(paths)
+        centre = 0.5 * (allpts.min(axis=0) + allpts.max(axis=0))
+        stroke = Stroke(f"glyph:{char}", tuple(p - centre for p in paths))
+        glyphs.append(Glyph(char, stroke, centre))
+    if not glyphs:
+        raise ParameterError(f"text {text!r}: the font {font!r} has no strokes for it")
+    x0 = min(float(np.concatenate(g.stroke.paths)[:, 0].min() + g.centre[0]) for g in glyphs)
+    return [Glyph(g.char, g.stroke, g.centre - [x0, 0.0]) for g in glyphs]
 
 
 def _walk(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:

@@ -41,13 +41,25 @@ from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.simulator import HandSim
 from writing_rl.task.reward import TERMS, RewardConfig, reward_terms, weigh
 from writing_rl.task.sources import PoseSource, PrivilegedSource
-from writing_rl.task.strokes import DEFAULT_SPEED, SHAPES, centred, make_stroke, sample_stroke
+from writing_rl.task.strokes import (
+    DEFAULT_SPEED,
+    SHAPES,
+    Stroke,
+    centred,
+    make_stroke,
+    sample_stroke,
+)
 
 NUM_ACTIONS = 6
 ActionMode = Literal["offset", "delta"]
 ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
 PoseSourceName = Literal["estimator", "estimator:paper", "privileged"]
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSourceName)
+
+
+def as_stroke(stroke: str | Stroke) -> Stroke:
+    """A `Stroke` as it is, or the stroke a name makes (`strokes.make_stroke`)."""
+    return stroke if isinstance(stroke, Stroke) else make_stroke(stroke)
 
 
 def estimator_formulation(pose_source: str) -> str:
@@ -60,8 +72,9 @@ def estimator_formulation(pose_source: str) -> str:
 class TaskConfig:
     """Everything about the writing task that is not the simulator's physics."""
 
-    strokes: tuple[str, ...] = tuple(SHAPES)
-    """Names for `strokes.make_stroke`; each episode draws one uniformly."""
+    strokes: tuple[str | Stroke, ...] = tuple(SHAPES)
+    """Names for `strokes.make_stroke` (or `Stroke`s themselves, as the glyph-by-glyph writer
+    passes); each episode draws one uniformly."""
     speed: float = DEFAULT_SPEED  # m/s along the stroke
     centre_strokes: bool = False
     """Centre every stroke's bounding box on the start point (`strokes.centred`; digits and
@@ -122,7 +135,7 @@ class TaskConfig:
         if not self.strokes:
             raise ParameterError("task.strokes is empty: name at least one stroke")
         for name in self.strokes:
-            make_stroke(name)  # raises, naming the stroke, if unknown
+            as_stroke(name)  # raises, naming the stroke, if unknown
 
 
 # The policy observation, in order: name -> width. Positions in m (stroke frame), forces in N.
@@ -284,7 +297,7 @@ class WritingTask:
         self.source = self._make_source(cfg.pose_source) if source is None else source
         trajs = [
             sample_stroke(
-                centred(make_stroke(n)) if cfg.centre_strokes else make_stroke(n),
+                centred(as_stroke(n)) if cfg.centre_strokes else as_stroke(n),
                 cfg.speed,
                 self.params.physics.policy_hz,
                 lift_time=cfg.lift_time,
@@ -292,7 +305,7 @@ class WritingTask:
             )
             for n in cfg.strokes
         ]
-        self.stroke_names = tuple(cfg.strokes)
+        self.stroke_names = tuple(as_stroke(n).name for n in cfg.strokes)
         self.stroke_len = np.array([len(t) for t in trajs])
         t_max = self.stroke_len.max()
         self.stroke_targets = np.zeros((len(trajs), t_max, sum(TARGET_LAYOUT.values())))
@@ -437,6 +450,44 @@ class WritingTask:
         self.timings["physics"] += time.perf_counter() - t1
         self.t += 1
         self._last = self._observe(np.arange(self.num_envs), action, unstable, reset=False)
+        return self._last
+
+    # --- a writer's moves between strokes (the arm carries the hand) -------------------------
+
+    def carry(self, wrist_xy: np.ndarray, finger_q: np.ndarray, pen_up: bool) -> StepResult:
+        """One policy step without the policy, for every environment: the arm commands the
+        wrist stage to `wrist_xy` [N, 2] (m), the fingers are commanded to `finger_q` [N, 8]
+        (rad), and the wrist lifts the pen `lift_height` above its writing height (`pen_up`)
+        or lowers it again. Touch and the pose source run as in `step` (the estimator keeps
+        tracking); the stroke's step counter does not advance. A writer moving the hand
+        between glyphs calls this, then `begin_stroke`."""
+        sim, cfg = self.sim, self.config
+        every = np.arange(self.num_envs)
+        sim.set_wrist_xy(np.asarray(wrist_xy, dtype=float).reshape(self.num_envs, 2))
+        sim.set_finger_targets(np.asarray(finger_q, dtype=float).reshape(self.num_envs, 8))
+        lift = every[~self.lifted] if pen_up else np.empty(0, np.int64)
+        lower = every[self.lifted] if not pen_up else np.empty(0, np.int64)
+        if len(lift):
+            sim.wrist.move_to(lift, sim.wrist.z_cmd[lift] + cfg.lift_height)
+        if len(lower):
+            sim.wrist.move_to(lower, self.z_down[lower])
+        self.lifted[:] = pen_up
+        unstable = sim.policy_step(f_ext=self.f_ext.copy())
+        self._last = self._observe(every, np.zeros((self.num_envs, NUM_ACTIONS)), unstable, False)
+        return self._last
+
+    def begin_stroke(self, stroke: int, origin: np.ndarray) -> StepResult:
+        """Start stroke index `stroke` in every environment without resetting the simulation
+        (the hand holds the pen where it is): its frame's origin is `origin` [N, 3] (m,
+        world; the paper, z = 0), the step counter restarts, the previous action is zero."""
+        every = np.arange(self.num_envs)
+        self.stroke[:] = stroke
+        self.t[:] = 0
+        self.origin[:] = np.asarray(origin, dtype=float).reshape(self.num_envs, 3) * [1, 1, 0]
+        self.prev_action[:] = 0.0
+        self.off_paper[:] = 0
+        zero = np.zeros((self.num_envs, NUM_ACTIONS))
+        self._last = self._observe(every, zero, np.zeros(self.num_envs, bool), reset=True)
         return self._last
 
     def _observe(

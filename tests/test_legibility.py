@@ -1,0 +1,95 @@
+"""Legibility: the recognition check reads the font's own glyphs and refuses wrong ones; the
+glyph-by-glyph writer moves the hand along the line; training logs the writing picture."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import TINY_TRAIN
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from writing_rl.learn.config import make_config
+from writing_rl.learn.evaluate import SHIPPED, load_policy
+from writing_rl.learn.train import Trainer
+from writing_rl.learn.write import glyph_metrics, write_text
+from writing_rl.sim.params import SimParams
+from writing_rl.task.legibility import legibility
+from writing_rl.task.strokes import DIGITS, glyph_line, make_stroke, sample_stroke
+
+
+def _drawn(name: str) -> tuple[np.ndarray, list[np.ndarray]]:
+    stroke = make_stroke(name)
+    traj = sample_stroke(stroke)
+    return traj.pos[traj.pen_down], list(stroke.paths)
+
+
+@pytest.mark.parametrize("digit", DIGITS)
+def test_a_digit_drawn_as_its_target_is_recognized_and_others_are_not(digit):
+    pts, paths = _drawn(digit)
+    own = legibility(digit, pts, pts, paths)
+    assert own.recognized and own.read_as == digit and own.margin > 2.0
+    assert own.rmse_share == 0.0
+    # the same drawing judged against another digit's target: not that digit
+    other = DIGITS[(DIGITS.index(digit) + 5) % 10]
+    wrong = legibility(other, pts, pts, list(make_stroke(other).paths))
+    assert not wrong.recognized and wrong.read_as != other
+
+
+def test_scale_and_offset_do_not_change_the_reading_but_noise_and_nothing_do():
+    pts, paths = _drawn("3")
+    moved = legibility("3", 0.5 * pts + [0.004, -0.002], pts, paths)
+    assert moved.recognized  # a "3" half size, elsewhere, is still a "3"
+    assert moved.rmse_share > 0.1  # but it does not track the target
+    rng = np.random.default_rng(0)
+    scribble = rng.uniform(-0.0075, 0.0075, pts.shape)
+    assert not legibility("3", scribble, pts, paths).recognized
+    dot = pts[:1] + rng.normal(0, 1e-5, (20, 2))
+    assert not legibility("3", dot, pts[:20], paths).recognized  # almost nothing drawn
+
+
+def test_rmse_share_is_the_rmse_over_the_glyph_height():
+    pts, paths = _drawn("1")  # the "1" is 15 mm tall
+    shifted = pts + [0.0003, 0.0004]  # 0.5 mm everywhere
+    assert legibility("1", shifted, pts, paths).rmse_share == pytest.approx(0.0005 / 0.015)
+
+
+def test_a_line_of_glyphs_keeps_the_font_spacing_at_any_size():
+    small, large = glyph_line("hi 42", size=0.01), glyph_line("hi 42", size=0.02)
+    assert [g.char for g in small] == ["h", "i", "4", "2"]  # the space draws nothing
+    for a, b in zip(small, large, strict=True):
+        np.testing.assert_allclose(2 * a.centre, b.centre, atol=1e-12)
+        c = np.concatenate(a.stroke.paths)
+        np.testing.assert_allclose(0.5 * (c.min(0) + c.max(0)), 0.0, atol=1e-12)
+    assert small[2].centre[0] - small[1].centre[0] > small[1].centre[0] - small[0].centre[0]
+    h = np.concatenate(small[0].stroke.paths)
+    assert np.ptp(h[:, 1]) == pytest.approx(0.01)  # the "h" is a cap-height glyph
+
+
+def test_the_writer_carries_the_hand_between_glyphs():
+    actor, config, params = load_policy(SHIPPED)
+    run = write_text(actor, params, config, "1 1", size_mm=10.0)
+    assert len(run["glyphs"]) == 2 and run["completed"].all()
+    gap = run["glyphs"][1].centre[0] - run["glyphs"][0].centre[0]
+    assert gap > 0.015  # two glyph widths apart: out of the fingers' easy reach
+    # each "1" drawn near its own place on the line, not squeezed together
+    x = [np.median(run["tip"][k][run["pen_down"][k], 0]) for k in range(2)]
+    assert x[1] - x[0] == pytest.approx(gap, abs=0.004)
+    m = glyph_metrics(run)
+    assert set(m["glyphs"]) == {"0:1", "1:1"} and 0.0 <= m["recognized_fraction"] <= 1.0
+
+
+def test_training_logs_the_writing_picture_and_legibility(tmp_path):
+    cfg = make_config(total_frames=64, **{**TINY_TRAIN, "picture_minutes": 0.001})
+    trainer = Trainer.create(cfg, SimParams(), tmp_path / "run")
+    trainer.train(progress=False)
+    trainer.close()
+    acc = EventAccumulator(str(tmp_path / "run" / "tb"), size_guidance={"images": 0})
+    acc.Reload()
+    assert "writing" in acc.Tags()["images"]
+    image = acc.Images("writing")[0]
+    assert image.step == 64 and image.width > 500 and image.height > 300
+    scalars = acc.Tags()["scalars"]
+    for tag in ("legibility/digits_recognized", "legibility/digit_rmse_share_median"):
+        assert tag in scalars, tag
+    recognized = acc.Scalars("legibility/digits_recognized")[0].value
+    assert 0 <= recognized <= 10

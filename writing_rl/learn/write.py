@@ -1,0 +1,226 @@
+"""`inhand write`: text of any length, glyph by glyph, the arm carrying the hand along the line.
+
+A person writes a word by moving the wrist along the line while the fingers form each letter;
+the fingers alone reach a few centimetres at best (Sec. V-A). The writer does the same with the
+simulated hand: the line is laid out in a Hershey single-line font at the glyph size the user
+sets (`strokes.glyph_line`), and each glyph is written by the policy as its own stroke, centred
+on where the pen stood when the glyph began (the grasp's neutral tip position: the middle of
+the fingers' reach). Between glyphs the arm carries the hand (`WritingTask.carry`): the wrist
+lifts the pen, the fingers return to the grasp's commands, the wrist stage moves in x and y by
+the distance between the glyphs' centres on the line, and the next glyph begins with the pen
+still lifted (its stroke starts with a pen-up move to its first point and lowers the pen).
+
+Everything runs in one simulated episode with the policy's mean action: one grasp, one pen,
+the estimator tracking throughout. The traces are in the line's frame (m): the first glyph's
+centre where the pen tip stood at the start, x along the line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
+
+from writing_rl.errors import ParameterError
+from writing_rl.sim.params import SimParams
+from writing_rl.task.legibility import legibility
+from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
+from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
+
+DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
+"""The digits' size (15 mm), the size the glyphs are trained and evaluated at."""
+OBS = observation_slices()
+CARRY_SPEED = 0.05  # m/s: the arm's speed along the line between glyphs
+RETURN_STEPS = 10  # policy steps for the fingers to return to the grasp (0.2 s at 50 Hz)
+SETTLE_STEPS = 5  # policy steps at rest before the next glyph
+
+
+def _actor_action(actor, observation: np.ndarray) -> np.ndarray:
+    obs = torch.from_numpy(observation)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        return actor(TensorDict({"observation": obs}, [len(obs)]))["action"].numpy()
+
+
+def _carry(task: WritingTask, start_xy: np.ndarray, end_xy: np.ndarray, q_from: np.ndarray):
+    """The arm's move between two glyphs, pen lifted: fingers back to the grasp, the wrist
+    stage from `start_xy` to `end_xy` [2] (m) at `CARRY_SPEED`, a short rest. Returns the
+    last step's result."""
+    q_grasp = task.q_grasp[0]
+    dt = 1.0 / task.params.physics.policy_hz
+    travel = max(1, math.ceil(float(np.linalg.norm(end_xy - start_xy)) / (CARRY_SPEED * dt)))
+    r = None
+    for i in range(RETURN_STEPS):
+        w = (i + 1) / RETURN_STEPS
+        r = task.carry(start_xy[None], ((1 - w) * q_from + w * q_grasp)[None], pen_up=True)
+    for i in range(travel):
+        xy = start_xy + (end_xy - start_xy) * (i + 1) / travel
+        r = task.carry(xy[None], q_grasp[None], pen_up=True)
+    for _ in range(SETTLE_STEPS):
+        r = task.carry(end_xy[None], q_grasp[None], pen_up=True)
+    return r
+
+
+def write_text(
+    actor,
+    params: SimParams,
+    config,
+    text: str,
+    size_mm: float = DEFAULT_SIZE_MM,
+    seed: int = 0,
+    progress: bool = False,
+) -> dict:
+    """Write `text` at cap height `size_mm` with the policy `actor` (the run's `TrainConfig`
+    `config` sets the task; no randomization). Returns the traces, per glyph: `glyphs` (the
+    `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
+    [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool); and
+    `touch_force`."""
+    if not (math.isfinite(size_mm) and size_mm > 0):
+        raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
+    glyphs = glyph_line(text, size=size_mm / 1000.0)
+    strokes = tuple(g.stroke for g in glyphs)
+    cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    task = WritingTask(params, cfg, 1, seed=seed)
+    r = task.reset(strokes=np.zeros(1, np.int64))
+    origin0 = task.origin[0].copy()
+    stage0 = task.sim.wrist_xy()[0]
+    out = {k: [] for k in ("tip", "estimate", "target", "pen_down", "active", "force")}
+    completed = np.zeros(len(glyphs), dtype=bool)
+    alive = True
+    bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
+    for k, glyph in enumerate(glyphs):
+        shift = glyph.centre - glyphs[0].centre  # the glyph's place on the line (m)
+        if k > 0:
+            if alive:
+                q_now = task.sim.finger_targets()[0]
+                r = _carry(task, task.sim.wrist_xy()[0], stage0 + shift, q_now)
+            r = task.begin_stroke(k, origin0 + [*shift, 0.0])
+        trace = _write_glyph(task, actor, r, alive, bar)
+        alive = trace.pop("alive")
+        completed[k] = trace.pop("completed")
+        for key, v in trace.items():
+            if key in ("tip", "estimate", "target"):
+                v = v + glyph.centre  # glyph frame -> line frame
+            out[key].append(v)
+    bar.close()
+    return {
+        **out,
+        "glyphs": glyphs,
+        "completed": completed,
+        "touch_force": cfg.touch_force,
+        "text": text,
+        "size_mm": size_mm,
+    }
+
+
+def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
+    """One glyph's stroke with the policy, from result `r`; traces in the glyph's frame."""
+    k = int(task.stroke[0])
+    steps = int(task.stroke_len[k]) - 1
+    rec = {k_: [] for k_ in ("tip", "estimate", "target", "pen_down", "active", "force")}
+    for _ in range(steps if alive else 0):
+        r = task.step(_actor_action(actor, r.observation))
+        now = task.targets()
+        rec["tip"].append(r.truth["tip_pos"][0, :2].copy())
+        rec["estimate"].append(r.observation[0, OBS["ext_pos"]][:2].astype(float))
+        rec["target"].append(now[0, TARGET["pos"]].copy())
+        rec["pen_down"].append(bool(now[0, TARGET["pen_down"]][0] > 0.5))
+        rec["active"].append(True)
+        rec["force"].append(float(r.truth["tip_force"][0, 0]))
+        bar.update(1)
+        if r.terminated[0] or r.unstable[0]:
+            alive = False
+            break
+    trace = {
+        key: np.array(v, dtype=bool if key in ("pen_down", "active") else float).reshape(
+            (len(v), 2) if key in ("tip", "estimate", "target") else (len(v),)
+        )
+        for key, v in rec.items()
+    }
+    trace["completed"] = alive and int(task.t[0]) >= steps
+    trace["alive"] = alive
+    return trace
+
+
+def glyph_metrics(run: dict) -> dict:
+    """Per glyph (`<index>:<char>`) and for the whole text: Table I's errors (mm) and the
+    legibility figures (`writing_rl.task.legibility`)."""
+    per_glyph, errs = {}, []
+    for k, glyph in enumerate(run["glyphs"]):
+        m = run["pen_down"][k] & run["active"][k]
+        tip, tg = run["tip"][k][m], run["target"][k][m]
+        errs.append(tip - tg)
+        paths = [p + glyph.centre for p in glyph.stroke.paths]
+        leg = legibility(glyph.char, tip, tg, paths)
+        err = (tip - tg) * 1000
+        per_glyph[f"{k}:{glyph.char}"] = {
+            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else float("nan"),
+            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else float("nan"),
+            "completed": bool(run["completed"][k]),
+            **leg.as_dict(),
+        }
+    allerr = np.concatenate(errs) * 1000 if errs else np.zeros((0, 2))
+    shares = [g["rmse_share"] for g in per_glyph.values()]
+    return {
+        "text": run["text"],
+        "size_mm": run["size_mm"],
+        "x_err_mm": float(np.abs(allerr[:, 0]).mean()) if len(allerr) else float("nan"),
+        "y_err_mm": float(np.abs(allerr[:, 1]).mean()) if len(allerr) else float("nan"),
+        "rmse_share_mean": float(np.nanmean(shares)) if shares else float("nan"),
+        "recognized_fraction": float(np.mean([g["recognized"] for g in per_glyph.values()])),
+        "completed": bool(run["completed"].all()),
+        "glyphs": per_glyph,
+    }
+
+
+def plot_text(run: dict, path, title: str | None = None) -> None:
+    """The line as written: targets in red, the pen tip's path in blue (pen-down steps), at
+    a scale a person reads (about 1 cm of figure per glyph height), recognition marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = glyph_metrics(run)
+    pts = np.concatenate([p + g.centre for g in run["glyphs"] for p in g.stroke.paths]) * 1000
+    lo, hi = pts.min(axis=0) - run["size_mm"] * 0.6, pts.max(axis=0) + run["size_mm"] * 0.6
+    inch_per_mm = 0.5 / run["size_mm"]  # a glyph is half an inch tall on the figure
+    w, h = (hi - lo) * inch_per_mm
+    fig, ax = plt.subplots(figsize=(max(4.0, w), max(2.0, h + 0.6)))
+    for k, glyph in enumerate(run["glyphs"]):
+        for p in glyph.stroke.paths:
+            q = (p + glyph.centre) * 1000
+            ax.plot(q[:, 0], q[:, 1], color="tab:red", lw=1.5, alpha=0.8)
+        down = run["pen_down"][k] & run["active"][k]
+        tip = np.where(down[:, None], run["tip"][k], np.nan) * 1000
+        ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.5)
+        g = metrics["glyphs"][f"{k}:{glyph.char}"]
+        mark = "ok" if g["recognized"] else f"-> {g['read_as'] or '?'}"
+        ax.annotate(
+            f"{glyph.char} {mark}\n{100 * g['rmse_share']:.0f}%",
+            ((glyph.centre[0]) * 1000, lo[1] + 0.2 * run["size_mm"]),
+            ha="center",
+            fontsize=8,
+            color="black" if g["recognized"] else "tab:red",
+        )
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("mm")
+    ax.set_title(
+        title
+        or f'"{run["text"]}" at {run["size_mm"]:g} mm: {metrics["recognized_fraction"]:.0%} '
+        f"of glyphs recognized, RMSE {100 * metrics['rmse_share_mean']:.0f}% of the height "
+        "(target red, tip blue)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["DEFAULT_SIZE_MM", "Glyph", "glyph_metrics", "plot_text", "write_text"]

@@ -1,0 +1,143 @@
+"""Is the writing legible? The drawn line's error as a share of the glyph, and a reader's test.
+
+Two figures per glyph, from the pen-down samples of the drawn tip [K, 2] (m) and the glyph's
+target paths (m, the same frame):
+
+- `rmse_share`: the tracking RMSE (tip against the target of the same step) over the glyph's
+  height (the target's bounding-box height; its width for a flat glyph such as "-"). 5% of a
+  12 mm glyph is 0.6 mm.
+- `recognized`: would a reader take the drawn line for its own glyph rather than another? A
+  reader sees shape, not position, size or timing, so both the drawing and every candidate
+  glyph are centred on their bounding boxes and scaled to unit size (the larger of height and
+  width), and compared by the symmetric chamfer distance between the point sets (the mean
+  distance from each drawn point to the nearest point of the candidate, and from each point of
+  the candidate, resampled every 1% of its size, to the nearest drawn point; the two averaged).
+  The drawing is recognized when its own glyph is the nearest candidate; `margin` is the
+  nearest other candidate's distance over its own (> 1: recognized). Candidates are the digits
+  0-9 for a digit and the digits and letters for a character of text, in the same font. Scale
+  invariance is what a reader allows: a "0" drawn half size is still a "0". An empty or
+  nearly empty drawing (under 5% of the glyph's size across) is never recognized.
+
+This is a template matcher, not a person: it can be fooled by a drawing that is close to its
+own glyph in the chamfer sense and still looks odd, so the evaluation's PNG stays the judge.
+"""
+
+from __future__ import annotations
+
+import string
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from writing_rl.errors import ParameterError
+from writing_rl.task.strokes import DIGITS, text_stroke
+
+LETTERS = tuple(string.ascii_letters)
+TEXT_CANDIDATES = DIGITS + LETTERS
+"""Candidate glyphs for a character of text: what a reader might take it for."""
+_RESAMPLE = 0.01  # candidate resampling step, as a share of its unit size
+_MIN_EXTENT = 0.05  # a drawing smaller than this share of the glyph's size is not a glyph
+
+
+@dataclass(frozen=True)
+class Legibility:
+    """One glyph's legibility figures."""
+
+    glyph: str
+    height_mm: float  # the target glyph's height (its size: max of height and width if flat)
+    rmse_share: float  # tracking RMSE / height
+    recognized: bool
+    read_as: str  # the nearest candidate glyph
+    margin: float  # nearest other candidate's distance / own distance (> 1: recognized)
+
+    def as_dict(self) -> dict:
+        return {
+            "height_mm": self.height_mm,
+            "rmse_share": self.rmse_share,
+            "recognized": self.recognized,
+            "read_as": self.read_as,
+            "recognition_margin": self.margin,
+        }
+
+
+def _resample(paths: list[np.ndarray], step: float) -> np.ndarray:
+    """Points every `step` along each path [M_i, 2], ends included, concatenated [K, 2]."""
+    out = []
+    for p in paths:
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        n = max(2, int(np.ceil(s[-1] / step)) + 1)
+        q = np.linspace(0.0, s[-1], n)
+        out.append(np.stack([np.interp(q, s, p[:, i]) for i in range(2)], axis=1))
+    return np.concatenate(out)
+
+
+def _normalized(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Points centred on their bounding box and divided by its larger side; and that side."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    size = float((hi - lo).max())
+    return (points - 0.5 * (lo + hi)) / max(size, 1e-12), size
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean nearest-point distance between point sets a [K, 2] and b [L, 2]."""
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    return 0.5 * float(d.min(axis=1).mean() + d.min(axis=0).mean())
+
+
+@cache
+def _template(glyph: str) -> np.ndarray:
+    """A glyph of the font centred on its bounding box, at unit size, resampled [L, 2]."""
+    paths = text_stroke(glyph, height=1.0, max_extent=1e9).paths
+    allpts = np.concatenate(paths)
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    centre, size = 0.5 * (lo + hi), max(float((hi - lo).max()), 1e-12)
+    return _resample([(p - centre) / size for p in paths], _RESAMPLE)
+
+
+def read_glyph(drawn: np.ndarray, candidates: tuple[str, ...]) -> tuple[str, dict[str, float]]:
+    """The candidate nearest to the drawing [K, 2] (any frame, m) and every distance."""
+    pts, _ = _normalized(drawn)
+    dist = {c: chamfer(pts, _template(c)) for c in candidates}
+    return min(dist, key=dist.get), dist
+
+
+def legibility(
+    glyph: str,
+    drawn: np.ndarray,
+    target_now: np.ndarray,
+    target_paths: list[np.ndarray],
+    candidates: tuple[str, ...] | None = None,
+) -> Legibility:
+    """Legibility of one glyph: the drawn tip [K, 2] and the target of the same steps
+    [K, 2] (pen-down samples, m), and the glyph's target paths (m, same frame)."""
+    if drawn.shape != target_now.shape:
+        raise ParameterError(
+            f"legibility of {glyph!r}: drawn {drawn.shape} and target {target_now.shape} differ"
+        )
+    if candidates is None:
+        candidates = DIGITS if glyph in DIGITS else TEXT_CANDIDATES
+    if glyph not in candidates:
+        candidates = (*candidates, glyph)
+    allpts = np.concatenate(target_paths)
+    height = float(np.ptp(allpts[:, 1]))
+    if height < 0.2 * float(np.ptp(allpts[:, 0])):  # a flat glyph: its width is its size
+        height = float(np.ptp(allpts, axis=0).max())
+    nan = float("nan")
+    if len(drawn) < 2:
+        return Legibility(glyph, height * 1000, nan, False, "", 0.0)
+    rmse = float(np.sqrt(((drawn - target_now) ** 2).sum(axis=1).mean()))
+    if float(np.ptp(drawn, axis=0).max()) < _MIN_EXTENT * height:
+        return Legibility(glyph, height * 1000, rmse / height, False, "", 0.0)
+    read_as, dist = read_glyph(drawn, candidates)
+    own = dist[glyph]
+    other = min(d for c, d in dist.items() if c != glyph)
+    return Legibility(
+        glyph,
+        height * 1000,
+        rmse / height,
+        read_as == glyph,
+        read_as,
+        float(other / max(own, 1e-12)),
+    )
