@@ -1,10 +1,10 @@
 """The default formulation's whole estimator step, compiled (numba), one environment at a time.
 
 The same mathematics as `estimation.estimator.Estimator._step_default` with a window of one
-step (the in-hand contact blends, the axis points, the batched LM on the five geometric
-unknowns with its robust loss, per-element damping and statuses, the hold on contact loss,
-the force blend) fused into one loop over the environments: no per-operation overhead, one
-pass over memory. `tests/test_estimation.py` checks it against the torch path to 1e-9.
+step (the in-hand contact blends, the contact lines, the motion model, the batched LM on the
+five geometric unknowns with its robust loss, per-element damping and statuses, the hold on
+contact loss, the force blend) fused into one loop over the environments: no per-operation
+overhead, one pass over memory. `tests/test_estimation.py` checks it against the torch path to 1e-9.
 It exists for speed (DESIGN.md: the torch path spends ~1,300 small operations per step);
 the torch path stays the reference, and the only path for the paper formulation, windows
 longer than one step, Jacobian checks and iteration logs.
@@ -22,7 +22,8 @@ import numpy as np
 
 from estimation.lm import Status
 
-M = 21  # residuals per step: axis_normal 3, axis_line 9, unit_axis 1, smooth 3 + 2, prior 3
+M = 15  # residuals per step: axis_normal 3, contact_line 3, unit_axis 1, motion 3 + 2, prior 3
+ROBUST = 6  # the first ROBUST rows (the measurement factors) take the robust loss
 P = 5  # unknowns: axis u (3), tip x, y (2)
 LOSSES = {"squared": 0, "huber": 1, "cauchy": 2}
 _RUNNING, _CONVERGED, _MAX_ITER = int(Status.RUNNING), int(Status.CONVERGED), int(Status.MAX_ITER)
@@ -36,10 +37,10 @@ _FAST = {"reassoc", "contract", "arcp", "nsz"}
 # sigma vector order (see `sigma_vector`)
 SIGMAS = (
     "axis_normal",
-    "axis_line",
+    "contact_line",
     "unit_axis",
-    "axis_smooth",
-    "tip_smooth",
+    "axis_motion",
+    "tip_motion",
     "axis_prior",
     "int_position",
     "int_force",
@@ -56,32 +57,32 @@ def sigma_vector(sigmas) -> np.ndarray:
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _residual(x, xp, a, nrm, g, h, first, up, s, r):
-    """geometry_residual for one environment: x, xp [5]; a, nrm [3, 3]; g [3]; r [21] out."""
+def _residual(x, pred, a, nrm, g, h, first, up, s, r):
+    """geometry_residual for one environment: x [5]; pred [5] the motion model's prediction
+    x_t-1 + beta m (x_t-1 - x_t-2); a (the centroids), nrm [3, 3]; g [3]; r [15] out."""
     tip0, tip1, tip2 = x[3], x[4], h
     for i in range(3):
         r[i] = g[i] * (nrm[i, 0] * x[0] + nrm[i, 1] * x[1] + nrm[i, 2] * x[2]) / s[0]
     for i in range(3):
         v0, v1, v2 = a[i, 0] - tip0, a[i, 1] - tip1, a[i, 2] - tip2
-        along = v0 * x[0] + v1 * x[1] + v2 * x[2]
-        w = g[i] / s[1]
-        r[3 + 3 * i] = (v0 - along * x[0]) * w
-        r[4 + 3 * i] = (v1 - along * x[1]) * w
-        r[5 + 3 * i] = (v2 - along * x[2]) * w
-    r[12] = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2] - 1.0) / s[2]
+        w0 = x[1] * nrm[i, 2] - x[2] * nrm[i, 1]  # u x n_i
+        w1 = x[2] * nrm[i, 0] - x[0] * nrm[i, 2]
+        w2 = x[0] * nrm[i, 1] - x[1] * nrm[i, 0]
+        r[3 + i] = g[i] * (v0 * w0 + v1 * w1 + v2 * w2) / s[1]
+    r[6] = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2] - 1.0) / s[2]
     linked = 1.0 - first
     for k in range(3):
-        r[13 + k] = linked * (x[k] - xp[k]) / s[3]
+        r[7 + k] = linked * (x[k] - pred[k]) / s[3]
     for k in range(2):
-        r[16 + k] = linked * (x[3 + k] - xp[3 + k]) / s[4]
+        r[10 + k] = linked * (x[3 + k] - pred[3 + k]) / s[4]
     for k in range(3):
-        r[18 + k] = first * (x[k] - up[k]) / s[5]
+        r[12 + k] = first * (x[k] - up[k]) / s[5]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _jacobian_constant(g, first, nrm, s, j):
-    """The rows of d r / d x that do not depend on x (axis_normal, the smoothing and prior
-    factors), and zeros: j [21, 5] out. `_jacobian` fills the rest."""
+    """The rows of d r / d x that do not depend on x (axis_normal, the motion and prior
+    factors), and zeros: j [15, 5] out. `_jacobian` fills the rest."""
     for m in range(M):
         for p in range(P):
             j[m, p] = 0.0
@@ -90,63 +91,56 @@ def _jacobian_constant(g, first, nrm, s, j):
             j[i, k] = g[i] * nrm[i, k] / s[0]
     linked = 1.0 - first
     for k in range(3):
-        j[13 + k, k] = linked / s[3]
+        j[7 + k, k] = linked / s[3]
     for k in range(2):
-        j[16 + k, 3 + k] = linked / s[4]
+        j[10 + k, 3 + k] = linked / s[4]
     for k in range(3):
-        j[18 + k, k] = first / s[5]
+        j[12 + k, k] = first / s[5]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _jacobian(x, a, g, h, s, j):
-    """geometry_jacobian's d r / d x rows that depend on x (axis_line, unit_axis), for one
-    environment, into j [21, 5] (after `_jacobian_constant`)."""
-    u = x[:3]
-    tip = (x[3], x[4], h)
+def _jacobian(x, a, nrm, g, h, s, j):
+    """geometry_jacobian's d r / d x rows that depend on x (contact_line, unit_axis), for one
+    environment, into j [15, 5] (after `_jacobian_constant`)."""
     for i in range(3):
-        v = (a[i, 0] - tip[0], a[i, 1] - tip[1], a[i, 2] - tip[2])
-        along = v[0] * u[0] + v[1] * u[1] + v[2] * u[2]
+        v0, v1, v2 = a[i, 0] - x[3], a[i, 1] - x[4], a[i, 2] - h
         w = g[i] / s[1]
-        for r_ in range(3):
-            row = 3 + 3 * i + r_
-            for c in range(3):
-                # de/du = -(u . v) I - u v^T
-                d = -u[r_] * v[c]
-                if r_ == c:
-                    d -= along
-                j[row, c] = w * d
-            for c in range(2):
-                # de/dtip = -(I - u u^T)
-                d = u[r_] * u[c]
-                if r_ == c:
-                    d -= 1.0
-                j[row, 3 + c] = w * d
+        # dl/du = n x v
+        j[3 + i, 0] = w * (nrm[i, 1] * v2 - nrm[i, 2] * v1)
+        j[3 + i, 1] = w * (nrm[i, 2] * v0 - nrm[i, 0] * v2)
+        j[3 + i, 2] = w * (nrm[i, 0] * v1 - nrm[i, 1] * v0)
+        # dl/dtip = -(u x n), x and y
+        j[3 + i, 3] = -w * (x[1] * nrm[i, 2] - x[2] * nrm[i, 1])
+        j[3 + i, 4] = -w * (x[2] * nrm[i, 0] - x[0] * nrm[i, 2])
     for k in range(3):
-        j[12, k] = 2.0 * u[k] / s[2]
+        j[6, k] = 2.0 * x[k] / s[2]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _cost(r, loss, scale):
-    """`estimation.lm.robust_cost` for one residual vector."""
+    """`estimation.lm.robust_cost` for one residual vector (the first ROBUST rows robust, the
+    rest squared)."""
     c = 0.0
+    for i in range(ROBUST, r.shape[0]):
+        c += r[i] * r[i]
     if loss == 0:
-        for i in range(r.shape[0]):
+        for i in range(ROBUST):
             c += r[i] * r[i]
     elif loss == 1:
-        for i in range(r.shape[0]):
+        for i in range(ROBUST):
             ai = abs(r[i])
             c += r[i] * r[i] if ai <= scale else 2.0 * scale * ai - scale * scale
     else:
         # sum_i log1p(a_i) = log1p(t) with t = prod_i (1 + a_i) - 1, accumulated as
-        # t <- t + a + t a (positive terms: no cancellation): one logarithm, not 21
+        # t <- t + a + t a (positive terms: no cancellation): one logarithm, not six
         t = 0.0
-        for i in range(r.shape[0]):
+        for i in range(ROBUST):
             q = r[i] / scale
             t += q * q + t * q * q
         if math.isfinite(t):
-            c = scale * scale * math.log1p(t)
+            c += scale * scale * math.log1p(t)
         else:  # huge residuals overflow the product: one logarithm each
-            for i in range(r.shape[0]):
+            for i in range(ROBUST):
                 q = r[i] / scale
                 c += scale * scale * math.log1p(q * q)
     return 0.5 * c
@@ -154,7 +148,7 @@ def _cost(r, loss, scale):
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _weight(ri, loss, scale):
-    if loss == 0:
+    if loss == 0:  # (rows from ROBUST on: the caller passes loss 0)
         return 1.0
     if loss == 1:
         ai = abs(ri)
@@ -194,10 +188,10 @@ def _solve5(a, b, out):
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up_f, down_f,
+def _lm(x0, pred, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up_f, down_f,
         lam_max, max_rejects, x_out, r, r_new, j, hm, gv, dx, x_new):  # fmt: skip
     """`estimation.lm.solve` for one environment; returns (cost, status, iterations, damping).
-    r, r_new [21], j [21, 5], hm [5, 5], gv, dx, x_new [5]: work buffers."""
+    r, r_new [15], j [15, 5], hm [5, 5], gv, dx, x_new [5]: work buffers."""
     status = _RUNNING
     x0_finite = True
     for p in range(P):
@@ -206,7 +200,7 @@ def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up
         else:
             x_out[p] = 0.0
             x0_finite = False
-    _residual(x_out, xp, a, nrm, g, h, first, up, s, r)
+    _residual(x_out, pred, a, nrm, g, h, first, up, s, r)
     finite = x0_finite
     for m in range(M):
         if not math.isfinite(r[m]):
@@ -223,7 +217,7 @@ def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up
     for _it in range(max_iter):
         if status != _RUNNING:
             break
-        _jacobian(x_out, a, g, h, s, j)
+        _jacobian(x_out, a, nrm, g, h, s, j)
         good = True
         for m in range(M):
             for p in range(P):
@@ -237,7 +231,7 @@ def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up
             for q in range(P):
                 hm[p, q] = 0.0
         for m in range(M):  # J^T W J (upper triangle; most rows are sparse) and J^T W r
-            w = _weight(r[m], loss, scale)
+            w = _weight(r[m], loss if m < ROBUST else 0, scale)
             for p in range(P):
                 jp = j[m, p]
                 if jp == 0.0:
@@ -258,7 +252,7 @@ def _lm(x0, xp, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up
             break
         for p in range(P):
             x_new[p] = x_out[p] + dx[p]
-        _residual(x_new, xp, a, nrm, g, h, first, up, s, r_new)
+        _residual(x_new, pred, a, nrm, g, h, first, up, s, r_new)
         ok_new = True
         for m in range(M):
             if not math.isfinite(r_new[m]):
@@ -317,8 +311,8 @@ def _default_range(
     k_start, k_end,
     ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
     contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-    win_a, win_n, win_g, win_first, axis_state, tip_state,
-    s, radius, offset, plane, pen_mass, gravity,
+    win_a, win_n, win_g, win_first, axis_state, tip_state, x_state2, age_state,
+    s, radius, offset, plane, pen_mass, gravity, beta,
     loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
     out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
     out_held, out_x, out_cost, out_lam, out_lm_status,
@@ -329,9 +323,11 @@ def _default_range(
     [n, 3, 3] (m, N, unit; world), f_meas [n] (N; used when has_f_meas). State per environment
     e (read and written): contact_pos, contact_force [B, 3, 3], tip_force [B], first_state [B]
     bool, axis_prior [B, 3], x_state [B, 5] and win_x [B, 1, 5] (the solution: axis u, tip
-    x, y), win_a, win_n [B, 1, 3, 3], win_g [B, 1, 3], win_first [B, 1], axis_state,
-    tip_state [B, 3]. Constants: s the sigmas (`SIGMAS` order), pen radius and shell offset
-    (m), plane height (m), pen mass (kg), gravity (m/s^2), the LM's settings (`LMConfig`;
+    x, y), win_a (the centroids), win_n [B, 1, 3, 3], win_g [B, 1, 3], win_first [B, 1],
+    axis_state, tip_state [B, 3], x_state2 [B, 5] (the solution a step before x_state) and
+    age_state [B] (steps since the episode's start). Constants: s the sigmas (`SIGMAS` order),
+    pen radius and shell offset (m; unused by the default factors), plane height (m), pen mass
+    (kg), gravity (m/s^2), the motion model's beta, the LM's settings (`LMConfig`;
     loss as `LOSSES`). Outputs per position: axis, tip [n, 3], force [n], contact positions
     and forces [n, 3, 3], gates [n, 3], status, iterations [n], held [n], the LM's x [n, 5],
     cost, damping and own status [n]."""
@@ -339,6 +335,7 @@ def _default_range(
     nrm = np.empty((3, 3))
     g = np.empty(3)
     x0 = np.empty(P)
+    pred = np.empty(P)
     xs = np.empty(P)
     r, r_new, j = np.empty(M), np.empty(M), np.empty((M, P))
     hm, gv, dx, x_new = np.empty((P, P)), np.empty(P), np.empty(P), np.empty(P)
@@ -373,7 +370,7 @@ def _default_range(
                 fi = (wm * fm + wp * fp) / (wm + wp)
                 out_pos[k, f, c] = xi
                 out_fint[k, f, c] = fi
-                a[f, c] = xi + (radius - offset) * dm
+                a[f, c] = pm if gate else 0.0
                 nrm[f, c] = dm
         fm_k = 0.0
         if has_f_meas:
@@ -386,10 +383,12 @@ def _default_range(
             for f in range(3):
                 fm_k -= out_fint[k, f, 2]
         fv = 1.0 if first else 0.0
+        bm = beta if age_state[e] >= 2 else 0.0
         for p in range(P):
             x0[p] = x_state[e, p]
+            pred[p] = x0[p] + bm * (x0[p] - x_state2[e, p])
         cost, status, iters, lam = _lm(
-            x0, x0, a, nrm, g, plane, fv, axis_prior[e], s, loss, scale, max_iter, tol, lam0,
+            x0, pred, a, nrm, g, plane, fv, axis_prior[e], s, loss, scale, max_iter, tol, lam0,
             up_f, down_f, lam_max, max_rejects, xs, r, r_new, j, hm, gv, dx, x_new,
         )  # fmt: skip
         held = g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0
@@ -398,6 +397,7 @@ def _default_range(
                 xs[p] = x0[p]
         for p in range(P):
             out_x[k, p] = xs[p]
+            x_state2[e, p] = x0[p]
             x_state[e, p] = xs[p]
             win_x[e, 0, p] = xs[p]
         out_cost[k], out_lam[k], out_lm_status[k], out_iters[k] = cost, lam, status, iters
@@ -424,6 +424,7 @@ def _default_range(
                 contact_pos[e, f, c] = out_pos[k, f, c]
                 contact_force[e, f, c] = out_fint[k, f, c]
         first_state[e] = False
+        age_state[e] += 1
         out_held[k] = held
         st = _HELD if held else status
         out_status[k] = _NON_FINITE if any_bad else st

@@ -16,24 +16,56 @@ pen's axial load, so f_ext = m g - sum f_int,z is wrong; a prior at every step b
 Instead (all residuals whitened by the sigmas of `estimation.factors`):
 
     axis_normal   r_i = g_i (n_i . u) / s_n                    the contact normal is radial
-    axis_line     e_i = g_i (I - u u^T)(a_i - x_tip) / s_l     a_i = x_int,i + (R - d) n_i
+    contact_line  l_i = g_i (p_i - x_tip) . (u x n_i) / s_l    the axis meets contact i's
+                  normal line
     unit_axis     (u . u - 1) / s_unit
-    axis_smooth   (u_t - u_t-1) / s_u,   tip_smooth (x_tip,t - x_tip,t-1) / s_t
-    axis_prior    first step only: (u - u_prior) / s_prior, weak, and the smoothing factors
-                  are off on that step: the first estimate comes from the contacts, and a
-                  prior that is off by the grasp's real tilt does not bias what follows
+    axis_motion   (u_t - u^_t) / s_um,  tip_motion (t_t - t^_t) / s_tm,
+                  x^_t = x_t-1 + beta m_t (x_t-1 - x_t-2): a constant-velocity motion model
+    axis_prior    first step only: (u - u_prior) / s_prior, weak, and the motion factors
+                  are off on that step (and the velocity on the second): the first estimate
+                  comes from the contacts, and a prior that is off by the grasp's real tilt
+                  does not bias what follows
 
-R is the pen radius and d the taxel shell's offset outside the pad (a_i is then the point of the
-pen axis behind contact i). The normals fix the axis direction from contacts at any heights
-(three normals 120 deg apart, each perpendicular to u), the axis points fix the line, and the
-plane fixes the tip: no lever-arm amplification, no sign ambiguity, no normalization error.
-The geometric problem (5 unknowns per step, over a fixed-lag window of K steps, the state
-before the window held) is solved by the batched LM with analytic Jacobians and a Cauchy loss
-(taxel spikes). The in-hand contacts and forces (int_position, int_force, int_consistency) and
-the force (wrist_load_balance: f_ext = W_air - W_now, the wrist's load with the pen in the air
-minus its load now, which counts the friction the taxels cannot see; ext_force_consistency)
-are linear and decoupled: solved exactly in closed form. A lost contact (g_i = 0) drops out of
-every factor and its x_int, f_int hold their last values: no 0/0.
+The contact measurement model (`contact_line`). Each pad is a sphere (centre c_i, radius rho)
+and its taxels a shell patch on it, so every taxel's outward normal is (p_j - c_i) / rho and the
+pressure-weighted centroid p_i = sum w_j p_j / W = c_i + rho sum w_j n_j / W lies on the line
+through c_i along the measured normal n_i. A sphere touching a cylinder does so along the
+line from its centre perpendicular to the axis: that line meets the axis. So the axis line
+meets the line {p_i + s n_i}, and the distance between the two lines, (p_i - x_tip) . (u x n_i)
+/ |u x n_i| (|u x n_i| = 1 when n_i . u = 0), is zero. The centroid's depth along n_i is left
+free: it is where the model the project used before (a_i = p_i + (R - d) n_i on the axis) went
+wrong on the policy's motion, because the pads sink 0.3-4 mm into the pen (median 1.3 mm) and a
+footprint cut off by the patch's edge at large tilt moves the centroid inwards, so R - d is not
+the centroid's distance from the axis. Measured along the shipped policy's trajectories, the
+normals are 1.3-1.6 deg (median) from the true contact normal at any tilt, with a tail to 12 deg
+(p95 at 20-30 deg) along the axis where the true contact lies 40-50 deg off the patch's centre
+(the footprint cut off at the patch's edge): the robust loss is on these measurement factors.
+
+The motion model (`axis_motion`, `tip_motion`). The zero-motion prior u_t - u_t-1 pulls every
+step back by the pen's motion, and the policy moves the pen ~0.6 deg and ~0.65 mm per step:
+the estimate then trails the truth by ~14 steps, and a robust loss over the prior and the
+measurements together rejects the measurements once it trails. Predicting x_t from the last
+two estimates instead (beta m_t, m_t = 0 on an episode's first two steps) is unbiased for
+motion at constant velocity; on the truth of the same trajectories its one-step prediction
+error is 0.12 deg / 0.14 mm (median; zero motion: 0.59 deg / 0.65 mm). The fingertip kinematics
+predict the motion worse on this simulator (the pen rolls and slips on the soft pads: carrying
+the contacts with the links' motion is off by 3 deg per step; the pad-centre triangle's rigid
+motion by 0.46 deg, barely better than zero motion). The motion factors take a squared loss:
+the outliers are in the taxels, not in the motion, so the estimate cannot fall behind and
+discard its measurements. A taxel spike is rejected before the features
+(`estimation.measurements.reject_spikes`: a taxel far above all its neighbours).
+
+The normals fix the axis direction from contacts at any heights (three normals 120 deg apart,
+each perpendicular to u), the contact lines fix the line (three directions u x n_i span the
+plane perpendicular to the axis), and the plane fixes the tip: no lever-arm amplification, no
+sign ambiguity, no normalization error. The geometric problem (5 unknowns per step, over a
+fixed-lag window of K steps, the state before the window held) is solved by the batched LM with
+analytic Jacobians and a Cauchy loss on the measurement factors (rows `ROBUST_ROWS`). The
+in-hand contacts and forces (int_position, int_force, int_consistency) and the force
+(wrist_load_balance: f_ext = W_air - W_now, the wrist's load with the pen in the air minus its
+load now, which counts the friction the taxels cannot see; ext_force_consistency) are linear
+and decoupled: solved exactly in closed form. A lost contact (g_i = 0) drops out of every factor
+and its x_int, f_int hold their last values: no 0/0.
 """
 
 from __future__ import annotations
@@ -46,15 +78,17 @@ from estimation.factors import sigma
 from estimation.lm import LMConfig, LMResult, solve
 
 STATE = 5  # u (3), x_tip x, y (2)
+ROWS = 15  # residuals per step: axis_normal 3, contact_line 3, unit 1, motion 3 + 2, prior 3
+ROBUST_ROWS = 6  # the first rows (the measurement factors) take the robust loss
 
 
 @dataclass(frozen=True, kw_only=True)
 class DefaultSigmas:
     axis_normal: float = sigma("axis_normal")
-    axis_line: float = sigma("axis_line")
+    contact_line: float = sigma("contact_line")
     unit_axis: float = sigma("unit_axis")
-    axis_smooth: float = sigma("axis_smooth")
-    tip_smooth: float = sigma("tip_smooth")
+    axis_motion: float = sigma("axis_motion")
+    tip_motion: float = sigma("tip_motion")
     axis_prior: float = sigma("axis_prior")
     int_position: float = sigma("int_position")
     int_force: float = sigma("int_force")
@@ -66,71 +100,85 @@ class DefaultSigmas:
 
 @dataclass(frozen=True)
 class GeometryStep:
-    """One step's inputs to the geometric factors: axis points a [B, 3, 3] (m), contact
+    """One step's inputs to the geometric factors: contact centroids p [B, 3, 3] (m), contact
     normals n [B, 3, 3] (unit), gates g [B, 3] (0 / 1), the plane height h (m), prior weight
-    first [B] (1 on an episode's first step) and the prior axis [B, 3]."""
+    first [B] (1 on an episode's first step), the prior axis [B, 3], `moving` [B] (1 where the
+    two previous steps are this episode's estimates: the velocity is known) and the motion
+    model's velocity gain beta."""
 
-    a: torch.Tensor
+    p: torch.Tensor
     n: torch.Tensor
     g: torch.Tensor
     h: float
     first: torch.Tensor
     u_prior: torch.Tensor
+    moving: torch.Tensor
+    beta: float = 1.0
+
+
+def robust_mask(k: int = 1) -> torch.Tensor:
+    """[k * ROWS] bool: the rows of K steps' residuals that take the robust loss."""
+    row = torch.zeros(ROWS, dtype=torch.bool)
+    row[:ROBUST_ROWS] = True
+    return row.repeat(k)
 
 
 def geometry_residual(
-    x: torch.Tensor, x_prev: torch.Tensor, m: GeometryStep, s: DefaultSigmas
+    x: torch.Tensor, x_prev: torch.Tensor, x_prev2: torch.Tensor, m: GeometryStep, s: DefaultSigmas
 ) -> torch.Tensor:
-    """Whitened residuals [B, 21] of one step's geometric factors, in the order
-    axis_normal (3), axis_line (9), unit_axis (1), axis_smooth (3), tip_smooth (2),
-    axis_prior (3)."""
+    """Whitened residuals [B, 15] of one step's geometric factors, in the order
+    axis_normal (3), contact_line (3), unit_axis (1), axis_motion (3), tip_motion (2),
+    axis_prior (3); x_prev, x_prev2 [B, 5] the two steps before."""
     u, t = x[:, :3], x[:, 3:5]
     tip = torch.cat([t, torch.full_like(t[:, :1], m.h)], dim=1)
     r_n = m.g * (m.n @ u[:, :, None])[..., 0] / s.axis_normal
-    v = m.a - tip[:, None, :]  # [B, 3, 3]
-    along = v @ u[:, :, None]  # [B, 3, 1]
-    e = (v - along * u[:, None, :]) * m.g[..., None] / s.axis_line
+    w = torch.linalg.cross(u[:, None, :].expand_as(m.n), m.n)  # [B, 3, 3]: u x n_i
+    r_l = m.g * ((m.p - tip[:, None, :]) * w).sum(-1) / s.contact_line
     r_unit = ((u * u).sum(-1, keepdim=True) - 1.0) / s.unit_axis
     linked = (1.0 - m.first)[:, None]  # an episode's first step has no previous step
-    r_us = linked * (u - x_prev[:, :3]) / s.axis_smooth
-    r_ts = linked * (t - x_prev[:, 3:5]) / s.tip_smooth
+    bm = (m.beta * m.moving)[:, None]
+    pred = x_prev + bm * (x_prev - x_prev2)
+    r_um = linked * (u - pred[:, :3]) / s.axis_motion
+    r_tm = linked * (t - pred[:, 3:5]) / s.tip_motion
     r_p = m.first[:, None] * (u - m.u_prior) / s.axis_prior
-    return torch.cat([r_n, e.flatten(1), r_unit, r_us, r_ts, r_p], dim=1)
+    return torch.cat([r_n, r_l, r_unit, r_um, r_tm, r_p], dim=1)
 
 
 def geometry_jacobian(
-    x: torch.Tensor, x_prev: torch.Tensor, m: GeometryStep, s: DefaultSigmas
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """d residual / d x and d residual / d x_prev, [B, 21, 5] each (analytic)."""
+    x: torch.Tensor, x_prev: torch.Tensor, x_prev2: torch.Tensor, m: GeometryStep, s: DefaultSigmas
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """d residual / d x, d x_prev and d x_prev2, [B, 15, 5] each (analytic)."""
     b = x.shape[0]
     u, t = x[:, :3], x[:, 3:5]
     tip = torch.cat([t, torch.full_like(t[:, :1], m.h)], dim=1)
     eye3 = torch.eye(3, dtype=x.dtype, device=x.device)
-    j = x.new_zeros(b, 21, STATE)
-    jp = x.new_zeros(b, 21, STATE)
+    j = x.new_zeros(b, ROWS, STATE)
+    jp = x.new_zeros(b, ROWS, STATE)
+    jpp = x.new_zeros(b, ROWS, STATE)
     j[:, 0:3, 0:3] = m.g[..., None] * m.n / s.axis_normal
-    v = m.a - tip[:, None, :]  # [B, 3, 3]
-    along = (v @ u[:, :, None])[..., 0]  # [B, 3]
-    # e = v - u (u . v):  de/du = -(u . v) I - u v^T,  de/dtip = -(I - u u^T)
-    de_du = -along[..., None, None] * eye3 - u[:, None, :, None] * v[:, :, None, :]
-    de_dtip = -(eye3 - u[:, :, None] * u[:, None, :])  # [B, 3, 3]
-    w = (m.g / s.axis_line)[..., None, None]  # [B, 3, 1, 1]
-    j[:, 3:12, 0:3] = (w * de_du).reshape(b, 9, 3)
-    j[:, 3:12, 3:5] = (w * de_dtip[:, None, :, 0:2]).reshape(b, 9, 2)
-    j[:, 12, 0:3] = 2.0 * u / s.unit_axis
+    v = m.p - tip[:, None, :]  # [B, 3, 3]
+    # l = v . (u x n) = u . (n x v):  dl/du = n x v,  dl/dtip = -(u x n)
+    wl = (m.g / s.contact_line)[..., None]
+    j[:, 3:6, 0:3] = wl * torch.linalg.cross(m.n, v)
+    j[:, 3:6, 3:5] = -wl * torch.linalg.cross(u[:, None, :].expand_as(m.n), m.n)[..., 0:2]
+    j[:, 6, 0:3] = 2.0 * u / s.unit_axis
     linked = (1.0 - m.first)[:, None, None]
-    j[:, 13:16, 0:3] = linked * eye3 / s.axis_smooth
-    jp[:, 13:16, 0:3] = -linked * eye3 / s.axis_smooth
-    eye2 = torch.eye(2, dtype=x.dtype)
-    j[:, 16:18, 3:5] = linked * eye2 / s.tip_smooth
-    jp[:, 16:18, 3:5] = -linked * eye2 / s.tip_smooth
-    j[:, 18:21, 0:3] = m.first[:, None, None] * eye3 / s.axis_prior
-    return j, jp
+    bm = (m.beta * m.moving)[:, None, None]
+    eye2 = torch.eye(2, dtype=x.dtype, device=x.device)
+    j[:, 7:10, 0:3] = linked * eye3 / s.axis_motion
+    jp[:, 7:10, 0:3] = -linked * (1.0 + bm) * eye3 / s.axis_motion
+    jpp[:, 7:10, 0:3] = linked * bm * eye3 / s.axis_motion
+    j[:, 10:12, 3:5] = linked * eye2 / s.tip_motion
+    jp[:, 10:12, 3:5] = -linked * (1.0 + bm) * eye2 / s.tip_motion
+    jpp[:, 10:12, 3:5] = linked * bm * eye2 / s.tip_motion
+    j[:, 12:15, 0:3] = m.first[:, None, None] * eye3 / s.axis_prior
+    return j, jp, jpp
 
 
 def solve_window(
     x0: torch.Tensor,
     x_before: torch.Tensor,
+    x_before2: torch.Tensor,
     steps: list[GeometryStep],
     s: DefaultSigmas,
     config: LMConfig,
@@ -138,29 +186,31 @@ def solve_window(
     log: bool = False,
 ) -> LMResult:
     """Solve K = len(steps) consecutive steps' geometry jointly: x0 [B, K * 5] the warm start,
-    x_before [B, 5] the (held) state before the window."""
+    x_before, x_before2 [B, 5] the (held) states one and two steps before the window."""
     k = len(steps)
 
     def split(x: torch.Tensor) -> list[torch.Tensor]:
         return [x[:, i * STATE : (i + 1) * STATE] for i in range(k)]
 
     def fun(x: torch.Tensor) -> torch.Tensor:
-        xs = split(x)
-        prev = [x_before] + xs[:-1]
-        return torch.cat([geometry_residual(xs[i], prev[i], steps[i], s) for i in range(k)], 1)
+        xs = [x_before2, x_before] + split(x)
+        return torch.cat(
+            [geometry_residual(xs[i + 2], xs[i + 1], xs[i], steps[i], s) for i in range(k)], 1
+        )
 
     def jac(x: torch.Tensor) -> torch.Tensor:
-        xs = split(x)
-        prev = [x_before] + xs[:-1]
-        out = x.new_zeros(x.shape[0], 21 * k, STATE * k)
+        xs = [x_before2, x_before] + split(x)
+        out = x.new_zeros(x.shape[0], ROWS * k, STATE * k)
         for i in range(k):
-            j, jp = geometry_jacobian(xs[i], prev[i], steps[i], s)
-            out[:, 21 * i : 21 * (i + 1), STATE * i : STATE * (i + 1)] = j
-            if i > 0:
-                out[:, 21 * i : 21 * (i + 1), STATE * (i - 1) : STATE * i] = jp
+            blocks = geometry_jacobian(xs[i + 2], xs[i + 1], xs[i], steps[i], s)
+            rows = slice(ROWS * i, ROWS * (i + 1))
+            for lag, block in enumerate(blocks):  # x_i, x_i-1, x_i-2
+                if i - lag >= 0:
+                    out[:, rows, STATE * (i - lag) : STATE * (i - lag + 1)] = block
         return out
 
-    return solve(fun, x0, jac, config, log=log, check_jacobian=check_jacobian)
+    robust = robust_mask(k)
+    return solve(fun, x0, jac, config, log=log, check_jacobian=check_jacobian, robust=robust)
 
 
 def blend(

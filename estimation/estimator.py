@@ -42,6 +42,9 @@ class EstimatorConfig:
     taxel_threshold: float = 0.01  # N
     contact_threshold: float = 0.05  # N
     window: int = 1  # steps solved jointly (default formulation); the state before is held
+    motion_beta: float = 1.0
+    """The default formulation's motion model: x^_t = x_t-1 + beta (x_t-1 - x_t-2) (1:
+    constant velocity, 0: the zero-motion prior)."""
     backend: str = "auto"
     """`torch` (the reference), `compiled` (`estimation.compiled`: the default formulation with
     a window of 1, float64, the same results to 1e-9, ~100x less overhead) or `auto` (compiled
@@ -62,6 +65,8 @@ class EstimatorConfig:
             raise EstimationError(f"window = {self.window} must be >= 1")
         if self.formulation == "paper" and self.window != 1:
             raise EstimationError("the paper formulation is solved one step at a time (window = 1)")
+        if not 0.0 <= self.motion_beta <= 1.0:
+            raise EstimationError(f"motion_beta = {self.motion_beta} must be in [0, 1]")
         if self.threads < 1:
             raise EstimationError(f"threads = {self.threads} must be >= 1")
         if self.backend not in BACKENDS:
@@ -113,9 +118,11 @@ class Estimator:
         self.sign = torch.ones(b, dtype=dtype)  # paper: orientation of the contact triangle
         # default formulation's window: per step inputs and solutions, oldest first
         self.win_a, self.win_n = z(b, k, 3, 3), z(b, k, 3, 3)
-        self.win_g, self.win_first = z(b, k, 3), z(b, k)
+        self.win_g, self.win_first, self.win_moving = z(b, k, 3), z(b, k), z(b, k)
         self.win_x = z(b, k, dflt.STATE)
         self.x_before = z(b, dflt.STATE)
+        self.x_before2 = z(b, dflt.STATE)  # the motion model's second state back
+        self.age = torch.zeros(b, dtype=torch.int64)  # steps since the episode's start
         self.paper_x = z(b, paper.STATE)
         self.last_result = None
         self.compiled = (
@@ -126,7 +133,7 @@ class Estimator:
         if self.compiled:  # numpy views of the state (shared memory, updated in place)
             names = ("contact_pos", "contact_force", "tip_force", "first", "axis_prior",
                      "x_before", "win_x", "win_a", "win_n", "win_g", "win_first", "axis",
-                     "tip")  # fmt: skip
+                     "tip", "x_before2", "age")  # fmt: skip
             self._np = {name: getattr(self, name).numpy() for name in names}
             self._sigmas = compiled.sigma_vector(config.sigmas_default)
 
@@ -150,9 +157,12 @@ class Estimator:
         self.first[ids] = True
         x = torch.cat([axis_prior, tip_prior.to(self.dtype)[:, :2]], dim=1)
         self.x_before[ids] = x
+        self.x_before2[ids] = x
+        self.age[ids] = 0
         self.win_x[ids] = x[:, None, :]
         self.win_g[ids] = 0.0
         self.win_first[ids] = 0.0
+        self.win_moving[ids] = 0.0
 
     def step(
         self,
@@ -307,10 +317,10 @@ class Estimator:
             ids, in_contact, position, force, direction, bad, f_np, has_f,
             st["contact_pos"], st["contact_force"], st["tip_force"], st["first"],
             st["axis_prior"], st["x_before"], st["win_x"], st["win_a"], st["win_n"],
-            st["win_g"], st["win_first"], st["axis"], st["tip"],
+            st["win_g"], st["win_first"], st["axis"], st["tip"], st["x_before2"], st["age"],
             self._sigmas, c.pen_radius, c.contact_offset, c.plane_height, c.pen_mass,
-            paper.GRAVITY, compiled.LOSSES[lm.loss], lm.loss_scale, lm.max_iter, lm.tol,
-            lm.lambda0, lm.up, lm.down, lm.lambda_max, lm.max_rejects,
+            paper.GRAVITY, c.motion_beta, compiled.LOSSES[lm.loss], lm.loss_scale, lm.max_iter,
+            lm.tol, lm.lambda0, lm.up, lm.down, lm.lambda_max, lm.max_rejects,
             out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
             out_held, out_x, out_cost, out_lam, out_lm_status,
         )  # fmt: skip
@@ -344,29 +354,39 @@ class Estimator:
         gf = g.to(self.dtype)
         x_int = dflt.blend(meas.position, prev_pos, g, s.int_position, s.int_consistency)
         f_int = dflt.blend(meas.force, prev_force, g, s.int_force, s.int_force_consistency)
-        a = x_int + (c.pen_radius - c.contact_offset) * meas.direction
+        # the contact line's point: the measured centroid itself (its depth is free)
+        p = torch.where(g[..., None], meas.position, torch.zeros_like(meas.position))
         # roll the window: the oldest step's solution becomes the held state before it
         win_x = self.win_x[ids]
         x_before = win_x[:, 0] if c.window > 1 else self.x_before[ids]
+        x_before2 = self.x_before[ids] if c.window > 1 else self.x_before2[ids]
         shift = lambda t, new: torch.cat([t[:, 1:], new[:, None]], dim=1)  # noqa: E731
-        win_a = shift(self.win_a[ids], a)
+        win_a = shift(self.win_a[ids], p)
         win_n = shift(self.win_n[ids], meas.direction)
         win_g = shift(self.win_g[ids], gf)
         win_first = shift(self.win_first[ids], first.to(self.dtype))
+        age = self.age[ids]
+        win_moving = shift(self.win_moving[ids], (age >= 2).to(self.dtype))
         win_x = shift(win_x, win_x[:, -1])  # warm start: the previous step's solution
         u_prior = self.axis_prior[ids]
         steps = [
             dflt.GeometryStep(
-                win_a[:, i], win_n[:, i], win_g[:, i], c.plane_height, win_first[:, i], u_prior
+                win_a[:, i], win_n[:, i], win_g[:, i], c.plane_height, win_first[:, i], u_prior,
+                win_moving[:, i], c.motion_beta,
             )
             for i in range(c.window)
-        ]
-        result = dflt.solve_window(win_x.flatten(1), x_before, steps, s, c.lm, check)
+        ]  # fmt: skip
+        result = dflt.solve_window(win_x.flatten(1), x_before, x_before2, steps, s, c.lm, check)
         held = ~g.any(-1)
         x = result.x.reshape(-1, c.window, dflt.STATE)
         x = torch.where(held[:, None, None], win_x, x)  # nothing to estimate from: hold
         self.win_a[ids], self.win_n[ids], self.win_g[ids] = win_a, win_n, win_g
-        self.win_first[ids], self.win_x[ids], self.x_before[ids] = win_first, x, x[:, -1]
+        self.win_first[ids], self.win_moving[ids], self.win_x[ids] = win_first, win_moving, x
+        if c.window > 1:  # the state before this window: two before the next one
+            self.x_before[ids] = x_before
+        else:
+            self.x_before2[ids], self.x_before[ids] = x_before, x[:, -1]
+        self.age[ids] = age + 1
         u = x[:, -1, :3] / x[:, -1, :3].norm(dim=-1, keepdim=True).clamp_min(1e-12)
         tip = torch.cat([x[:, -1, 3:5], torch.full_like(u[:, :1], c.plane_height)], dim=1)
         if f_meas is None:  # no wrist load: the paper's balance, what the taxels can see

@@ -9,8 +9,10 @@ iteratively reweighted least squares: each iteration solves
 
     (J^T W J + lambda_b diag(J^T W J)) dx = -J^T W r,     W = diag(rho'(r_i) / r_i)
 
-per element, accepts the step where the cost fell (lambda_b /= `down`) and rejects it
-otherwise (lambda_b *= `up`). Every element keeps its own damping and its own status:
+per element (rows outside the `robust` mask, where given, take the squared loss whatever the
+loss: a prior or a motion model is not where outliers come from), accepts the step where the
+cost fell (lambda_b /= `down`) and rejects it otherwise (lambda_b *= `up`). Every element
+keeps its own damping and its own status:
 
 - CONVERGED: the relative cost decrease or the step fell below `tol`;
 - MAX_ITER: `max_iter` iterations without converging;
@@ -80,8 +82,18 @@ class LMResult:
     jacobian_error: float | None = None
 
 
-def robust_cost(r: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
-    """sum_i rho(r_i) / 2 over the last axis, [B]."""
+def robust_cost(
+    r: torch.Tensor, loss: str, scale: float, robust: torch.Tensor | None = None
+) -> torch.Tensor:
+    """sum_i rho(r_i) / 2 over the last axis, [B]; rows outside `robust` [M] (bool) squared."""
+    if robust is not None and loss != "squared":
+        rho = torch.where(robust, 2.0 * robust_cost_terms(r, loss, scale), r * r)
+        return 0.5 * rho.sum(-1)
+    return robust_cost_terms(r, loss, scale).sum(-1)
+
+
+def robust_cost_terms(r: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
+    """rho(r_i) / 2 per residual, [B, M]."""
     if loss == "squared":
         rho = r * r
     elif loss == "huber":
@@ -89,11 +101,15 @@ def robust_cost(r: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
         rho = torch.where(a <= scale, r * r, 2 * scale * a - scale * scale)
     else:  # cauchy
         rho = scale * scale * torch.log1p((r / scale) ** 2)
-    return 0.5 * rho.sum(-1)
+    return 0.5 * rho
 
 
-def robust_weights(r: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
-    """IRLS weights rho'(r) / (2 r), [B, M] (1 for squared)."""
+def robust_weights(
+    r: torch.Tensor, loss: str, scale: float, robust: torch.Tensor | None = None
+) -> torch.Tensor:
+    """IRLS weights rho'(r) / (2 r), [B, M] (1 for squared, and outside `robust` [M])."""
+    if robust is not None and loss != "squared":
+        return torch.where(robust, robust_weights(r, loss, scale), torch.ones_like(r))
     if loss == "squared":
         return torch.ones_like(r)
     if loss == "huber":
@@ -146,8 +162,10 @@ def solve(
     *,
     log: bool = False,
     check_jacobian: bool = False,
+    robust: torch.Tensor | None = None,
 ) -> LMResult:
-    """Minimize the robust cost of `fun` from x0 [B, P] for every element of the batch."""
+    """Minimize the robust cost of `fun` from x0 [B, P] for every element of the batch;
+    `robust` [M] (bool): the rows that take the robust loss (None: all)."""
     c = LMConfig() if config is None else config
     jac = autodiff_jacobian(fun) if jac is None else jac
     x = x0.clone()
@@ -168,7 +186,7 @@ def solve(
     finite = torch.isfinite(r).all(-1) & torch.isfinite(x0).all(-1)
     status[~finite] = Status.NON_FINITE
     r = torch.where(finite[:, None], r, torch.zeros_like(r))
-    cost = robust_cost(r, c.loss, c.loss_scale)
+    cost = robust_cost(r, c.loss, c.loss_scale, robust)
     for it in range(c.max_iter):
         active = status == Status.RUNNING
         if not bool(active.any()):
@@ -179,7 +197,7 @@ def solve(
         status[bad] = Status.NON_FINITE
         active = active & good
         j = torch.where(active[:, None, None], j, torch.zeros_like(j))
-        w = robust_weights(r, c.loss, c.loss_scale)
+        w = robust_weights(r, c.loss, c.loss_scale, robust)
         jtw = j.transpose(1, 2) * w[:, None, :]
         h = jtw @ j  # [B, P, P]
         g = (jtw @ r[..., None])[..., 0]  # [B, P]
@@ -191,7 +209,7 @@ def solve(
         r_new = fun(x_new)
         ok_new = torch.isfinite(r_new).all(-1)
         r_new = torch.where(ok_new[:, None], r_new, r)
-        cost_new = torch.where(ok_new, robust_cost(r_new, c.loss, c.loss_scale), cost)
+        cost_new = torch.where(ok_new, robust_cost(r_new, c.loss, c.loss_scale, robust), cost)
         accept = active & ok_new & (cost_new < cost)
         iters += active.to(torch.int64)
         rel_decrease = (cost - cost_new) / cost.clamp_min(1e-300)

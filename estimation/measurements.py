@@ -43,3 +43,27 @@ def contact_measurement(
     norm = force.norm(dim=-1, keepdim=True)
     direction = torch.where(norm > 0, force / norm.clamp_min(1e-12), torch.zeros_like(force))
     return ContactMeasurement(in_contact, position, force, direction)
+
+
+def reject_spikes(
+    taxel_force: torch.Tensor, rows: int, cols: int, ratio: float, floor: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The taxel-level spike test, before the features: taxel forces [..., rows * cols] (N, in
+    the array's row-major order) with every taxel that reads more than `ratio` times the
+    largest of its (up to 8) grid neighbours plus `floor` N set to zero, and the mask of those
+    [..., rows * cols]. A pad's pressure is smooth over a footprint several taxels wide (the
+    peak's neighbours read within ~2x of it), so a taxel far above all its neighbours is a
+    spurious reading (a spike inside or outside the footprint), not a contact."""
+    shape = taxel_force.shape
+    f = taxel_force.reshape(-1, rows, cols)
+    pad = torch.nn.functional.pad(f[:, None], (1, 1, 1, 1))[:, 0]
+    neighbours = torch.stack(
+        [
+            pad[:, 1 + dr : 1 + dr + rows, 1 + dc : 1 + dc + cols]
+            for dr in (-1, 0, 1)
+            for dc in (-1, 0, 1)
+            if dr or dc
+        ]
+    ).amax(0)
+    spike = f > ratio * neighbours + floor
+    return torch.where(spike, 0.0, f).reshape(shape), spike.reshape(shape)

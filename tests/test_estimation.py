@@ -69,25 +69,33 @@ def _geometry(b: int = 4, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(b, 5, generator=g, dtype=D)
     x_prev = torch.randn(b, 5, generator=g, dtype=D)
+    x_prev2 = torch.randn(b, 5, generator=g, dtype=D)
     step = dflt.GeometryStep(
-        a=0.01 * torch.randn(b, 3, 3, generator=g, dtype=D),
+        p=0.01 * torch.randn(b, 3, 3, generator=g, dtype=D),
         n=torch.randn(b, 3, 3, generator=g, dtype=D),
         g=torch.tensor([[1.0, 0.0, 1.0]] * b, dtype=D),
         h=0.001,
         first=torch.tensor([1.0, 0.0] * (b // 2), dtype=D),
         u_prior=torch.randn(b, 3, generator=g, dtype=D),
+        moving=torch.tensor([0.0, 1.0, 1.0, 1.0][:b], dtype=D),
+        beta=0.8,
     )
-    return x, x_prev, step
+    return x, x_prev, x_prev2, step
 
 
 def test_default_factor_jacobians_match_finite_differences():
-    x, x_prev, step = _geometry()
+    x, x_prev, x_prev2, step = _geometry()
     s = dflt.DefaultSigmas()
-    fun = lambda z: dflt.geometry_residual(z, x_prev, step, s)  # noqa: E731
-    assert jacobian_error(fun, lambda z: dflt.geometry_jacobian(z, x_prev, step, s)[0], x) < 1e-6
-    fun_prev = lambda z: dflt.geometry_residual(x, z, step, s)  # noqa: E731
-    jac_prev = lambda z: dflt.geometry_jacobian(x, z, step, s)[1]  # noqa: E731
-    assert jacobian_error(fun_prev, jac_prev, x_prev) < 1e-6
+    args = [x, x_prev, x_prev2]
+    for k in range(3):  # d / d x, d x_prev, d x_prev2
+
+        def fun(z, k=k):
+            return dflt.geometry_residual(*(args[:k] + [z] + args[k + 1 :]), step, s)
+
+        def jac(z, k=k):
+            return dflt.geometry_jacobian(*(args[:k] + [z] + args[k + 1 :]), step, s)[k]
+
+        assert jacobian_error(fun, jac, args[k]) < 1e-6
 
 
 def test_paper_factor_jacobians_match_finite_differences():
@@ -242,9 +250,11 @@ def _sequence(b: int, steps: int):
 def test_the_compiled_backend_equals_the_torch_reference(loss, with_force):
     b = PARALLEL_MIN_ENVS + 6  # two threads split the full steps
     lm = LMConfig(max_iter=4, loss=loss, loss_scale=3.0, tol=1e-8)
+    beta = {"cauchy": 1.0, "huber": 0.7, "squared": 0.0}[loss]  # the motion model's gain
     est = {}
     for backend, threads in (("torch", 1), ("compiled", 1), ("compiled", 2)):
-        e = Estimator(EstimatorConfig(backend=backend, threads=threads, lm=lm), b)
+        cfg = EstimatorConfig(backend=backend, threads=threads, lm=lm, motion_beta=beta)
+        e = Estimator(cfg, b)
         e.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]] * b, dtype=D), torch.zeros(b, 3))
         assert e.compiled == (backend == "compiled")
         est[(backend, threads)] = e

@@ -194,36 +194,32 @@ def bench_env(
 
 def _scipy_geometry_problem(a: np.ndarray, n: np.ndarray, x_prev: np.ndarray, s) -> tuple:
     """The default formulation's per-step geometric problem for one environment in numpy (the
-    peer's own implementation of the same residuals and Jacobian)."""
+    peer's own implementation of the same residuals and Jacobian; a: the contact centroids,
+    x_prev the motion model's prediction)."""
 
     def fun(x: np.ndarray) -> np.ndarray:
         u, tip = x[:3], np.array([x[3], x[4], 0.0])
-        v = a - tip
-        e = v - np.outer(v @ u, u)
+        w = np.cross(u, n)
         return np.concatenate(
             [
                 (n @ u) / s.axis_normal,
-                e.ravel() / s.axis_line,
+                ((a - tip) * w).sum(-1) / s.contact_line,
                 [(u @ u - 1.0) / s.unit_axis],
-                (u - x_prev[:3]) / s.axis_smooth,
-                (x[3:5] - x_prev[3:5]) / s.tip_smooth,
+                (u - x_prev[:3]) / s.axis_motion,
+                (x[3:5] - x_prev[3:5]) / s.tip_motion,
             ]
         )
 
     def jac(x: np.ndarray) -> np.ndarray:
         u, tip = x[:3], np.array([x[3], x[4], 0.0])
         v = a - tip
-        j = np.zeros((18, 5))
+        j = np.zeros((12, 5))
         j[0:3, 0:3] = n / s.axis_normal
-        eye = np.eye(3)
-        for i in range(3):
-            de_du = -(v[i] @ u) * eye - np.outer(u, v[i])
-            de_dt = -(eye - np.outer(u, u))
-            j[3 + 3 * i : 6 + 3 * i, 0:3] = de_du / s.axis_line
-            j[3 + 3 * i : 6 + 3 * i, 3:5] = de_dt[:, :2] / s.axis_line
-        j[12, 0:3] = 2 * u / s.unit_axis
-        j[13:16, 0:3] = eye / s.axis_smooth
-        j[16:18, 3:5] = np.eye(2) / s.tip_smooth
+        j[3:6, 0:3] = np.cross(n, v) / s.contact_line
+        j[3:6, 3:5] = -np.cross(u, n)[:, :2] / s.contact_line
+        j[6, 0:3] = 2 * u / s.unit_axis
+        j[7:10, 0:3] = np.eye(3) / s.axis_motion
+        j[10:12, 3:5] = np.eye(2) / s.tip_motion
         return j
 
     return fun, jac

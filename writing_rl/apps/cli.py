@@ -436,12 +436,17 @@ def _parser_estimate(sub) -> None:
     estimate.add_argument("--json", default=None, help="write the report here")
     estimate.add_argument("--plot", default=None, help="a Fig. 6-style PNG")
     estimate.add_argument("--params", default=None)
-    estimate.add_argument("--steps", type=int, default=200, help="policy steps per episode")
+    estimate.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="policy steps per episode (default: 200 scripted, the whole stroke on the policy)",
+    )
     estimate.add_argument(
         "--scenarios",
         nargs="+",
         default=None,
-        help="nominal contact_loss spikes randomized (default: all)",
+        help="nominal contact_loss spikes randomized on_policy on_policy_randomized (default: all)",
     )
     estimate.add_argument("--quiet", action="store_true", help="no progress bar")
     estimate.set_defaults(func=_estimate)

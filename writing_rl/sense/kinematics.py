@@ -11,10 +11,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from estimation.measurements import reject_spikes
 from kinematics import FusedHandFK, build_chain
 from writing_rl.sim.model import FINGERS, make_spec
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
 from writing_rl.sim.tactile import contact_features
+
+SPIKE_RATIO = 3.0  # a taxel above 3x its largest neighbour ...
+SPIKE_FLOOR = 0.1  # ... plus 0.1 N is a spike (a contact's peak taxel is within ~2x of its)
 
 
 class HandKinematics:
@@ -47,7 +51,9 @@ class HandKinematics:
         angles [n, 8] and the wrist's stage positions [n, 3]: in contact [n, 3], pressure-
         weighted contact positions [n, 3, 3] (m, zeros where none) and forces [n, 3, 3] (N).
         The reduction is linear in the taxel frames: it runs in each fingertip's link frame
-        (the layout), and kinematics moves the three results to the world."""
+        (the layout), and kinematics moves the three results to the world. Taxel spikes are
+        rejected first (`estimation.measurements.reject_spikes`, `SPIKE_RATIO`, `SPIKE_FLOOR`)."""
+        measured_taxels = self.reject_spikes(measured_taxels, tactile)
         in_contact, pos_link, force_link = contact_features(
             measured_taxels, self.layout_pos, self.layout_normal, tactile
         )
@@ -55,6 +61,18 @@ class HandKinematics:
         pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
         force = (link_rot @ force_link[..., None])[..., 0]
         return in_contact, np.where(in_contact[..., None], pos, 0.0), force
+
+    @staticmethod
+    def reject_spikes(measured_taxels: np.ndarray, tactile) -> np.ndarray:
+        """Measured taxel forces [n, 3, T] (N) with the spikes (`reject_spikes`) zeroed."""
+        clean, _ = reject_spikes(
+            torch.from_numpy(np.asarray(measured_taxels, dtype=np.float64)),
+            tactile.rows,
+            tactile.cols,
+            SPIKE_RATIO,
+            SPIKE_FLOOR,
+        )
+        return clean.numpy()
 
     def taxels(self, q: np.ndarray, wrist_q: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """World taxel positions and normals [n, 3, T, 3] from joint angles [n, 8] and the
