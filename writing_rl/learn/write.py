@@ -179,7 +179,7 @@ def glyph_metrics(run: dict) -> dict:
 
 def plot_text(run: dict, path, title: str | None = None) -> None:
     """The line as written: targets in red, the pen tip's path in blue (pen-down steps), at
-    a scale a person reads (about 1 cm of figure per glyph height), recognition marked."""
+    a scale a person reads (2 cm of figure per glyph height), recognition marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,7 +188,7 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
     metrics = glyph_metrics(run)
     pts = np.concatenate([p + g.centre for g in run["glyphs"] for p in g.stroke.paths]) * 1000
     lo, hi = pts.min(axis=0) - run["size_mm"] * 0.6, pts.max(axis=0) + run["size_mm"] * 0.6
-    inch_per_mm = 0.5 / run["size_mm"]  # a glyph is half an inch tall on the figure
+    inch_per_mm = 0.8 / run["size_mm"]  # a glyph is 2 cm tall on the figure
     w, h = (hi - lo) * inch_per_mm
     fig, ax = plt.subplots(figsize=(max(4.0, w), max(2.0, h + 0.6)))
     for k, glyph in enumerate(run["glyphs"]):
@@ -214,7 +214,7 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
     ax.set_title(
         title
         or f'"{run["text"]}" at {run["size_mm"]:g} mm: {metrics["recognized_fraction"]:.0%} '
-        f"of glyphs recognized, RMSE {100 * metrics['rmse_share_mean']:.0f}% of the height "
+        f"of glyphs recognized,\nRMSE {100 * metrics['rmse_share_mean']:.0f}% of the height "
         "(target red, tip blue)",
         fontsize=9,
     )
