@@ -383,7 +383,8 @@ def evaluate(
 
 
 def plot(runs: dict, path, scenario: str = "nominal", stroke: int = 0) -> None:
-    """A Fig. 6-style figure: estimates against ground truth over time for one episode."""
+    """A Fig. 6-style figure: estimates against ground truth over time for one episode, and
+    below it every scenario's median axis and tip errors by true tilt and by pen speed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -392,7 +393,7 @@ def plot(runs: dict, path, scenario: str = "nominal", stroke: int = 0) -> None:
     run = runs[scenario]
     t, est = run["truth"], run["estimates"]
     time = np.arange(t["tip"].shape[1]) * run["dt"]
-    fig, axes = plt.subplots(2, 2, figsize=(11, 6.5))
+    fig, axes = plt.subplots(3, 2, figsize=(11, 9.5))
     panels = [
         ("tip x / mm", lambda d: 1000 * d["tip"][stroke, :, 0]),
         ("tip y / mm", lambda d: 1000 * d["tip"][stroke, :, 1]),
@@ -403,7 +404,7 @@ def plot(runs: dict, path, scenario: str = "nominal", stroke: int = 0) -> None:
         ),
     ]
     colors = {"default": "tab:blue", "paper": "tab:orange"}
-    for ax, (label, get) in zip(axes.flat, panels, strict=True):
+    for ax, (label, get) in zip(axes.flat[:4], panels, strict=True):
         ax.plot(time, get(t), color="k", lw=1.5, label="ground truth")
         for f, e in est.items():
             ax.plot(time, get(e), color=colors.get(f), lw=1.0, label=f)
@@ -413,6 +414,21 @@ def plot(runs: dict, path, scenario: str = "nominal", stroke: int = 0) -> None:
         ax.set_ylabel(label)
         ax.set_xlabel("t / s")
     axes[0, 0].legend(fontsize=8)
+    styles = {"default": "-", "paper": ":"}
+    for ax, key, xlabel in (
+        (axes[2, 0], "by_tilt", "true tilt bin / deg"),
+        (axes[2, 1], "by_speed", "true tip speed bin / mm per step"),
+    ):
+        for name, r in runs.items():
+            for f in r["estimates"]:
+                bins = binned(r, f)[key]
+                labels = list(bins)
+                med = [bins[b]["axis_deg"]["median"] for b in labels]
+                ax.plot(labels, med, styles.get(f, "-"), marker="o", ms=3, label=f"{name} {f}")
+        ax.set_yscale("log")
+        ax.set_ylabel("median axis error / deg")
+        ax.set_xlabel(xlabel)
+    axes[2, 0].legend(fontsize=6, ncol=2)
     fig.suptitle(f"estimator vs ground truth: {run['strokes'][stroke]}, {scenario}")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
