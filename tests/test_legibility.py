@@ -93,3 +93,11 @@ def test_training_logs_the_writing_picture_and_legibility(tmp_path):
         assert tag in scalars, tag
     recognized = acc.Scalars("legibility/digits_recognized")[0].value
     assert 0 <= recognized <= 10
+
+
+def test_a_seven_without_its_bar_is_not_a_seven():
+    # nearer to the "7" than to any other digit, but a reader sees a slash
+    pts, paths = _drawn("7")
+    diagonal = pts[pts[:, 1] < pts[:, 1].max() - 1e-4]
+    check = legibility("7", diagonal, pts[: len(diagonal)], paths)
+    assert check.distance > 0.08 and not check.recognized

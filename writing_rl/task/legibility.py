@@ -12,8 +12,12 @@ target paths (m, the same frame):
   width), and compared by the symmetric chamfer distance between the point sets (the mean
   distance from each drawn point to the nearest point of the candidate, and from each point of
   the candidate, resampled every 1% of its size, to the nearest drawn point; the two averaged).
-  The drawing is recognized when its own glyph is the nearest candidate; `margin` is the
-  nearest other candidate's distance over its own (> 1: recognized). Candidates are the digits
+  The drawing is recognized when its own glyph is the nearest candidate and is nearer than
+  `MAX_DISTANCE` (8% of the glyph's size: a reader also refuses a scrawl that is merely less
+  unlike a "7" than anything else; measured: a "7" missing its bar sits at 0.11 from the "7",
+  a 15 mm "1" tracked with 0.3 mm of jitter at 0.03, and the font's own "8" at 0.06 from its
+  "9", which is why the nearest glyph decides first); `margin` is the
+  nearest other candidate's distance over its own (> 1: its own glyph is the nearest). Candidates are the digits
   0-9 for a digit and the digits and letters for a character of text, in the same font. Scale
   invariance is what a reader allows: a "0" drawn half size is still a "0". An empty or
   nearly empty drawing (under 5% of the glyph's size across) is never recognized.
@@ -38,6 +42,8 @@ TEXT_CANDIDATES = DIGITS + LETTERS
 """Candidate glyphs for a character of text: what a reader might take it for."""
 _RESAMPLE = 0.01  # candidate resampling step, as a share of its unit size
 _MIN_EXTENT = 0.05  # a drawing smaller than this share of the glyph's size is not a glyph
+MAX_DISTANCE = 0.08
+"""The largest chamfer distance (share of the glyph's size) a recognized drawing may have."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +55,8 @@ class Legibility:
     rmse_share: float  # tracking RMSE / height
     recognized: bool
     read_as: str  # the nearest candidate glyph
-    margin: float  # nearest other candidate's distance / own distance (> 1: recognized)
+    margin: float  # nearest other candidate's distance / own distance (> 1: nearest)
+    distance: float  # chamfer distance to its own glyph, share of the glyph's size
 
     def as_dict(self) -> dict:
         return {
@@ -58,6 +65,7 @@ class Legibility:
             "recognized": self.recognized,
             "read_as": self.read_as,
             "recognition_margin": self.margin,
+            "recognition_distance": self.distance,
         }
 
 
@@ -126,10 +134,10 @@ def legibility(
         height = float(np.ptp(allpts, axis=0).max())
     nan = float("nan")
     if len(drawn) < 2:
-        return Legibility(glyph, height * 1000, nan, False, "", 0.0)
+        return Legibility(glyph, height * 1000, nan, False, "", 0.0, nan)
     rmse = float(np.sqrt(((drawn - target_now) ** 2).sum(axis=1).mean()))
     if float(np.ptp(drawn, axis=0).max()) < _MIN_EXTENT * height:
-        return Legibility(glyph, height * 1000, rmse / height, False, "", 0.0)
+        return Legibility(glyph, height * 1000, rmse / height, False, "", 0.0, nan)
     read_as, dist = read_glyph(drawn, candidates)
     own = dist[glyph]
     other = min(d for c, d in dist.items() if c != glyph)
@@ -137,7 +145,8 @@ def legibility(
         glyph,
         height * 1000,
         rmse / height,
-        read_as == glyph,
-        read_as,
+        read_as == glyph and own <= MAX_DISTANCE,
+        read_as if own <= MAX_DISTANCE or read_as != glyph else "",
         float(other / max(own, 1e-12)),
+        own,
     )
