@@ -203,7 +203,18 @@ def _add_finger(
 
 def make_spec(params: SimParams) -> mujoco.MjSpec:
     """The model as an `MjSpec`, from validated parameters (see the module docstring)."""
-    hand, pen, physics, tactile = params.hand, params.pen, params.physics, params.tactile
+    spec = _new_spec(params.physics)
+    _add_taxel_meshes(spec, params)
+    world = _add_paper(spec, params)
+    _add_wrist_and_hand(spec, world, params)
+    _add_pen(spec, world, params)
+    _add_actuators(spec, params)
+    _add_sensors(spec)
+    return spec
+
+
+def _new_spec(physics) -> mujoco.MjSpec:
+    """An empty spec with the solver options (implicitfast, elliptic cones)."""
     spec = mujoco.MjSpec()
     spec.modelname = "inhand_writing"
     opt = spec.option
@@ -213,7 +224,12 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
     opt.impratio = physics.impratio
     opt.iterations = physics.iterations
     spec.compiler.degree = False
+    return spec
 
+
+def _add_taxel_meshes(spec: mujoco.MjSpec, params: SimParams) -> None:
+    """Each fingertip's 8 x 16 taxel shell: MuJoCo's builtin wedge mesh (128 vertices)."""
+    hand, tactile = params.hand, params.tactile
     for name in FINGERS:
         mesh = spec.add_mesh(name=f"{name}_taxel_mesh")
         mesh.make_wedge(
@@ -223,6 +239,10 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
         )
         mesh.scale = [hand.pad_radius + tactile.shell_offset] * 3
 
+
+def _add_paper(spec: mujoco.MjSpec, params: SimParams):
+    """The paper, the plane z = 0, and a light; returns the world body."""
+    pen, physics = params.pen, params.physics
     world = spec.worldbody
     world.add_geom(
         name="paper",
@@ -237,6 +257,12 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
     )
     world.add_light(pos=[0, 0, 1.0], dir=[0, 0, -1])
 
+    return world
+
+
+def _add_wrist_and_hand(spec: mujoco.MjSpec, world, params: SimParams) -> None:
+    """The arm's Cartesian wrist stage (x, y, z slides) carrying the palm and three fingers."""
+    hand, pen = params.hand, params.pen
     grasp = grasp_pose(hand, pen)
     z_palm = palm_height(params, params.wrist.start_clearance)
     # one body per slide axis (pytorch-kinematics wants the hand body as its root, below them)
@@ -269,6 +295,11 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
     for name in FINGERS:
         _add_finger(spec, palm, name, params, grasp)
 
+
+def _add_pen(spec: mujoco.MjSpec, world, params: SimParams) -> None:
+    """The free pen (tip capsule, barrel cylinder, a uniform rod's inertia) and the weld that
+    holds it while the scripted grasp closes."""
+    pen, physics = params.pen, params.physics
     pen_body = world.add_body(name="pen", pos=[0, 0, params.wrist.start_clearance])
     pen_body.add_freejoint(name="pen_free")
     pen_body.explicitinertial = True
@@ -313,6 +344,11 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
         solref=[2 * physics.timestep, 1.0],  # stiff: a 12 g pen must not sag onto the paper
     )
 
+
+def _add_actuators(spec: mujoco.MjSpec, params: SimParams) -> None:
+    """Position servos on the eight finger joints (Kp, Kd, friction, torque limit) and the
+    wrist's three stiff stage servos."""
+    hand = params.hand
     for joint, kp, kd in zip(FINGER_JOINTS, hand.kp, hand.kd, strict=True):
         spec.joint(joint).damping = [kd + hand.joint_viscous, 0.0, 0.0]
         spec.joint(joint).armature = hand.armature
@@ -329,6 +365,9 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
         act = spec.add_actuator(name=joint, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=params.wrist.servo_kp)
 
+
+def _add_sensors(spec: mujoco.MjSpec) -> None:
+    """Each fingertip's tactile array and pad-pen contact sensor; the tip-paper contact."""
     for name in FINGERS:
         spec.add_sensor(
             name=f"{name}_tactile",
@@ -356,7 +395,6 @@ def make_spec(params: SimParams) -> mujoco.MjSpec:
         refname="pen",
         intprm=[_FOUND_FORCE, 2, CONTACT_SLOTS],
     )
-    return spec
 
 
 _PAD_CONDIM = 6
