@@ -27,6 +27,7 @@ def exported(tmp_path_factory) -> tuple[Path, Path]:
     cfg = make_config(**{**TINY_TRAIN, "total_frames": 64})
     trainer = Trainer.create(cfg, SimParams(), root / "run")
     trainer.train(progress=False)
+    trainer.close()
     ckpt = sorted((root / "run" / "checkpoints").iterdir())[-1]
     export(ckpt, root / "export")
     return ckpt, root / "export"

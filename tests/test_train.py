@@ -32,6 +32,7 @@ def tiny_run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("train") / "run"
     trainer = Trainer.create(make_config(total_frames=128, **TINY_TRAIN), SimParams(), run)
     trainer.train(progress=False)
+    trainer.close()  # the run folder's lock: later tests resume it
     assert trainer.frames == 128 and trainer.iteration == 2
     return run
 

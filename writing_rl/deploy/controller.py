@@ -12,7 +12,10 @@ returns them with the wrist's vertical command, which its compliant controller u
 estimated f_ext (`wrist_command`, 250 Hz, between policy steps).
 
 State (estimator window, wrist mode and transition, previous action, grasp reference) is
-explicit and `reset` starts an episode.
+explicit and `reset` starts an episode. Every input is checked before any state changes
+(`check_input`: its shape, and finite values, named with the count of bad entries): a refused
+frame raises `InhandError` and leaves the estimator, the wrist and the previous action as
+they were.
 """
 
 from __future__ import annotations
@@ -30,9 +33,35 @@ from writing_rl.sim.model import ModelIndex, make_model
 from writing_rl.sim.params import load_params
 from writing_rl.sim.tactile import curve_force
 from writing_rl.sim.wrist import CompliantWrist
-from writing_rl.task.writing_task import NUM_ACTIONS, assemble_observation, estimator_formulation
+from writing_rl.task.writing_task import (
+    NUM_ACTIONS,
+    OBS_DIM,
+    assemble_observation,
+    estimator_formulation,
+)
 
 FLEXION = [0, 1, 3, 4, 6, 7]  # in the eight finger joints
+
+
+def check_input(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """`value` as a float array of `shape` (a scalar for ()), or `InhandError` naming `name`:
+    not numeric, the wrong size, or any NaN or infinite entry."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InhandError(f"controller input {name}: expected numbers, got {value!r}") from None
+    size = int(np.prod(shape))
+    if a.size != size:
+        raise InhandError(
+            f"controller input {name}: expected {size} values {shape}, got shape {a.shape}"
+        )
+    bad = ~np.isfinite(a)
+    if bad.any():
+        raise InhandError(
+            f"controller input {name}: {int(bad.sum())} NaN or infinite of {a.size}; "
+            "frame refused, state unchanged"
+        )
+    return a.reshape(shape)
 
 
 @dataclass
@@ -88,10 +117,18 @@ class Controller:
     ) -> None:
         """Start an episode from the grasp's joint targets [8], the stroke origin [3] (m) and
         the start axis [3]; `wrist_state` (CompliantWrist.state) continues a descended wrist."""
-        self.q_grasp = np.asarray(q_grasp, dtype=float).copy()
+        q_grasp = check_input("q_grasp", q_grasp, (8,))
+        origin = check_input("origin", origin, (3,))
+        axis0 = check_input("axis0", axis0, (3,))
+        if wrist_state is not None:
+            wrist_state = {
+                k: check_input(f"wrist_state[{k!r}]", v, np.shape(v))
+                for k, v in wrist_state.items()
+            }
+        self.q_grasp = q_grasp.copy()
         self.q_target = self.q_grasp.copy()
-        self.origin = np.asarray(origin, dtype=float).reshape(1, 3)
-        self.axis0 = np.asarray(axis0, dtype=float).reshape(1, 3)
+        self.origin = origin.reshape(1, 3)
+        self.axis0 = axis0.reshape(1, 3)
         self.prev_action = np.zeros((1, NUM_ACTIONS))
         self.source.reset_to_grasp(np.arange(1), self.params.wrist.f_desired)
         if wrist_state is not None:
@@ -114,13 +151,21 @@ class Controller:
         target: np.ndarray,
         voltages: bool = False,
     ) -> np.ndarray:
-        """The observation [1, 49] for one frame (and the estimator's update)."""
+        """The observation [1, 49] for one frame (and the estimator's update); a frame with a
+        non-finite or ill-shaped input is refused before anything changes."""
         t = self.params.tactile
-        frame = np.asarray(taxels, dtype=float).reshape(1, 3, -1)
+        frame = check_input("taxels", taxels, (1, 3, t.rows * t.cols))
+        q = check_input("q", q, (1, 8))
+        wrist_q = check_input("wrist_q", wrist_q, (1, 3))
+        zdot = float(check_input("zdot", zdot, ()))
+        target = check_input("target", target, (5,))
         if voltages:
             frame = np.where(frame > 0, curve_force(frame, t.curve_a, t.curve_b, t.curve_c), 0.0)
-        q = np.asarray(q, dtype=float).reshape(1, 8)
-        wrist_q = np.asarray(wrist_q, dtype=float).reshape(1, 3)
+            if not np.isfinite(frame).all():  # a voltage at or past the curve's pole
+                raise InhandError(
+                    "controller input taxels: a voltage at or beyond the calibrated curve's "
+                    "pole (force not finite); frame refused, state unchanged"
+                )
         f_meas = float(self.wrist.air_load[0]) - self.wrist_load(float(wrist_q[0, 2]), zdot)
         est = self.source.estimate_from(
             frame, q, wrist_q, np.array([f_meas]), np.arange(1), self.params
@@ -139,13 +184,16 @@ class Controller:
             q,
             self.q_lo,
             self.q_hi,
-            np.asarray(target, float)[None],
+            target[None],
             self.prev_action,
         )
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         """The policy's mean action [6] and the new finger targets [8]."""
-        action = self.runner(observation.astype(np.float32))[0].astype(float)
+        obs = check_input("observation", observation, (1, OBS_DIM))
+        action = self.runner(obs.astype(np.float32))[0].astype(float)
+        if not np.isfinite(action).all():
+            raise InhandError("the policy's action is not finite; refused, state unchanged")
         flex = self.q_grasp[FLEXION]
         base = flex if self.mode == "offset" else self.q_target[FLEXION]
         step = self.scale * action
@@ -165,6 +213,8 @@ class Controller:
 
     def wrist_command(self, z: float, zdot: float) -> float:
         """One 250 Hz cycle of the compliant wrist on the latest f_ext estimate."""
+        z = float(check_input("z", z, ()))
+        zdot = float(check_input("zdot", zdot, ()))
         return float(self.wrist.update(np.array([z]), np.array([zdot]), np.array([self.f_ext]))[0])
 
 

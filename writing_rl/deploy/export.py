@@ -4,8 +4,16 @@ The exported module maps the observation [B, 49] (layout in the manifest) to the
 [B, 6] in [-1, 1]: the training run's observation normalization, the MLP, tanh (the TanhNormal's
 deterministic action) and a final clip. What the action means (offset or delta mode, its scale
 in rad) is in the manifest, with the simulator parameters (or calibration) the policy was
-trained on, as a file beside it and its SHA-256. `PolicyRunner` runs any backend and rejects
-non-finite observations before inference, naming the offending entries.
+trained on, as a file beside it. `PolicyRunner` runs any backend and rejects non-finite
+observations before inference, naming the offending entries.
+
+Integrity: the manifest's `files` lists every file the controller reads (`REQUIRED_FILES`:
+the ONNX and TorchScript models and the parameter file) with its SHA-256, and the exported
+checkpoint's SHA-256 for the eager backend (`checkpoint_sha256`); `read_manifest` refuses a
+manifest that is not JSON, lacks a key, or lists fewer files, and `PolicyRunner` checks every
+listed file (and the checkpoint, for eager) before loading anything. The checkpoint itself is
+read tensors-only (`writing_rl.learn.safe_load`): corrupt, tampered or non-finite weights are
+refused at export.
 """
 
 from __future__ import annotations
@@ -19,10 +27,13 @@ import torch
 from torch import nn
 
 from writing_rl.errors import InhandError
-from writing_rl.sim.params import params_to_dict
+from writing_rl.sim.params import params_to_dict, read_json_file
 from writing_rl.task.writing_task import OBS_DIM, observation_slices
 
 BACKENDS = ("eager", "torchscript", "onnx")
+MANIFEST_FORMAT = "inhand-policy-export"
+REQUIRED_FILES = ("policy.onnx", "policy.ts", "params.json")
+"""The files of an export the controller reads; each is in the manifest's `files`."""
 
 
 class MeanPolicy(nn.Module):
@@ -40,7 +51,67 @@ class MeanPolicy(nn.Module):
 
 
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_file(path: Path, digest: str, what: str) -> None:
+    """`path` exists and has SHA-256 `digest`, else `InhandError` naming it."""
+    if not path.is_file():
+        raise InhandError(f"{path}: {what} is missing")
+    try:
+        ok = _sha256(path) == digest
+    except OSError as e:
+        raise InhandError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    if not ok:
+        raise InhandError(f"{path}: does not match the manifest's SHA-256 (tampered or corrupt)")
+
+
+def read_manifest(folder: str | Path) -> dict:
+    """An export's `manifest.json`, its structure checked (not yet its files' digests)."""
+    folder = Path(folder)
+    path = folder / "manifest.json"
+    if not path.exists():
+        raise InhandError(f"{folder} is not a policy export (no manifest.json)")
+    m = read_json_file(path, "export manifest")
+
+    def bad(key: str, expected: str) -> None:
+        raise InhandError(f"{path}: key {key!r}: expected {expected}")
+
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
+        bad("format", repr(MANIFEST_FORMAT))
+    files = m.get("files")
+    if not isinstance(files, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in files.items()
+    ):
+        bad("files", "an object of file name -> SHA-256")
+    missing = [f for f in (*REQUIRED_FILES, m.get("params_file")) if f not in files]
+    if missing:
+        bad("files", f"every file the controller reads, {list(REQUIRED_FILES)} (lacks {missing})")
+    for name in files:
+        if Path(name).name != name or name in ("", ".", ".."):
+            bad("files", f"plain file names in the export folder, not {name!r}")
+    obs, act = m.get("observation"), m.get("action")
+    if not isinstance(obs, dict) or not isinstance(obs.get("layout"), dict):
+        bad("observation", "an object with the layout")
+    if not all(
+        isinstance(v, list) and len(v) == 2 and all(isinstance(i, int) for i in v)
+        for v in obs["layout"].values()
+    ):
+        bad("observation.layout", "name -> [start, stop]")
+    if not isinstance(act, dict) or act.get("mode") not in ("offset", "delta"):
+        bad("action", "an object with mode offset or delta")
+    for key in ("scale_rad", "max_offset_rad"):
+        v = act.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+            bad(f"action.{key}", "a finite number >= 0")
+    for key in ("checkpoint", "checkpoint_sha256", "params_file"):
+        if not isinstance(m.get(key), str):
+            bad(key, "a string")
+    return m
 
 
 def export(checkpoint: str | Path, out: str | Path) -> dict:
@@ -73,9 +144,10 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
     (out / "params.json").write_text(json.dumps(params_to_dict(params), indent=2))
     task = config.task()
     manifest = {
-        "format": "inhand-policy-export",
+        "format": MANIFEST_FORMAT,
         "version": 1,
         "checkpoint": str(checkpoint),
+        "checkpoint_sha256": _sha256(Path(checkpoint)),
         "observation": {
             "dim": OBS_DIM,
             "dtype": "float32",
@@ -92,7 +164,7 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
         "pose_source": task.pose_source,
         "params_file": "params.json",
         "params_sha256": _sha256(out / "params.json"),
-        "files": {name: _sha256(out / name) for name in ("policy.onnx", "policy.ts")},
+        "files": {name: _sha256(out / name) for name in REQUIRED_FILES},
         "versions": {
             "torch": torch.__version__,
             "onnx": onnx.__version__,
@@ -115,10 +187,7 @@ class PolicyRunner:
         folder = Path(folder)
         if backend not in BACKENDS:
             raise InhandError(f"backend {backend!r}: expected one of {BACKENDS}")
-        path = folder / "manifest.json"
-        if not path.exists():
-            raise InhandError(f"{folder} is not a policy export (no manifest.json)")
-        self.manifest = json.loads(path.read_text())
+        self.manifest = read_manifest(folder)
         layout = {k: tuple(v) for k, v in self.manifest["observation"]["layout"].items()}
         expected = {k: (s.start, s.stop) for k, s in observation_slices().items()}
         if layout != expected:
@@ -127,11 +196,10 @@ class PolicyRunner:
                 f"match this code's {expected}"
             )
         for name, digest in self.manifest["files"].items():
-            if _sha256(folder / name) != digest:
-                raise InhandError(f"{folder / name}: does not match the manifest's SHA-256")
+            _check_file(folder / name, digest, f"the export's {name}")
         if (
             params_file is not None
-            and _sha256(Path(params_file)) != (self.manifest["params_sha256"])
+            and _sha256(Path(params_file)) != self.manifest["files"][self.manifest["params_file"]]
         ):
             raise InhandError(
                 f"{params_file}: not the parameter / calibration file the policy "
@@ -159,6 +227,7 @@ class PolicyRunner:
                     f"checkpoint {ckpt}, which is not there (use onnx or torchscript, or "
                     "export again)"
                 )
+            _check_file(ckpt, self.manifest["checkpoint_sha256"], "exported checkpoint")
             actor, _, _ = load_policy(ckpt)
             self._module = MeanPolicy(actor).eval()
 
@@ -185,4 +254,4 @@ class PolicyRunner:
             return self._module(torch.from_numpy(obs)).numpy()
 
 
-__all__ = ["BACKENDS", "MeanPolicy", "PolicyRunner", "export"]
+__all__ = ["BACKENDS", "REQUIRED_FILES", "MeanPolicy", "PolicyRunner", "export", "read_manifest"]

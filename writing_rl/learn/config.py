@@ -8,13 +8,19 @@ importing it (and broke the old train <-> evaluate import cycle).
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from writing_rl.errors import ParameterError
+from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
 from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig
+
+MAX_SEED = 2**32 - 1
+"""The largest seed (numpy's and torch's generators take it; the task seeds s + i)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,30 +70,16 @@ class TrainConfig:
     evaluate: bool = True
 
     def __post_init__(self) -> None:
-        positive = (
-            "num_envs",
-            "frames_per_batch",
-            "total_frames",
-            "epochs",
-            "minibatch",
-            "hidden",
-            "layers",
-            "lr",
-            "pool_size",
-            "physics_threads",
-            "update_threads",
-        )
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ParameterError(f"train.{name} = {getattr(self, name)!r} must be > 0")
+        for f in fields(self):
+            _check_type(f.name, getattr(self, f.name), _HINTS[f.name])
+        for name, (allowed, ok) in ALLOWED.items():
+            if not ok(getattr(self, name)):
+                raise ParameterError(f"train.{name} = {getattr(self, name)!r}: allowed {allowed}")
         if self.frames_per_batch % self.num_envs:
             raise ParameterError(
                 f"train.frames_per_batch = {self.frames_per_batch} must be a multiple of "
                 f"train.num_envs = {self.num_envs}"
             )
-        for name in ("gamma", "lmbda"):
-            if not 0 < getattr(self, name) <= 1:
-                raise ParameterError(f"train.{name} = {getattr(self, name)!r}: allowed (0, 1]")
         self.task()  # the task's own checks (strokes, action mode, pose source, pool), before work
 
     def task(self) -> TaskConfig:
@@ -100,6 +92,69 @@ class TrainConfig:
             pool_size=self.pool_size,
             pose_source=self.pose_source,
         )
+
+
+def _positive(v: float) -> bool:
+    return math.isfinite(v) and v > 0
+
+
+def _non_negative(v: float) -> bool:
+    return math.isfinite(v) and v >= 0
+
+
+ALLOWED: dict[str, tuple[str, Any]] = {
+    **{
+        name: ("> 0", _positive)
+        for name in (
+            "num_envs",
+            "frames_per_batch",
+            "total_frames",
+            "epochs",
+            "minibatch",
+            "hidden",
+            "layers",
+            "lr",
+            "pool_size",
+            "physics_threads",
+            "update_threads",
+            "max_grad_norm",
+            "init_scale",
+            "checkpoint_minutes",
+            "keep_checkpoints",
+        )
+    },
+    **{name: (">= 0", _non_negative) for name in ("entropy_coeff", "critic_coeff", "randomize")},
+    "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
+    "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),
+    "clip_epsilon": ("(0, 1)", lambda v: 0 < v < 1),
+    "seed": (f"[0, {MAX_SEED}]", lambda v: 0 <= v <= MAX_SEED),
+}
+"""Each numeric setting's allowed values (type checks come from the annotations)."""
+_HINTS = get_type_hints(TrainConfig)
+
+
+def _check_type(name: str, value: Any, hint: Any) -> None:
+    """`train.<name>` against its annotation: int, float (finite or not: the ranges say),
+    bool, str, a tuple of strings or a Literal (checked by the task)."""
+    origin = get_origin(hint)
+    if origin is Literal:
+        ok = isinstance(value, str)
+        expected = f"one of {get_args(hint)}"
+    elif hint is bool:
+        ok, expected = isinstance(value, bool), "true or false"
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        expected = "an integer"
+    elif hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        expected = "a number"
+    elif origin is tuple:
+        ok = isinstance(value, tuple) and all(isinstance(v, str) for v in value)
+        expected = "a list of names"
+    else:
+        ok, expected = isinstance(value, str), "a string"
+    if not ok:
+        raise ParameterError(f"train.{name} = {value!r}: expected {expected}")
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -132,10 +187,32 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def config_from_dict(d: dict[str, Any]) -> TrainConfig:
+def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
+    """A `TrainConfig` from its JSON form (a run's config.json); unknown keys are errors."""
+    if not isinstance(d, Mapping):
+        raise ParameterError(f"train: expected an object, got {type(d).__name__}")
     d = dict(d)
-    d["strokes"] = tuple(d["strokes"])
+    unknown = set(d) - {f.name for f in fields(TrainConfig)}
+    if unknown:
+        raise ParameterError(f"unknown training settings {sorted(unknown)}")
+    if "strokes" in d:
+        if not isinstance(d["strokes"], list | tuple):
+            raise ParameterError(f"train.strokes = {d['strokes']!r}: expected a list of names")
+        d["strokes"] = tuple(d["strokes"])
     return TrainConfig(**d)
+
+
+def read_run_config(path: str | Path) -> tuple[TrainConfig, SimParams, dict[str, Any]]:
+    """A run's `config.json`: its settings, its simulator parameters and the whole JSON; a
+    file that is not one raises `ParameterError` naming it."""
+    path = Path(path)
+    saved = read_json_file(path, "run config")
+    if not isinstance(saved, dict) or not all(k in saved for k in ("train", "params")):
+        raise ParameterError(f"{path}: not a run's config.json (no 'train' and 'params')")
+    try:
+        return config_from_dict(saved["train"]), params_from_dict(saved["params"]), saved
+    except ParameterError as e:
+        raise ParameterError(f"{path}: {e}") from None
 
 
 def git_revision() -> str:

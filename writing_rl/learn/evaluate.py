@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from writing_rl.errors import InhandError
 from writing_rl.learn.networks import make_networks
-from writing_rl.sim.params import SimParams, params_from_dict
+from writing_rl.sim.params import SimParams
 from writing_rl.task.strokes import DIGITS, SHAPES
 from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
 
@@ -51,23 +51,19 @@ def run_config_path(checkpoint: Path) -> Path:
 
 
 def load_policy(path: str | Path):
-    """The actor of a training checkpoint (weights only) and the run's configuration
-    (`config.json` beside the checkpoint or one folder up)."""
-    from torchrl.checkpoint import Checkpoint
-
-    from writing_rl.learn.config import config_from_dict
+    """The actor of a training checkpoint (tensors only, `writing_rl.learn.safe_load`: nothing
+    is unpickled; corrupt, tampered or non-finite weights are refused) and the run's
+    configuration (`config.json` beside the checkpoint or one folder up)."""
+    from writing_rl.learn.config import read_run_config
+    from writing_rl.learn.safe_load import load_checkpoint
 
     path = Path(path)
     if not path.exists():
         raise InhandError(f"checkpoint {path} does not exist")
-    saved = json.loads(run_config_path(path).read_text())
-    config = config_from_dict(saved["train"])
+    config, params, _ = read_run_config(run_config_path(path))
     actor, critic, _ = make_networks(config.hidden, config.layers, config.init_scale)
-    try:
-        Checkpoint(actor=actor).load(path, components=["actor"])
-    except Exception as e:  # corrupt, truncated or tampered archives
-        raise InhandError(f"cannot load checkpoint {path}: {e}") from None
-    return actor, config, params_from_dict(saved["params"])
+    load_checkpoint(path, {"actor": actor})
+    return actor, config, params
 
 
 def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") -> Path:
@@ -77,9 +73,11 @@ def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") ->
     config gets `shipped_from`: the source checkpoint and `history` (how the run came to be)."""
     from torchrl.checkpoint import Checkpoint
 
+    from writing_rl.learn.config import read_run_config
+
     checkpoint, folder = Path(checkpoint), Path(folder)
     actor, _, _ = load_policy(checkpoint)
-    saved = json.loads(run_config_path(checkpoint).read_text())
+    _, _, saved = read_run_config(run_config_path(checkpoint))
     saved["shipped_from"] = {"checkpoint": str(checkpoint), "history": history}
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "policy.torchrl"

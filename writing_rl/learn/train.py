@@ -12,11 +12,23 @@ normalization, global and per-environment random state included), and at the end
 `policy.torchrl` (the final checkpoint) and the evaluation (`evaluate.json`, `evaluate.md`,
 `evaluate.png`). `inhand train --resume runs/<run>` continues a killed run from its last
 checkpoint; SIGINT / SIGTERM finish the batch, save, and exit.
+
+A run holds its folder's lock (`writing_rl.learn.run_lock`) from `create` / `resume` to
+`close`: a second run on the folder is refused, naming the holder; a killed run's lock is
+taken over. Holding it, a run first removes what a kill during a checkpoint write left behind
+(`clean_staging`: torchrl's `.NAME.stage-*` / `.NAME.archive-*`; a `.NAME.backup-*` whose
+checkpoint is gone is put back). A resume purges the TensorBoard steps logged after its
+checkpoint (TensorBoard's `purge_step`), so each step shows once. Checkpoints are read by
+`writing_rl.learn.safe_load` (tensors and JSON only, nothing unpickled).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import re
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +40,6 @@ from torchrl.checkpoint import (
     CheckpointRotation,
     GlobalRNGState,
     StopOnSignal,
-    resolve_checkpoint_path,
 )
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -39,9 +50,11 @@ from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
 from writing_rl.errors import InhandError
-from writing_rl.learn.config import TrainConfig, config_from_dict, config_to_dict, git_revision
+from writing_rl.learn.config import TrainConfig, config_to_dict, git_revision, read_run_config
 from writing_rl.learn.networks import make_networks
-from writing_rl.sim.params import SimParams, params_from_dict, params_to_dict
+from writing_rl.learn.run_lock import RunLock
+from writing_rl.learn.safe_load import load_checkpoint
+from writing_rl.sim.params import SimParams, params_to_dict
 from writing_rl.task.env import WritingEnv
 from writing_rl.task.reward import TERMS
 from writing_rl.task.writing_task import observation_slices
@@ -61,6 +74,42 @@ class _JSONState:
 
 
 OBS = observation_slices()
+_STAGING = re.compile(r"\.(?P<target>.+)\.(?P<what>stage|archive|backup)-[0-9a-f]{32}")
+"""torchrl.checkpoint's temporary names beside a checkpoint being written (`Checkpoint.save`,
+`_publish_path`)."""
+
+
+def clean_staging(folder: Path) -> list[Path]:
+    """Remove the staging folders and archives a kill during `Checkpoint.save` left in
+    `folder`; a backup whose checkpoint is missing (killed between the two renames of the
+    publish) is renamed back. Call it only holding the run's lock. Returns what it touched."""
+    touched = []
+    if not folder.is_dir():
+        return touched
+    for path in sorted(folder.iterdir()):
+        m = _STAGING.fullmatch(path.name)
+        if m is None:
+            continue
+        target = folder / m["target"]
+        if m["what"] == "backup" and not target.exists():
+            os.replace(path, target)
+        elif path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+        touched.append(path)
+    return touched
+
+
+def _latest_checkpoint(folder: Path) -> Path | None:
+    """The newest `checkpoint-<step>.torchrl` in `folder` (by step), or None."""
+    steps = {}
+    if folder.is_dir():
+        for path in folder.iterdir():
+            m = re.fullmatch(r"checkpoint-(\d+)(\.torchrl)?", path.name)
+            if m:
+                steps[int(m[1])] = path
+    return steps[max(steps)] if steps else None
 
 
 @dataclass
@@ -116,15 +165,15 @@ class Trainer:
         def run_set(d):
             self.frames, self.iteration = int(d["frames"]), int(d["iteration"])
 
-        self.checkpoint = Checkpoint(
-            format="archive",
-            actor=self.actor,
-            critic=self.critic,
-            optim=self.optim,
-            rng=self.rng_state,
-            env_rng=_JSONState(env_rng_get, env_rng_set),
-            run=_JSONState(run_get, run_set),
-        )
+        self.components = {
+            "actor": self.actor,
+            "critic": self.critic,
+            "optim": self.optim,
+            "rng": self.rng_state,
+            "env_rng": _JSONState(env_rng_get, env_rng_set),
+            "run": _JSONState(run_get, run_set),
+        }
+        self.checkpoint = Checkpoint(format="archive", **self.components)
         self.rotation = CheckpointRotation(
             self.run_dir / "checkpoints", keep_last=c.keep_checkpoints
         )
@@ -140,11 +189,24 @@ class Trainer:
         init_from: Path | None = None,
     ) -> Trainer:
         """A new run; `init_from` starts its networks (and the observation normalization they
-        hold) from another run's checkpoint (fine-tuning: new settings, fresh optimizer)."""
+        hold) from another run's checkpoint (fine-tuning: new settings, fresh optimizer).
+        The run holds its folder's lock until `close`."""
         run_dir = Path(run_dir)
-        if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
+        if run_dir.exists() and not run_dir.is_dir():
+            raise InhandError(f"--run {run_dir}: exists and is not a folder")
+        if _latest_checkpoint(run_dir / "checkpoints") is not None:
             raise InhandError(f"{run_dir} already holds a run: resume it with --resume {run_dir}")
-        run_dir.mkdir(parents=True, exist_ok=True)
+        lock = RunLock(run_dir).acquire()
+        try:
+            return cls._create_locked(config, params, run_dir, init_from, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _create_locked(cls, config, params, run_dir, init_from, lock) -> Trainer:
+        for folder in (run_dir, run_dir / "checkpoints"):
+            clean_staging(folder)
         (run_dir / "config.json").write_text(
             json.dumps(
                 {
@@ -157,22 +219,18 @@ class Trainer:
             )
         )
         trainer = cls(config, params, run_dir)
+        trainer.lock = lock
         if init_from is not None:
             trainer.initialize_from(Path(init_from))
         return trainer
 
     def initialize_from(self, path: Path) -> None:
-        """Load the actor (and the critic, where the checkpoint has one) from `path`."""
-        from torchrl.checkpoint import Checkpoint
-
+        """Load the actor (and the critic, where the checkpoint has one: the shipped policy is
+        actor-only and gets a fresh critic) from `path`."""
         try:
-            Checkpoint(actor=self.actor).load(path, components=["actor"])
-        except Exception as e:
+            load_checkpoint(path, {"actor": self.actor, "critic": self.critic}, ("critic",))
+        except InhandError as e:
             raise InhandError(f"cannot initialize from {path}: {e}") from None
-        try:
-            Checkpoint(critic=self.critic).load(path, components=["critic"])
-        except Exception:  # an actor-only checkpoint (the shipped policy): a fresh critic
-            pass
 
     @classmethod
     def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
@@ -182,7 +240,18 @@ class Trainer:
         cfg_path = run_dir / "config.json"
         if not cfg_path.exists():
             raise InhandError(f"{run_dir} is not a training run (no config.json)")
-        saved = json.loads(cfg_path.read_text())
+        lock = RunLock(run_dir).acquire()
+        try:
+            return cls._resume_locked(run_dir, cfg_path, total_frames, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _resume_locked(cls, run_dir, cfg_path, total_frames, lock) -> Trainer:
+        for folder in (run_dir, run_dir / "checkpoints"):
+            clean_staging(folder)
+        config, params, saved = read_run_config(cfg_path)
         if total_frames is not None and total_frames != saved["train"]["total_frames"]:
             if total_frames < saved["train"]["total_frames"]:
                 raise InhandError(
@@ -193,37 +262,48 @@ class Trainer:
                 {"from": saved["train"]["total_frames"], "to": total_frames}
             )
             saved["train"]["total_frames"] = total_frames
+            config = dataclasses.replace(config, total_frames=total_frames)
             tmp = cfg_path.with_suffix(".json.tmp")
             tmp.write_text(json.dumps(saved, indent=2))
             tmp.replace(cfg_path)
-        trainer = cls(config_from_dict(saved["train"]), params_from_dict(saved["params"]), run_dir)
-        try:
-            path = resolve_checkpoint_path(run_dir / "checkpoints")
-        except FileNotFoundError:  # killed before its first checkpoint: nothing to lose
-            return trainer
-        trainer.load(path)
+        trainer = cls(config, params, run_dir)
+        trainer.lock = lock
+        path = _latest_checkpoint(run_dir / "checkpoints")
+        if path is not None:  # else: killed before its first checkpoint, nothing to lose
+            trainer.load(path)
         return trainer
 
     def load(self, path: Path) -> None:
-        try:
-            self.checkpoint.load(path)
-        except Exception as e:  # torchrl's CheckpointError and torch's unpickling errors
-            raise InhandError(f"cannot load checkpoint {path}: {e}") from None
+        """Every component from the checkpoint at `path` (tensors and JSON only)."""
+        load_checkpoint(path, self.components)
 
     def save(self) -> Path:
         return self.rotation.save(self.checkpoint, step=self.frames)
+
+    def close(self) -> None:
+        """Release the run folder's lock (a later run may use the folder)."""
+        lock = getattr(self, "lock", None)
+        if lock is not None:
+            lock.release()
+
+    def __enter__(self) -> Trainer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # --- training --------------------------------------------------------------------------
 
     def train(self, progress: bool = True, max_iterations: int | None = None) -> dict:
         """Train to `total_frames` (or `max_iterations` more batches); returns the last stats."""
-        from torchrl.record.loggers.tensorboard import TensorboardLogger
+        from torch.utils.tensorboard import SummaryWriter
 
         c = self.config
-        logger = TensorboardLogger(exp_name="tb", log_dir=str(self.run_dir))
         remaining = c.total_frames - self.frames
         if remaining <= 0:
             return {}
+        # steps after the last checkpoint (logged before a kill) are purged: each step once
+        writer = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=self.frames + 1)
         collector = Collector(
             self.env,
             self.actor,
@@ -257,7 +337,7 @@ class Trainer:
                     stats["perf/update_s"] = t_start - t_batch
                     stats["sim/unstable_count"] = float(self.env.unstable_count)
                     for k, v in stats.items():
-                        logger.log_scalar(k, v, step=self.frames)
+                        writer.add_scalar(k, v, global_step=self.frames)
                     bar.update(batch.numel())
                     bar.set_postfix(
                         x_err_mm=f"{stats['track/x_err_mm']:.2f}",
@@ -275,7 +355,7 @@ class Trainer:
         finally:
             collector.shutdown()
             bar.close()
-            logger.experiment.flush()
+            writer.close()
         return stats
 
     def _update(self, batch: TensorDict) -> dict[str, float]:
@@ -346,13 +426,14 @@ def train_main(
         trainer = Trainer.resume(run_dir, total_frames)
     else:
         trainer = Trainer.create(config, params, run_dir, init_from)
-    trainer.train(progress=progress)
-    final = trainer.run_dir / "policy.torchrl"
-    if trainer.frames >= trainer.config.total_frames:
-        trainer.checkpoint.save(final)
-        if trainer.config.evaluate:
-            from writing_rl.learn.evaluate import evaluate_checkpoint, write_report
+    with trainer:  # the run folder stays locked until the evaluation is written
+        trainer.train(progress=progress)
+        final = trainer.run_dir / "policy.torchrl"
+        if trainer.frames >= trainer.config.total_frames:
+            trainer.checkpoint.save(final)
+            if trainer.config.evaluate:
+                from writing_rl.learn.evaluate import evaluate_checkpoint, write_report
 
-            report, runs = evaluate_checkpoint(final, progress=progress)
-            write_report(report, runs, trainer.run_dir / "evaluate")
+                report, runs = evaluate_checkpoint(final, progress=progress)
+                write_report(report, runs, trainer.run_dir / "evaluate")
     return trainer

@@ -394,7 +394,12 @@ def _coerce(path: str, f: dataclasses.Field, value: Any) -> Any:
             raise ParameterError(f"{path}: expected true or false, got {value!r}")
         return value
     if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+            or value != int(value)
+        ):
             raise ParameterError(f"{path}: expected an integer, got {value!r}")
         return int(value)
     if isinstance(default, float):
@@ -430,6 +435,35 @@ def params_from_dict(data: Mapping[str, Any]) -> SimParams:
     return SimParams(**kwargs)
 
 
+MAX_JSON_BYTES = 64 << 20
+"""A JSON input file (parameters, a run's config, an export's manifest) larger than this is
+refused before reading."""
+
+
+def read_json_file(path: str | Path, what: str = "JSON file") -> Any:
+    """The data of a JSON file, or `ParameterError` naming the file and what is wrong with it:
+    missing, a folder, unreadable, too large, not UTF-8, not JSON, nested too deep."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            raise ParameterError(f"{path}: a folder, not a {what}")
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise ParameterError(f"{path}: larger than {MAX_JSON_BYTES} bytes, not a {what}")
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ParameterError(f"{path}: {what} not found") from None
+    except OSError as e:
+        raise ParameterError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise ParameterError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ParameterError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ParameterError(f"{path}: JSON nested too deeply") from None
+
+
 CALIBRATION_KIND = "inhand-calibration"
 CALIBRATION_VERSION = 1
 
@@ -443,12 +477,7 @@ def load_params(path: str | Path | None) -> SimParams:
     if path is None:
         return SimParams()
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"{path}: parameter file not found") from None
-    except json.JSONDecodeError as e:
-        raise ParameterError(f"{path}: not valid JSON ({e})") from None
+    data = read_json_file(path, "parameter file")
     if isinstance(data, dict) and data.get("kind") == CALIBRATION_KIND:
         if data.get("version") != CALIBRATION_VERSION:
             raise ParameterError(
