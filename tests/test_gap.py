@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import copy
+import functools
+import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
-from calibration.gap_benchmark import run_case
+from calibration.gap_benchmark import GAIN_PERTURBATION, _summary, run_case, scenarios
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, held_frames, save_recording
 from calibration.selection import split_trials, trial_counts
@@ -17,6 +21,69 @@ from writing_rl.apps.cli import main
 from writing_rl.sim.params import SimParams, load_params
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.tactile import TactileSignalModel
+
+GOLDEN = Path(__file__).parent / "data" / "gap_golden"
+"""The gap benchmark's per-seed reports, kept from before the workflow was split into
+`calibration/gap/` (issue 18): one JSON file per scenario and seed (`_golden_text`)."""
+GOLDEN_CASES = (
+    ("control_white", 1),
+    ("command_delay_strong", 0),
+    ("viscous_friction_strong", 0),
+    ("taxel_crosstalk_strong", 0),
+    ("taxel_out_of_library", 2),
+)
+"""Scenario and seed of each golden report: the joints with nothing to name, with an accepted
+effect and with the Kd alias; the taxels with an accepted effect and with structure left. Each
+is a run that a test below makes anyway (`_run_case` keeps it), so they cost no extra time."""
+
+
+@functools.cache
+def _cached_case(effects: tuple, ar1: float, seed: int, subsystem: str, prior: float) -> dict:
+    return run_case(dict(effects), ar1, seed, subsystem, prior)
+
+
+def _run_case(
+    effects: dict,
+    ar1: float,
+    seed: int,
+    subsystem: str = "joints",
+    gain_prior_sd: float = GAIN_PERTURBATION,
+) -> dict:
+    """`run_case`, run once per argument set in this module (a deep copy: tests may edit it)."""
+    key = (tuple(sorted(effects.items())), float(ar1), seed, subsystem, float(gain_prior_sd))
+    return copy.deepcopy(_cached_case(*key))
+
+
+def _digest(a: np.ndarray) -> str:
+    """dtype, shape and the sha256 of an array's bytes (C order)."""
+    sha = hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+    return f"{a.dtype.str}{list(a.shape)}:{sha}"
+
+
+def _golden_text(name: str, seed: int) -> str:
+    """One seed of a benchmark scenario as the golden file holds it: the benchmark's per-seed
+    row (`per_seed`), the whole report as `report.json` holds it (key order kept) and a sha256
+    of every test-trial trace array's bytes (the plots' input)."""
+    case = scenarios()[name]
+    report = _run_case(case["effects"], case["ar1"], seed, case["subsystem"])
+    traces = report.pop("_traces")
+    digests = {sub: {k: _digest(a) for k, a in tr.items()} for sub, tr in traces.items()}
+    body = {
+        "scenario": name,
+        "seed": seed,
+        "per_seed": _summary(report, seed),
+        "traces_sha256": digests,
+        "report": report,
+    }
+    return json.dumps(body, indent=2) + "\n"
+
+
+def write_golden() -> None:
+    """Rewrite the golden files (only where the workflow is meant to compute something new:
+    `.venv/bin/python tests/test_gap.py --write-golden`)."""
+    GOLDEN.mkdir(parents=True, exist_ok=True)
+    for name, seed in GOLDEN_CASES:
+        (GOLDEN / f"{name}_seed{seed}.json").write_text(_golden_text(name, seed))
 
 
 def test_the_library_loader_validates_entries():
@@ -48,7 +115,7 @@ def test_the_library_loader_validates_entries():
 
 
 def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
-    report = run_case({"command_delay": 0.03}, 0.0, seed=0)
+    report = _run_case({"command_delay": 0.03}, 0.0, seed=0)
     names = [e["name"] for e in report["effects"]]
     assert names == ["command_delay"]
     (tau,) = report["effects"][0]["params"].values()
@@ -78,10 +145,10 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
 
 
 def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():
-    control = run_case({}, 0.0, seed=1)
+    control = _run_case({}, 0.0, seed=1)
     assert control["effects"] == []
     assert not control["unexplained"]["structure_remains"]
-    unknown = run_case({"command_gain": 0.8}, 0.0, seed=2)
+    unknown = _run_case({"command_gain": 0.8}, 0.0, seed=2)
     assert unknown["unexplained"]["structure_remains"]
     assert unknown["unexplained"]["residual_variance_share"] > 0.5
 
@@ -92,7 +159,7 @@ def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_alia
     # limit's absolute scale is known only as well as the gains are: the interval says so)
     # seed 1: replayed from its noisy first sample, the limit came back 0.397 (gains 20-35% too
     # stiff, viscous friction named besides): each replay now fits its start
-    sat = run_case({"torque_saturation": 0.3}, 0.0, seed=1)
+    sat = _run_case({"torque_saturation": 0.3}, 0.0, seed=1)
     assert [e["name"] for e in sat["effects"]] == ["torque_saturation"]
     (tau,) = sat["effects"][0]["params"].values()
     assert tau["ci95"][0] < 0.3 < tau["ci95"][1] and tau["value"] == pytest.approx(0.3, rel=0.05)
@@ -101,7 +168,7 @@ def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_alia
     # once by the calibration: in the effect (the gains known to 10%: Kd cannot stray far) or
     # in the refitted Kd (known to 25%: Kd took it)
     for prior_sd, in_effects in ((0.1, True), (0.25, False)):
-        visc = run_case({"viscous_friction": 1.0}, 0.0, seed=0, gain_prior_sd=prior_sd)
+        visc = _run_case({"viscous_friction": 1.0}, 0.0, seed=0, gain_prior_sd=prior_sd)
         (entry,) = visc["effects"]
         assert entry["name"] == "viscous_friction" and entry["status"] == "ambiguous"
         assert "Kd" in entry["competing"] and entry["experiment"]
@@ -196,7 +263,7 @@ def test_bad_inputs_are_refused(tmp_path, capsys):
 
 
 def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
-    report = run_case({"taxel_crosstalk": 0.1}, 0.0, seed=0, subsystem="taxels")
+    report = _run_case({"taxel_crosstalk": 0.1}, 0.0, seed=0, subsystem="taxels")
     assert [e["name"] for e in report["effects"]] == ["taxel_crosstalk"]
     (chi,) = report["effects"][0]["params"].values()
     assert chi["value"] == pytest.approx(0.1, rel=0.05)
@@ -221,10 +288,10 @@ def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
 
 
 def test_a_taxel_control_names_nothing_and_a_drift_is_unexplained(tmp_path):
-    control = run_case({}, 0.9, seed=1, subsystem="taxels")  # coloured noise
+    control = _run_case({}, 0.9, seed=1, subsystem="taxels")  # coloured noise
     assert control["effects"] == []
     assert not control["unexplained"]["structure_remains"]
-    drift = run_case({"taxel_drift": 0.005}, 0.0, seed=2, subsystem="taxels")
+    drift = _run_case({"taxel_drift": 0.005}, 0.0, seed=2, subsystem="taxels")
     taxels = drift["unexplained"]["subsystems"]["taxels"]
     assert taxels["structure_remains"] and taxels["common_mode_ratio"] > 10
     # what it names in its place (creep, the nearest) is flagged as no clean fit
@@ -328,8 +395,24 @@ def test_the_same_seed_gives_a_byte_identical_report():
 
 def test_a_dead_zone_is_found_where_the_grid_start_below_it_scores_best():
     # seed 9: from the best coarse grid point (0.033 N) alone the fit stayed there, 33% low
-    report = run_case({"taxel_dead_zone": 0.05}, 0.0, seed=9, subsystem="taxels")
+    report = _run_case({"taxel_dead_zone": 0.05}, 0.0, seed=9, subsystem="taxels")
     assert [e["name"] for e in report["effects"]] == ["taxel_dead_zone"]
     (delta,) = report["effects"][0]["params"].values()
     assert delta["value"] == pytest.approx(0.05, rel=0.05)
     assert not report["unexplained"]["structure_remains"]
+
+
+@pytest.mark.parametrize("name,seed", GOLDEN_CASES, ids=[f"{n}-{s}" for n, s in GOLDEN_CASES])
+def test_the_benchmark_report_is_byte_identical_to_the_golden_one(name, seed):
+    # moving code must not change what it computes: per-seed row, report and traces, byte
+    # for byte (floats as Python writes them: the shortest repr that reads back exactly)
+    golden = (GOLDEN / f"{name}_seed{seed}.json").read_text()
+    assert _golden_text(name, seed) == golden
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write-golden"]:
+        raise SystemExit("usage: python tests/test_gap.py --write-golden")
+    write_golden()
