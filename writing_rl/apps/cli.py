@@ -210,7 +210,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, evaluate_checkpoint, write_report
 
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
-    report, runs = evaluate_checkpoint(path, text=args.text, progress=not args.quiet)
+    report, runs = evaluate_checkpoint(
+        path, text=args.text, progress=not args.quiet, size_mm=args.size
+    )
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
     print(json.dumps(report["shapes"], indent=2))
@@ -219,14 +221,16 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _write(args: argparse.Namespace) -> int:
-    from writing_rl.learn.evaluate import SHIPPED, load_policy, metrics, plot_runs, rollout
+    from writing_rl.learn.evaluate import SHIPPED, load_policy
+    from writing_rl.learn.write import glyph_metrics, plot_text, write_text
+    from writing_rl.task.strokes import glyph_line
 
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
-    run = rollout(actor, params, config, (f"text:{args.text}",), progress=not args.quiet)
+    run = write_text(actor, params, config, args.text, args.size, progress=not args.quiet)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    plot_runs({"text": run}, out)
-    print(json.dumps(metrics(run), indent=2))
+    plot_text(run, out)
+    print(json.dumps(glyph_metrics(run), indent=2))
     print(f"wrote {out}", file=sys.stderr)
     return 0
 
@@ -235,6 +239,7 @@ def _record_sim(args: argparse.Namespace) -> int:
     from calibration.commands import record
     from writing_rl.sim.params import load_params
 
+    glyph_line(args.text, size=args.size / 1000.0)  # bad text or size: refused before loading
     effects = {}
     for item in args.effect or []:
         name, _, value = item.partition("=")
@@ -493,18 +498,33 @@ def _parser_evaluate(sub) -> None:
         help="also writes .md and .png beside it (default: beside the checkpoint; for the "
         "shipped policy runs/evaluate-shipped/evaluate.json)",
     )
-    evaluate.add_argument("--text", default="hello 42")
+    evaluate.add_argument(
+        "--text", default="hello 42", help="written glyph by glyph (default: %(default)s)"
+    )
+    evaluate.add_argument(
+        "--size",
+        type=float,
+        default=1000.0 * GLYPH_SIZE,
+        help="the text's glyph (cap) height, mm (default: %(default)s)",
+    )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)
 
 
 def _parser_write(sub) -> None:
     """`inhand write`."""
-    write = sub.add_parser("write", help="the hand writes TEXT in simulation")
+    from writing_rl.task.strokes import GLYPH_SIZE
+
+    write = sub.add_parser(
+        "write",
+        help="the hand writes TEXT in simulation, glyph by glyph, the arm moving along the line",
+    )
     write.add_argument("text")
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")
     write.add_argument("--quiet", action="store_true")
+    from writing_rl.task.strokes import GLYPH_SIZE
+
     write.set_defaults(func=_write)
 
 
@@ -524,6 +544,12 @@ def _parser_record_sim(sub) -> None:
         "--effect",
         action="append",
         metavar="NAME=VALUE",
+    write.add_argument(
+        "--size",
+        type=float,
+        default=1000.0 * GLYPH_SIZE,
+        help="glyph (cap) height, mm (default: %(default)s)",
+    )
         help="add a hidden library effect of the recording's subsystem (repeatable)",
     )
     rec.add_argument("--ar1", type=float, default=0.0, help="AR(1) coloured noise coefficient")

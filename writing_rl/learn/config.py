@@ -67,6 +67,9 @@ class TrainConfig:
     """torch's threads for the PPO update (collection runs the policy on one)."""
     checkpoint_minutes: float = 5.0
     keep_checkpoints: int = 3
+    picture_minutes: float = 5.0
+    """How often the writing picture and the legibility scalars go to TensorBoard
+    (`writing_rl.learn.pictures`; about 5 s each); 0: never."""
     evaluate: bool = True
 
     def __post_init__(self) -> None:
@@ -123,7 +126,10 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "keep_checkpoints",
         )
     },
-    **{name: (">= 0", _non_negative) for name in ("entropy_coeff", "critic_coeff", "randomize")},
+    **{
+        name: (">= 0", _non_negative)
+        for name in ("entropy_coeff", "critic_coeff", "randomize", "picture_minutes")
+    },
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
     "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),
     "clip_epsilon": ("(0, 1)", lambda v: 0 < v < 1),

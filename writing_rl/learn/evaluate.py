@@ -26,8 +26,10 @@ from tqdm import tqdm
 
 from writing_rl.errors import InhandError
 from writing_rl.learn.networks import make_networks
+from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
-from writing_rl.task.strokes import DIGITS, SHAPES
+from writing_rl.task.legibility import legibility
+from writing_rl.task.strokes import DIGITS, SHAPES, make_stroke
 from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
 
 TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
@@ -114,8 +116,14 @@ def rollout(
     """Every stroke once, one environment each, with the training run's task settings
     (`config`: a TrainConfig) but no randomization; per-step traces [N, T, ...]."""
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
-    n = len(strokes)
-    task = WritingTask(params, cfg, n, seed=seed)
+    return run_episodes(WritingTask(params, cfg, len(strokes), seed=seed), actor, progress)
+
+
+def run_episodes(task: WritingTask, actor, progress: bool = False) -> dict:
+    """Stroke i in environment i of `task`, from a reset, with the actor's mean action, until
+    every stroke ended or terminated; per-step traces [N, T, ...] (`rollout`'s result)."""
+    n, cfg = task.num_envs, task.config
+    strokes = task.stroke_names
     r = task.reset(strokes=np.arange(n))
     steps = int(task.stroke_len.max()) - 1
     active = np.ones(n, dtype=bool)
@@ -159,18 +167,48 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
             "estimate_x_err_mm": float(np.abs(est_err[:, 0]).mean()) if len(err) else nan,
             "estimate_y_err_mm": float(np.abs(est_err[:, 1]).mean()) if len(err) else nan,
         }
+        if name in DIGITS:  # a glyph: how legible (`writing_rl.task.legibility`)
+            paths = list(make_stroke(name).paths)
+            out[name].update(legibility(name, tip[:, :2], tg, paths).as_dict())
     return out
 
 
-def evaluate_checkpoint(path: str | Path, text: str = "hello 42", progress: bool = True):
-    """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`."""
+def text_run(actor, params: SimParams, config, text: str, size_mm: float, progress=False):
+    """`text` written glyph by glyph (`writing_rl.learn.write`), as one run in `rollout`'s
+    form (traces [1, T, ...], the line's frame) for `metrics` and `plot_runs`, and its
+    per-glyph legibility (`write.glyph_metrics`)."""
+    run = write_text(actor, params, config, text, size_mm, progress=progress)
+    flat = {k: np.concatenate(run[k])[None] for k in ("tip", "estimate", "target", "pen_down")}
+    flat |= {k: np.concatenate(run[k])[None] for k in ("force", "active")}
+    flat["completed"] = np.array([bool(run["completed"].all())])
+    flat["strokes"] = (f"text:{text}",)
+    flat["touch_force"] = run["touch_force"]
+    return flat, run
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    text: str = "hello 42",
+    progress: bool = True,
+    size_mm: float = DEFAULT_SIZE_MM,
+):
+    """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`; the
+    text is written glyph by glyph at cap height `size_mm` (`inhand write`'s writer)."""
     actor, config, params = load_policy(path)
+    if not text.strip():
+        raise InhandError(f"evaluate text {text!r} has nothing to write")
+    flat, line = text_run(actor, params, config, text, size_mm, progress)
     runs = {
         "shapes": rollout(actor, params, config, tuple(SHAPES), progress=progress),
         "digits": rollout(actor, params, config, DIGITS, progress=progress),
-        "text": rollout(actor, params, config, (f"text:{text}",), progress=progress),
+        "text": flat,
     }
     report = {k: metrics(v) for k, v in runs.items()}
+    legible = glyph_metrics(line)
+    report["text"][f"text:{text}"].update(
+        {k: legible[k] for k in ("size_mm", "rmse_share_mean", "recognized_fraction", "glyphs")}
+    )
+    runs["line"] = line
     report["checkpoint"] = str(path)
     report["table_i"] = TABLE_I
     return report, runs
@@ -191,11 +229,63 @@ def markdown(report: dict) -> str:
             f"{m['contact_fraction']:.2f} | {m['completed']} | "
             f"{m['estimate_x_err_mm']:.3f} / {m['estimate_y_err_mm']:.3f} |"
         )
+    lines += ["", *legibility_markdown(report)]
     return "\n".join(lines) + "\n"
 
 
-def plot_runs(runs: dict, path: str | Path, columns: int = 6) -> None:
-    """Fig. 5 style: target (red) and the tip's path (blue), pen-down steps, one panel each."""
+def legibility_markdown(report: dict) -> list[str]:
+    """The digits' and the text's legibility: RMSE as a share of the glyph's height and the
+    recognition check (read as, margin), per glyph."""
+    lines = [
+        "| glyph | x_err mm | y_err mm | rmse / height | recognized | read as | distance "
+        "| margin |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rows = list(report["digits"].items())
+    for name, text in report["text"].items():
+        rows += [
+            (f"{name.removeprefix('text:')!r} {g}", m) for g, m in text.get("glyphs", {}).items()
+        ]
+    for name, m in rows:
+        if "rmse_share" not in m:
+            continue
+        lines.append(
+            f"| {name} | {m['x_err_mm']:.2f} | {m['y_err_mm']:.2f} | {100 * m['rmse_share']:.1f}% "
+            f"| {'yes' if m['recognized'] else 'no'} | {m['read_as'] or '-'} | "
+            f"{m['recognition_distance']:.3f} | {m['recognition_margin']:.2f} |"
+        )
+    digits = [m for m in report["digits"].values() if "rmse_share" in m]
+    if digits:
+        ok = sum(m["recognized"] for m in digits)
+        within = sum(m["rmse_share"] <= 0.05 for m in digits)
+        shares = [m["rmse_share"] for m in digits]
+        lines += [
+            "",
+            f"Digits: {ok} of {len(digits)} recognized, {within} of {len(digits)} with RMSE "
+            f"<= 5% of the height (median {100 * np.median(shares):.1f}%).",
+        ]
+    for name, text in report["text"].items():
+        if "recognized_fraction" in text:
+            lines.append(
+                f"Text {name.removeprefix('text:')!r} at {text['size_mm']:g} mm: "
+                f"{100 * text['recognized_fraction']:.0f}% of glyphs recognized, RMSE "
+                f"{100 * text['rmse_share_mean']:.1f}% of the height (mean over glyphs)."
+            )
+    return lines
+
+
+def plot_runs(runs: dict, path: str | Path, columns: int = 6, report: dict | None = None) -> None:
+    """Fig. 5 style: target (red) and the tip's path (blue), pen-down steps, one panel each,
+    large enough to read; with `report`, a glyph's title says whether it was recognized."""
+    import matplotlib.pyplot as plt
+
+    fig = figure_runs(runs, columns, report)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def figure_runs(runs: dict, columns: int = 6, report: dict | None = None):
+    """`plot_runs`'s matplotlib figure (the caller closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -204,27 +294,39 @@ def plot_runs(runs: dict, path: str | Path, columns: int = 6) -> None:
     panels = [(run, i) for run in runs.values() for i in range(len(run["strokes"]))]
     cols = min(columns, len(panels))
     rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
+    found = {
+        n: m for part in (report or {}).values() if isinstance(part, dict) for n, m in part.items()
+    }
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     for ax, (run, i) in zip(axes.flat, panels, strict=False):
         down = run["pen_down"][i] & run["active"][i]
         tg = np.where(down[:, None], run["target"][i], np.nan) * 1000
         tip = np.where(down[:, None], run["tip"][i][:, :2], np.nan) * 1000
-        ax.plot(tg[:, 0], tg[:, 1], color="tab:red", lw=1.2)
-        ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.0)
+        ax.plot(tg[:, 0], tg[:, 1], color="tab:red", lw=1.6)
+        ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.4)
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(run["strokes"][i].removeprefix("text:"), fontsize=9)
+        name = run["strokes"][i]
+        title, m = name.removeprefix("text:"), found.get(name, {})
+        if "recognized" in m:
+            read = "recognized" if m["recognized"] else f"read as {m['read_as'] or 'nothing'}"
+            title += f"  ({read}, RMSE {100 * m['rmse_share']:.0f}% of height)"
+        ax.set_title(title, fontsize=10, color="black" if m.get("recognized", True) else "tab:red")
         ax.tick_params(labelsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
 
 
 def write_report(report: dict, runs: dict, prefix: str | Path) -> None:
-    """`prefix`.json, `prefix`.md (beside Table I) and `prefix`.png."""
+    """`prefix`.json, `prefix`.md (beside Table I, with the legibility table), `prefix`.png
+    (shapes, digits, the text) and `prefix`_text.png (the text along its line)."""
     prefix = Path(prefix)
     prefix.parent.mkdir(parents=True, exist_ok=True)
     prefix.with_suffix(".json").write_text(json.dumps(report, indent=2))
     prefix.with_suffix(".md").write_text(markdown(report))
-    plot_runs(runs, prefix.with_suffix(".png"))
+    plot_runs(
+        {k: v for k, v in runs.items() if k != "line"}, prefix.with_suffix(".png"), report=report
+    )
+    if "line" in runs:  # the text as written along its line, at a readable scale
+        plot_text(runs["line"], prefix.with_name(prefix.name + "_text.png"))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import re
 import shutil
@@ -321,6 +322,7 @@ class Trainer:
             dynamic_ncols=True,
         )
         last_save = time.monotonic()
+        pictures, last_picture = None, -math.inf
         stats: dict = {}
         t_start = time.perf_counter()
         try:
@@ -346,6 +348,19 @@ class Trainer:
                     done = self.frames >= c.total_frames or (
                         max_iterations is not None and self.iteration >= max_iterations
                     )
+                    if c.picture_minutes > 0 and (
+                        done or time.monotonic() - last_picture > 60 * c.picture_minutes
+                    ):
+                        if pictures is None:
+                            from writing_rl.learn.pictures import TrainingPictures
+
+                            pictures = TrainingPictures(self.params, c)
+                        image, scalars = pictures(self.actor)
+                        writer.add_image("writing", image, self.frames, dataformats="HWC")
+                        for k, v in scalars.items():
+                            writer.add_scalar(k, v, global_step=self.frames)
+                        last_picture = time.monotonic()
+                        t_start = time.perf_counter()  # not the next batch's frames/s
                     due = time.monotonic() - last_save > 60 * c.checkpoint_minutes
                     if done or due or stop.requested:
                         self.save()
