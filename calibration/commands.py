@@ -1,17 +1,27 @@
-"""The calibration commands' work, for `writing_rl.apps.cli`: record-sim, calibrate, bench."""
+"""The calibration commands' work, for `writing_rl.apps.cli`: record-sim, calibrate, bench.
+
+Before any fit: every recording is loaded and validated (`calibration.recordings`), joint
+recordings are checked fittable (`calibration.joint_fit.check_fittable`, naming the file), and
+an existing `--out` must be a calibration file (it is merged into). After it: a result that is
+not finite is refused with the reason instead of written (the file stays standard JSON).
+"""
 
 from __future__ import annotations
 
+import math
 import time
+from pathlib import Path
 
 import numpy as np
 
+from calibration.errors import CalibrationError
 from calibration.files import write_calibration
-from calibration.joint_fit import fit_joints, plot_fit
+from calibration.joint_fit import check_fittable, fit_joints, plot_fit
 from calibration.record_sim import record_joint_response, record_tactile_press
 from calibration.recordings import JointResponse, RecordingError, TactilePress, load_recording
 from calibration.tactile_fit import fit_tactile
-from writing_rl.sim.params import SimParams
+from writing_rl.errors import ParameterError
+from writing_rl.sim.params import CALIBRATION_KIND, SimParams, read_json_file
 
 
 def _load_all(paths: list[str], kind: type) -> list:
@@ -22,16 +32,52 @@ def _load_all(paths: list[str], kind: type) -> list:
     return recs
 
 
+def _check_out(out: str) -> None:
+    """An existing `--out` is merged into: it must be a calibration file."""
+    path = Path(out)
+    if not path.exists():
+        return
+    try:
+        doc = read_json_file(path, "calibration file")
+    except ParameterError as e:
+        raise CalibrationError(f"--out {e}") from None
+    if not isinstance(doc, dict) or doc.get("kind") != CALIBRATION_KIND:
+        raise CalibrationError(
+            f"--out {path}: exists and is not a calibration file (kind {CALIBRATION_KIND!r}); "
+            "choose another path"
+        )
+
+
+def _check_finite(value, where: str) -> None:
+    """Refuse a result holding NaN or infinity (JSON cannot hold them), naming where."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{where}.{k}")
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{where}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise CalibrationError(f"the fit's {where} = {value}: not finite, nothing written")
+
+
 def calibrate_tactile(paths: list[str], out: str, params: SimParams) -> dict:
+    _check_out(out)
     recs = _load_all(paths, TactilePress)
     fingers = {r.finger for r in recs}
     if len(fingers) > 1:
         raise RecordingError(
             f"{paths}: presses of several fingertips {sorted(fingers)}: fit one fingertip per call"
         )
+    if not any((r.voltage > 0).any() for r in recs):
+        raise RecordingError(f"{paths}: no taxel reads a voltage above 0 V: no curve to fit")
     fit = fit_tactile(recs, params.tactile.v_max)
     bad = [k for k, f in enumerate(fit["flags"]) if f != "ok"]
     curve = fit["curve"]
+    if not all(math.isfinite(curve[k]) for k in "abc"):
+        raise RecordingError(
+            f"{paths}: no taxel could be fitted ({len(bad)} of {len(fit['flags'])} flagged "
+            "dead or stuck, the rest without readings): nothing written"
+        )
     update = {
         "tactile": {
             "curve_a": curve["a"],
@@ -51,6 +97,7 @@ def calibrate_tactile(paths: list[str], out: str, params: SimParams) -> dict:
         "converged_fraction": fit["converged_fraction"],
         "dead_zone_samples": fit["dead_zone_samples"],
     }
+    _check_finite({"mean_fit_error": details["mean_fit_error"]}, "tactile_fit")
     write_calibration(out, update, "tactile_fit", details, paths)
     return {
         "curve_a": curve["a"],
@@ -71,11 +118,17 @@ def calibrate_joints(
     plot: str | None,
     progress: bool,
 ) -> dict:
+    _check_out(out)
+    if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
+        raise CalibrationError(f"--generations {generations!r}: expected an integer >= 1")
     recs = _load_all(paths, JointResponse)
+    for p, r in zip(paths, recs, strict=True):
+        check_fittable(r, params, str(p))
     fit = fit_joints(
         recs, params, grouping=grouping, max_generations=generations, progress=progress
     )
     update = {"hand": {"kp": fit["kp"], "kd": fit["kd"]}}
+    _check_finite(fit, "joint_fit")
     write_calibration(out, update, "joint_fit", fit, paths)
     if plot:
         plot_fit(recs, params, fit, plot)

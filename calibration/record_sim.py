@@ -27,7 +27,7 @@ from calibration.effects import (
 )
 from calibration.errors import CalibrationError
 from calibration.joint_sim import JointReplay
-from calibration.recordings import TAXELS, JointResponse, TactilePress
+from calibration.recordings import FINGERS, TAXELS, JointResponse, TactilePress
 from writing_rl.errors import SimulationInstabilityError
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
 from writing_rl.sim.simulator import open_hand_q
@@ -39,11 +39,29 @@ steps of every size, so a torque limit shows as an amplitude dependence the gain
 
 
 def _check_effects(effects: dict, subsystem: str, library: dict) -> None:
-    """Every effect named must exist (in the library or outside it) and act on `subsystem`."""
-    for name in effects:
+    """Every effect named must exist (in the library or outside it), act on `subsystem`, and
+    have a finite value within its parameter's bounds (the library's lo, hi)."""
+    for name, value in effects.items():
         sub = subsystem_of(name, library)  # LibraryError for an unknown name
         if sub != subsystem:
             raise CalibrationError(f"effect {name!r} acts on the {sub}, not on the {subsystem}")
+        numeric = isinstance(value, int | float) and not isinstance(value, bool)
+        if not numeric or not math.isfinite(value):
+            raise CalibrationError(f"effect {name}={value!r}: expected a finite number")
+        if name in library:
+            p = library[name].param
+            if not p.lo <= value <= p.hi:
+                raise CalibrationError(
+                    f"effect {name}={value!r} is out of range: its {p.name} is allowed "
+                    f"[{p.lo}, {p.hi}] {p.unit}".rstrip()
+                )
+
+
+def _check_ar1(ar1: float) -> None:
+    """AR(1) noise needs a coefficient in [0, 1): 1 never decorrelates (its innovation's
+    scale sqrt(1 - ar1^2) is 0), above 1 it diverges."""
+    if isinstance(ar1, bool) or not isinstance(ar1, int | float) or not 0 <= ar1 < 1:
+        raise CalibrationError(f"ar1 = {ar1!r}: the AR(1) coefficient is allowed [0, 1)")
 
 
 def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
@@ -95,6 +113,7 @@ def record_joint_response(
     effects = effects or {}
     library = load_library()
     _check_effects(effects, "joints", library)
+    _check_ar1(ar1)
     replay = JointReplay(params, 1)
     driven = effective_command(q_cmd, effects, library, rate)
     q, unstable = replay.replay(
@@ -214,6 +233,9 @@ def record_tactile_press(
     tp = params.tactile
     effects = dict(effects or {})
     _check_effects(effects, "taxels", load_library())
+    _check_ar1(ar1)
+    if finger not in FINGERS:
+        raise CalibrationError(f"finger {finger!r}: expected one of {FINGERS}")
     t = np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
     force = press_profile(pattern, t, max_force, presses, tp.rows, tp.cols)
     a = tp.curve_a * (1 + curve_spread * sensor.standard_normal(TAXELS))

@@ -10,8 +10,11 @@ Formats (DESIGN.md; the simulator writes the same, `calibration.record_sim`):
   order); `rate_hz`; `finger`; optional `meta`.
 
 `load_recording` validates everything and raises `RecordingError` naming the file, the key and
-what was expected: a missing key, a wrong shape, NaN or infinite values (with their count;
-they never reach a fit), time that does not increase, a rate that does not match `t`.
+what was expected: a file that is not a readable `.npz` (truncated, empty, pickled objects), a
+missing key, a wrong dtype or shape (`rate_hz` one number, `kind`/`signal`/`finger` one
+string), NaN or infinite values (with their count; they never reach a fit), time that does not
+increase, a rate that does not match `t`, joint names that are not the hand's joints (or
+repeat one), a finger that is not one of the hand's fingertips.
 
 Writing one from your own logs::
 
@@ -23,14 +26,19 @@ Writing one from your own logs::
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from calibration.errors import CalibrationError
+from writing_rl.sim.params import FINGER_JOINTS
 
 TAXELS = 128
+FINGERS = ("f1", "f2", "f3")
+"""The fingertips a tactile press can come from."""
 
 
 class RecordingError(CalibrationError):
@@ -100,18 +108,56 @@ def _time(path: Path, t: np.ndarray, rate_hz: float) -> None:
         _fail(path, "rate_hz", f"the rate of t ({measured:.4g} Hz)", f"{rate_hz:.4g} Hz")
 
 
+def _text(path: Path, key: str, a: np.ndarray) -> str:
+    """A string entry (a 0-d or one-element array of text)."""
+    if a.dtype.kind not in "US" or a.size != 1:
+        _fail(path, key, "one string", f"{a.dtype} array of shape {a.shape}")
+    return str(a.reshape(()))
+
+
+def _number(path: Path, key: str, a: np.ndarray) -> float:
+    """A numeric scalar entry."""
+    if a.dtype.kind not in "iuf" or a.size != 1:
+        _fail(path, key, "one number", f"{a.dtype} array of shape {a.shape}")
+    return float(a.reshape(()))
+
+
+def _array(path: Path, key: str, a: np.ndarray) -> np.ndarray:
+    if a.dtype.kind not in "biuf":
+        _fail(path, key, "a numeric array", f"dtype {a.dtype}")
+    return np.asarray(a, dtype=float)
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    if not path.exists():
+        raise RecordingError(f"{path}: recording not found")
+    if path.is_dir():
+        raise RecordingError(f"{path}: a folder, not a .npz recording")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if not isinstance(npz, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            return {k: npz[k] for k in npz.files}
+    except (
+        OSError,
+        ValueError,
+        EOFError,
+        KeyError,
+        zipfile.BadZipFile,
+        zlib.error,
+        NotImplementedError,
+    ) as e:
+        why = str(e) or type(e).__name__
+        raise RecordingError(f"{path}: not a readable .npz recording ({why})") from None
+
+
 def load_recording(path: str | Path) -> JointResponse | TactilePress:
     """Load and validate one recording (either kind)."""
     path = Path(path)
-    if not path.exists():
-        raise RecordingError(f"{path}: recording not found")
-    try:
-        data = dict(np.load(path, allow_pickle=False))
-    except (OSError, ValueError) as e:
-        raise RecordingError(f"{path}: not a readable .npz recording ({e})") from None
+    data = _read_npz(path)
     if "kind" not in data:
         _fail(path, "kind", f"one of {sorted(REQUIRED)}", "no such key")
-    kind = str(data["kind"])
+    kind = _text(path, "kind", data["kind"])
     if kind not in REQUIRED:
         _fail(path, "kind", f"one of {sorted(REQUIRED)}", repr(kind))
     for key in REQUIRED[kind]:
@@ -120,26 +166,41 @@ def load_recording(path: str | Path) -> JointResponse | TactilePress:
     meta = {}
     if "meta" in data:
         try:
-            meta = json.loads(str(data["meta"]))
-        except json.JSONDecodeError:
+            meta = json.loads(_text(path, "meta", data["meta"]))
+        except (json.JSONDecodeError, RecursionError):
             _fail(path, "meta", "a JSON string", "invalid JSON")
-    t = np.asarray(data["t"], dtype=float)
-    rate = float(data["rate_hz"])
+        if not isinstance(meta, dict):
+            _fail(path, "meta", "a JSON object", type(meta).__name__)
+    t = _array(path, "t", data["t"])
+    rate = _number(path, "rate_hz", data["rate_hz"])
     _time(path, t, rate)
     if kind == "joint_response":
-        names = tuple(str(n) for n in np.atleast_1d(data["joint_names"]))
-        q_cmd, q = (np.asarray(data[k], dtype=float) for k in ("q_cmd", "q"))
+        raw = np.atleast_1d(data["joint_names"])
+        if raw.dtype.kind not in "US" or raw.ndim != 1 or raw.size == 0:
+            _fail(path, "joint_names", "a 1-D array of joint names", f"{raw.dtype} {raw.shape}")
+        names = tuple(str(n) for n in raw)
+        unknown = [n for n in names if n not in FINGER_JOINTS]
+        if unknown:
+            _fail(path, "joint_names", f"names of the hand's joints {FINGER_JOINTS}", f"{unknown}")
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            _fail(path, "joint_names", "each joint once", f"{repeated} repeated")
+        signal = _text(path, "signal", data["signal"])
+        q_cmd, q = (_array(path, k, data[k]) for k in ("q_cmd", "q"))
         for key, a in (("q_cmd", q_cmd), ("q", q)):
             if a.shape != (len(t), len(names)):
                 _fail(path, key, f"shape ({len(t)}, {len(names)}) (T, J)", f"shape {a.shape}")
             _finite(path, key, a)
-        return JointResponse(t, q_cmd, q, names, rate, str(data["signal"]), meta)
-    force, voltage = (np.asarray(data[k], dtype=float) for k in ("force", "voltage"))
+        return JointResponse(t, q_cmd, q, names, rate, signal, meta)
+    finger = _text(path, "finger", data["finger"])
+    if finger not in FINGERS:
+        _fail(path, "finger", f"one of {FINGERS}", repr(finger))
+    force, voltage = (_array(path, k, data[k]) for k in ("force", "voltage"))
     for key, a in (("force", force), ("voltage", voltage)):
         if a.shape != (len(t), TAXELS):
             _fail(path, key, f"shape ({len(t)}, {TAXELS}) (T, taxels)", f"shape {a.shape}")
         _finite(path, key, a)
-    return TactilePress(t, force, voltage, rate, str(data["finger"]), meta)
+    return TactilePress(t, force, voltage, rate, finger, meta)
 
 
 def save_recording(rec: JointResponse | TactilePress, path: str | Path) -> Path:

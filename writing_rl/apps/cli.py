@@ -30,10 +30,21 @@ from pathlib import Path
 from writing_rl.errors import InhandError
 
 
+def _at_least(option: str, value, least: float) -> None:
+    """Refuse a numeric option below `least` (or not finite) before any work, in one line."""
+    values = value if isinstance(value, list | tuple) else [value]
+    for v in values:
+        if v is None:
+            continue
+        if not (v == v and abs(v) != float("inf")) or v < least:  # NaN, inf, too small
+            raise InhandError(f"{option} {v!r}: expected a finite number >= {least}")
+
+
 def _sim_demo(args: argparse.Namespace) -> int:
     from writing_rl.apps.demo import DemoConfig, run_demo, write_demo
     from writing_rl.sim.params import load_params, save_params
 
+    _at_least("--seed", args.seed, 0)
     params = load_params(args.params)
     config = DemoConfig(circle_radius=args.circle_radius, circles=args.circles, seed=args.seed)
     out = Path(args.out)
@@ -48,6 +59,8 @@ def _sim_demo(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from writing_rl.sim.params import load_params
 
+    for option in ("steps", "repeats", "num_envs", "env_steps", "pool_size"):
+        _at_least("--" + option.replace("_", "-"), getattr(args, option), 1)
     params = load_params(args.params)
     if args.target == "sim":
         from writing_rl.apps.bench import bench_sim
@@ -109,6 +122,7 @@ def _estimate(args: argparse.Namespace) -> int:
     from writing_rl.apps.estimate_eval import SCENARIOS, evaluate, plot
     from writing_rl.sim.params import load_params
 
+    _at_least("--steps", args.steps, 1)
     params = load_params(args.params)
     scenarios = tuple(args.scenarios or SCENARIOS)
     for name in scenarios:
@@ -225,6 +239,7 @@ def _write(args: argparse.Namespace) -> int:
     from writing_rl.learn.write import glyph_metrics, plot_text, write_text
     from writing_rl.task.strokes import glyph_line
 
+    glyph_line(args.text, size=args.size / 1000.0)  # bad text or size: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
     run = write_text(actor, params, config, args.text, args.size, progress=not args.quiet)
     out = Path(args.out)
@@ -239,7 +254,8 @@ def _record_sim(args: argparse.Namespace) -> int:
     from calibration.commands import record
     from writing_rl.sim.params import load_params
 
-    glyph_line(args.text, size=args.size / 1000.0)  # bad text or size: refused before loading
+    _at_least("--seed", args.seed, 0)
+    _at_least("--sensor-seed", args.sensor_seed, 0)
     effects = {}
     for item in args.effect or []:
         name, _, value = item.partition("=")
@@ -288,6 +304,8 @@ def _gap(args: argparse.Namespace) -> int:
     from calibration.recordings import RecordingError, TactilePress, load_recording
     from writing_rl.sim.params import load_params
 
+    _at_least("--max-effects", args.max_effects, 0)
+    _at_least("--gain-prior-sd", args.gain_prior_sd, 1e-9)
     params = load_params(args.params)
     recs = [load_recording(p) for p in args.recordings]
     fingers = {r.finger for r in recs if isinstance(r, TactilePress)}
@@ -314,6 +332,9 @@ def _gap(args: argparse.Namespace) -> int:
 def _gap_benchmark(args: argparse.Namespace) -> int:
     from calibration.gap_benchmark import benchmark, markdown, merge
 
+    _at_least("--seeds", args.seeds, 1)
+    _at_least("--first-seed", args.first_seed, 0)
+    _at_least("--jobs", args.jobs, 1)
     try:
         if args.merge:
             runs = []
@@ -352,6 +373,7 @@ def _export(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from writing_rl.deploy.controller import replay
 
+    _at_least("--seed", args.seed, 0)
     print(json.dumps(replay(args.export_dir, args.stroke, args.backend, args.seed), indent=2))
     return 0
 
@@ -488,6 +510,8 @@ def _parser_train(sub) -> None:
 
 def _parser_evaluate(sub) -> None:
     """`inhand evaluate`."""
+    from writing_rl.task.strokes import GLYPH_SIZE
+
     evaluate = sub.add_parser("evaluate", help="a policy on Table I's shapes, digits, text")
     evaluate.add_argument(
         "checkpoint", nargs="?", default=None, help="(default: the shipped policy)"
@@ -520,11 +544,15 @@ def _parser_write(sub) -> None:
         help="the hand writes TEXT in simulation, glyph by glyph, the arm moving along the line",
     )
     write.add_argument("text")
+    write.add_argument(
+        "--size",
+        type=float,
+        default=1000.0 * GLYPH_SIZE,
+        help="glyph (cap) height, mm (default: %(default)s)",
+    )
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")
     write.add_argument("--quiet", action="store_true")
-    from writing_rl.task.strokes import GLYPH_SIZE
-
     write.set_defaults(func=_write)
 
 
@@ -544,12 +572,6 @@ def _parser_record_sim(sub) -> None:
         "--effect",
         action="append",
         metavar="NAME=VALUE",
-    write.add_argument(
-        "--size",
-        type=float,
-        default=1000.0 * GLYPH_SIZE,
-        help="glyph (cap) height, mm (default: %(default)s)",
-    )
         help="add a hidden library effect of the recording's subsystem (repeatable)",
     )
     rec.add_argument("--ar1", type=float, default=0.0, help="AR(1) coloured noise coefficient")

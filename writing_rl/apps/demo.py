@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from writing_rl.errors import ParameterError
+from writing_rl.errors import ParameterError, SimulationInstabilityError
 from writing_rl.sim.grasp import descend, run_grasp
 from writing_rl.sim.params import SimParams
 from writing_rl.sim.scripted import flexion_offsets
@@ -37,6 +37,8 @@ class DemoConfig:
                 raise ParameterError(f"demo.{name} = {getattr(self, name)!r} must be >= 0")
         if self.circles < 1:
             raise ParameterError(f"demo.circles = {self.circles} must be >= 1")
+        if self.seed < 0:
+            raise ParameterError(f"demo.seed = {self.seed} must be >= 0")
 
 
 def run_demo(params: SimParams, config: DemoConfig, progress: bool = True) -> dict:
@@ -144,7 +146,24 @@ def plot_demo(result: dict, path: Path) -> None:
 
 
 def write_demo(result: dict, out: Path) -> dict:
+    """Write the summary (standard JSON: a non-finite value is written as null) and the plot;
+    a run that went unstable or has a non-finite value raises `SimulationInstabilityError`
+    naming it, after the summary is written."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(result["summary"], indent=2) + "\n")
+    summary = result["summary"]
+
+    def finite(v):
+        if isinstance(v, list):
+            return [finite(x) for x in v]
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+
+    safe = {k: finite(v) for k, v in summary.items()}
+    bad = [k for k in summary if safe[k] != summary[k]]
+    (out / "summary.json").write_text(json.dumps(safe, indent=2, allow_nan=False) + "\n")
+    if bad or summary.get("unstable"):
+        raise SimulationInstabilityError(
+            f"{out / 'summary.json'}: the simulation blew up (unstable: "
+            f"{summary.get('unstable')}; not finite, written as null: {bad})"
+        )
     plot_demo(result, out / "sim_demo.png")
-    return result["summary"]
+    return summary
