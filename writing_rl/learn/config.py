@@ -70,6 +70,11 @@ class TrainConfig:
     picture_minutes: float = 5.0
     """How often the writing picture and the legibility scalars go to TensorBoard
     (`writing_rl.learn.pictures`; about 5 s each); 0: never."""
+    critic_warmup_frames: int = 0
+    """Frames at the start of a run in which only the critic learns (the actor's PPO loss and
+    entropy are not applied): for fine-tuning an actor-only checkpoint such as the shipped
+    policy, whose fresh critic's advantages would otherwise push the policy at random (a
+    fine-tune without it lost every digit's legibility in 1M frames)."""
     evaluate: bool = True
 
     def __post_init__(self) -> None:
@@ -128,7 +133,13 @@ ALLOWED: dict[str, tuple[str, Any]] = {
     },
     **{
         name: (">= 0", _non_negative)
-        for name in ("entropy_coeff", "critic_coeff", "randomize", "picture_minutes")
+        for name in (
+            "entropy_coeff",
+            "critic_coeff",
+            "randomize",
+            "picture_minutes",
+            "critic_warmup_frames",
+        )
     },
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
     "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),

@@ -382,6 +382,7 @@ class Trainer:
 
     def _update_on(self, batch: TensorDict) -> dict[str, float]:
         c = self.config
+        warmup = self.frames < c.critic_warmup_frames
         self.norm.update(batch["observation"])
         with torch.no_grad():
             self.advantage(batch)
@@ -393,7 +394,10 @@ class Trainer:
             for _ in range(max(1, c.frames_per_batch // c.minibatch)):
                 mb = self.buffer.sample()
                 out = self.loss(mb)
-                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                if warmup:  # a fresh critic learns the policy's values first (no PPO step)
+                    total = out["loss_critic"]
+                else:
+                    total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
                 self.optim.zero_grad()
                 total.backward()
                 grad = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
@@ -405,6 +409,7 @@ class Trainer:
                 count += 1
         stats = {f"train/{k}": v / count for k, v in sums.items()}
         stats["train/lr"] = self.optim.param_groups[0]["lr"]
+        stats["train/critic_warmup"] = float(warmup)
         nxt = batch["next"]
         for t in TERMS:
             stats[f"reward/{t}"] = float(nxt["reward_terms", t].mean())
