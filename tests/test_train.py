@@ -201,6 +201,7 @@ def test_a_short_run_on_a_trivial_target_improves_the_return(tmp_path):
         lr=3e-3,
         action_mode="offset",
         checkpoint_minutes=60.0,
+        picture_minutes=0.0,
     )
     trainer = Trainer.create(cfg, SimParams(), tmp_path / "run")
     trainer.train(progress=False)

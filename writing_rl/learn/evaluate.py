@@ -119,13 +119,18 @@ def rollout(
     return run_episodes(WritingTask(params, cfg, len(strokes), seed=seed), actor, progress)
 
 
-def run_episodes(task: WritingTask, actor, progress: bool = False) -> dict:
+def run_episodes(
+    task: WritingTask, actor, progress: bool = False, max_steps: int | None = None
+) -> dict:
     """Stroke i in environment i of `task`, from a reset, with the actor's mean action, until
-    every stroke ended or terminated; per-step traces [N, T, ...] (`rollout`'s result)."""
+    every stroke ended or terminated (or `max_steps` steps); per-step traces [N, T, ...]
+    (`rollout`'s result)."""
     n, cfg = task.num_envs, task.config
     strokes = task.stroke_names
     r = task.reset(strokes=np.arange(n))
     steps = int(task.stroke_len.max()) - 1
+    if max_steps is not None:
+        steps = min(steps, max_steps)
     active = np.ones(n, dtype=bool)
     rec = new_trace()
     for _ in tqdm(range(steps), desc="evaluate", disable=not progress):

@@ -21,6 +21,8 @@ from writing_rl.task.strokes import DIGITS
 from writing_rl.task.writing_task import WritingTask
 
 PICTURE_STROKES = ("circle_small", "heart", *DIGITS)
+MAX_STEPS = 600
+"""At most 12 s of writing per picture (a slow training speed would make strokes endless)."""
 
 
 class TrainingPictures:
@@ -34,7 +36,7 @@ class TrainingPictures:
         """The picture [H, W, 3] uint8 and the legibility scalars of `actor` now."""
         import matplotlib.pyplot as plt
 
-        run = run_episodes(self.task, actor)
+        run = run_episodes(self.task, actor, max_steps=MAX_STEPS)
         report = {"strokes": metrics(run)}
         digits = [m for name, m in report["strokes"].items() if name in DIGITS]
         scalars = {
