@@ -1,7 +1,7 @@
 """The taxel press model: voltages [T, K] of one fingertip's K taxels under known platform
 forces [T, K], with one shared curve and the library's taxel effects. `inhand record-sim
 tactile` writes data with it (effects hidden in it) and the gap workflow fits it
-(`calibration.tactile_gap`).
+(`calibration.gap.taxels`).
 
 Per frame, in this order (the operators are `writing_rl.sim.tactile`'s, so the simulator's signal
 model applies a calibrated effect the same way):

@@ -13,10 +13,10 @@ import pytest
 
 from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
-from calibration.gap_benchmark import GAIN_PERTURBATION, _summary, run_case, scenarios
+from calibration.gap.benchmark import GAIN_PERTURBATION, _summary, run_case, scenarios
+from calibration.gap.selection import split_trials, trial_counts
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, held_frames, save_recording
-from calibration.selection import split_trials, trial_counts
 from writing_rl.apps.cli import main
 from writing_rl.sim.params import SimParams, load_params
 from writing_rl.sim.rng import EnvRandom
@@ -181,7 +181,7 @@ def test_a_torque_limit_is_found_at_plausible_gains_and_viscous_friction_is_alia
 
 
 def test_the_structure_test_ignores_coloured_noise_and_sees_a_missing_gain():
-    from calibration.structure import joint_features, residual_structure
+    from calibration.gap.structure import joint_features, residual_structure
 
     rng = np.random.default_rng(0)
     t = np.arange(1001) / 250.0
@@ -337,7 +337,7 @@ def test_the_tactile_signal_model_applies_the_calibrated_effects():
 
 
 def test_the_protocol_table_has_the_issue_keys_for_the_seeds_asked():
-    from calibration.gap_benchmark import benchmark, markdown, merge
+    from calibration.gap.benchmark import benchmark, markdown, merge
 
     result = benchmark(1, ["taxel_control_white"], progress=False, first_seed=3)
     assert result["seeds"] == [3]
@@ -366,7 +366,7 @@ def test_the_protocol_table_has_the_issue_keys_for_the_seeds_asked():
 
 
 def test_wilson_interval_matches_the_score_formula():
-    from calibration.gap_benchmark import wilson95
+    from calibration.gap.benchmark import wilson95
 
     assert wilson95(10, 10) == pytest.approx([0.7225, 1.0], abs=1e-4)
     assert wilson95(0, 20) == pytest.approx([0.0, 0.1611], abs=1e-4)

@@ -330,7 +330,7 @@ def _gap(args: argparse.Namespace) -> int:
 
 
 def _gap_benchmark(args: argparse.Namespace) -> int:
-    from calibration.gap_benchmark import benchmark, markdown, merge
+    from calibration.gap.benchmark import benchmark, markdown, merge
 
     _at_least("--seeds", args.seeds, 1)
     _at_least("--first-seed", args.first_seed, 0)

@@ -1,4 +1,7 @@
-"""Is there structure left in the joints' residuals? A test that coloured noise cannot fool.
+"""Is there structure left in the residuals? Tests that coloured noise cannot fool, for the
+joints and for the taxels, and the noise floors they leave.
+
+The joints:
 
 A missing effect leaves a residual that depends on what the joint was doing: its command, its
 motion, its tracking error. Measurement noise, white or coloured, does not. So the test
@@ -14,6 +17,12 @@ and the command, pooled over joints and recordings, and asks two things:
 
 Structure remains when p < `ALPHA` and R^2 >= `MIN_SHARE`. Unlike a noise floor from first
 differences, neither statistic assumes the noise is white.
+
+The taxels: measurement noise is independent from taxel to taxel, white or coloured in time,
+while an effect the model lacks moves every loaded taxel the same way. `common_mode_ratio`
+compares the mean residual over the loaded taxels with what independent noise would give
+(~1); structure remains above `COMMON_MODE_LIMIT`. `independent_floor` is the noise's level
+from the same split.
 """
 
 from __future__ import annotations
@@ -92,3 +101,37 @@ def residual_structure(
         "n_eff": n_eff,
         "lag1_autocorrelation": rho,
     }
+
+
+COMMON_MODE_LIMIT = 3.0
+
+
+def common_mode_ratio(residuals: list[np.ndarray], loaded: list[np.ndarray]) -> float:
+    """K mean_t(m_t^2) / mean_t(s^2 K / n_t), m_t the mean residual over the n_t loaded taxels
+    at time t and s^2 the residual's mean square: ~1 when the taxels' residuals are independent
+    (measurement noise, white or coloured in time), >> 1 when they share structure (an effect
+    the model lacks moves every loaded taxel the same way)."""
+    num, den = 0.0, 0.0
+    ms = np.mean(np.concatenate([r[m] for r, m in zip(residuals, loaded, strict=True)]) ** 2)
+    for r, m in zip(residuals, loaded, strict=True):
+        n_t = m.sum(axis=1)
+        rows = n_t > 1
+        mean_t = np.where(m, r, 0.0).sum(axis=1)[rows] / n_t[rows]
+        num += float(np.sum(mean_t**2))
+        den += float(np.sum(ms / n_t[rows]))
+    return num / max(den, 1e-300)
+
+
+def independent_floor(residuals: list[np.ndarray], loaded: list[np.ndarray]) -> float:
+    """The measurement noise's level: the RMS of each loaded taxel's residual about the mean
+    of the taxels loaded with it, scaled by n / (n - 1). Right for white and coloured noise
+    alike; structure the taxels share is not counted."""
+    ss, count = 0.0, 0
+    for r, m in zip(residuals, loaded, strict=True):
+        n_t = m.sum(axis=1)
+        rows = n_t > 1
+        mean_t = np.where(m, r, 0.0).sum(axis=1)[rows] / n_t[rows]
+        dev = np.where(m[rows], r[rows] - mean_t[:, None], 0.0)
+        ss += float(np.sum(dev**2 * (n_t[rows] / (n_t[rows] - 1))[:, None]))
+        count += int(m[rows].sum())
+    return math.sqrt(ss / max(count, 1))

@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from calibration.effects import load_library, subsystem_of
 from calibration.errors import CalibrationError
-from calibration.gap import run_gap
+from calibration.gap.workflow import run_gap
 from calibration.record_sim import record_joint_response, record_tactile_press
 from writing_rl.sim.params import SimParams
 

@@ -1,10 +1,12 @@
-"""One round of the gap workflow's greedy selection, shared by the joints and the taxels.
+"""The gap workflow's trials and gates, shared by the joints and the taxels: the split of the
+recordings into fit, validation and test trials, the effective sample size and BIC, the gates
+a candidate must pass, and one round of the greedy selection.
 
 A candidate is a dict with `name`, `dbic`, `value`, `ci` ([lo, hi]), `held_rmse` and `gates`
-(gate name -> passed). The best candidate that passes every gate (lowest dBIC) is accepted;
-a runner-up that also passes, is within dBIC 6 and is a listed confound makes it `ambiguous`
-(with the experiment that separates them); every other candidate is rejected with the gates
-it failed.
+(gate name -> passed: `candidate_gates`). The best candidate that passes every gate (lowest
+dBIC) is accepted; a runner-up that also passes, is within dBIC 6 and is a listed confound
+makes it `ambiguous` (with the experiment that separates them); every other candidate is
+rejected with the gates it failed.
 """
 
 from __future__ import annotations
@@ -18,6 +20,11 @@ from calibration.errors import CalibrationError
 
 AMBIGUOUS_DBIC = 6.0
 MIN_EFFECTIVE_N = 10.0
+BIC_GATE = -10
+"""A candidate is accepted, and an accepted effect kept by the backward pass, only where it
+lowers BIC by more than 10 (dBIC <= -10)."""
+HELD_OUT_RATIO = 0.9
+"""A candidate must bring the validation trial's RMSE to 90% of the current model's or less."""
 
 
 def lag1(residuals: list[np.ndarray]) -> float:
@@ -68,6 +75,26 @@ def trial_counts(fit: list, validation: list, test: list) -> dict:
         "validation": len(validation),
         "test": len(test),
         "test_untouched": test[0] is not validation[0],
+    }
+
+
+def candidate_gates(
+    d_bic: float,
+    value: float,
+    half: float,
+    null: float,
+    held_rmse: float,
+    baseline_held: float,
+    at_bound: bool,
+) -> dict[str, bool]:
+    """The gates of a candidate (gate name -> passed, in the order the report lists failures):
+    its dBIC, its 95% interval (`value` +- `half`) excluding the effect's `null`, its held-out
+    RMSE against the current model's (`baseline_held`), and its value off its bounds."""
+    return {
+        "delta_bic": d_bic <= BIC_GATE,
+        "interval_excludes_null": abs(value - null) > half,
+        "held_out_improves_10pct": held_rmse <= HELD_OUT_RATIO * baseline_held,
+        "not_at_bound": not at_bound,
     }
 
 
@@ -135,6 +162,7 @@ def backward_rejection(name: str, subsystem: str, delta_bic: float) -> dict:
         "name": name,
         "subsystem": subsystem,
         "round": "backward",
-        "reason": f"backward pass: dBIC {delta_bic:.1f} > -10 beside the other accepted effects",
+        "reason": f"backward pass: dBIC {delta_bic:.1f} > {BIC_GATE} beside the other accepted "
+        "effects",
         "delta_bic": delta_bic,
     }

@@ -1,0 +1,415 @@
+"""The gap workflow for the joints: joint-response recordings against the servo model
+(`calibration.gap.joint_refit`); `run_joint_gap` is the joint half of
+`calibration.gap.workflow.run_gap`.
+
+1. Replay the recordings with the current model (MuJoCo's warning counters checked: a blown-up
+   simulation is a finding, reported, not a residual) and refit its per-group gains: the
+   nominal model.
+2. Diagnose the residuals (`calibration.gap.diagnostics`): bias, whiteness (lag-1
+   autocorrelation, Ljung-Box Q), the command-velocity -> residual cross-correlation (its peak
+   lag), the residual conditioned on the sign of the joint velocity, on the posture and on the
+   size of the tracking error (amplitude), and its share of power below 5 Hz (spectrum);
+   before and after.
+3. For every library effect (`calibration.effects`), fit it jointly with the gains (Levenberg-
+   Marquardt on finite-difference Jacobians, every column one simulation of one batch; a
+   multi-start over the effect's bounds from the current and the prior gains), and score
+   it: BIC on the effective sample size (n_eff = n (1 - rho1) / (1 + rho1), rho1 the lag-1
+   autocorrelation in time of the candidate's own residual), a 95% interval from the
+   Gauss-Newton covariance inflated by n / n_eff, and the RMSE on the validation recording.
+   Per round the candidates are ranked cheaply first (the best start's SSE, forward
+   simulations only) and the best `RANKED_FITS` fitted.
+4. Accept greedily, one effect per round, while the best candidate passes every gate
+   (`calibration.gap.selection`): dBIC <= -10, its interval excludes the null value, held-out
+   RMSE improves by >= 10%, not at a bound. A confounded runner-up within dBIC 6 makes the
+   effect `ambiguous`, with the experiment that tells them apart.
+5. Report what remains (`calibration.gap.structure`): if the final residual still depends on
+   the motion and the command (a regression on them, significant on the effective sample size
+   and explaining >= 5% of the residual), the gap is `unexplained`, with that share; it is
+   never presented as a named effect. Coloured measurement noise does not depend on the
+   motion, so it does not pass for structure.
+
+Recordings are split by file (`calibration.gap.selection.split_trials`): the last is the
+untouched test trial (the gap table and plots), the one before it the validation trial (the
+held-out gate), the rest fit; with only two, the second is both.
+After the forward rounds, one backward pass refits without each accepted effect in turn and
+drops any that no longer improves BIC by 10 beside the others; then the accepted set is
+refitted with the gains.
+
+An effect that enters the model exactly as a nominal parameter does (`Effect.alias`: viscous
+friction is joint damping, as the servo's Kd is) is always named `ambiguous` with that
+parameter, with the experiment that would separate them: either it won its BIC contest (the
+gains' prior held Kd near the given one: it is in the calibration file), or the refitted Kd
+exceeds the given one by more than the prior's sd (it is already in that Kd).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.effects import Effect, load_library
+from calibration.errors import CalibrationError
+from calibration.gap.diagnostics import joint_diagnostics
+from calibration.gap.joint_refit import (
+    GAIN_PRIOR_LOG_SD,
+    GROUPS,
+    Model,
+    Simulator,
+    covariance,
+    fit,
+    fit_best,
+    gains_at_bound,
+    half_width,
+    multistart,
+    observed_frames,
+)
+from calibration.gap.selection import (
+    BIC_GATE,
+    backward_rejection,
+    candidate_gates,
+    delta_bic,
+    effective_n,
+    every_trial,
+    judge_round,
+    split_trials,
+    trial_counts,
+)
+from calibration.gap.structure import joint_features, residual_structure
+from calibration.recordings import JointResponse
+from writing_rl.sim.params import SimParams
+
+ALIAS_COMPETITOR = {"kd": "servo Kd (nominal gain)"}
+"""`Effect.alias` -> the nominal parameter that an aliased effect is `ambiguous` with."""
+NOMINAL_ITERATIONS = 25
+"""LM iterations of the nominal fit (the gains alone), run to convergence: every candidate is
+judged against its best."""
+RANKED_FITS = 4
+"""Candidates fitted per round, the best by their cheap rank (the rest are `ranked out`)."""
+
+
+@dataclass
+class JointTrials:
+    """The recordings of one joint workflow, split (`split_trials`), and the simulator that
+    replays them; `n` is the data rows of a fit's residual and `frames` the observed frames
+    per fit recording (both set from the nominal fit)."""
+
+    sim: Simulator
+    library: dict[str, Effect]
+    fit: list[JointResponse]
+    held: list[JointResponse]
+    test: list[JointResponse]
+    n: int = 0
+    frames: list[int] = field(default_factory=list)
+
+    @property
+    def all(self) -> list[JointResponse]:
+        """Every recording once: the fit trials, the validation trial, the test trial if
+        distinct."""
+        return every_trial(self.fit, self.held, self.test)
+
+    def n_eff_of(self, fi: dict) -> float:
+        """`effective_n` from a fit's own residual, in time per joint."""
+        per_rec = np.split(fi["residual"], np.cumsum([8 * m for m in self.frames])[:-1])
+        return effective_n(self.n, [r.reshape(-1, 8) for r in per_rec])
+
+    def held_rmse(self, model: Model) -> float:
+        """The model's RMSE (rad) on the validation trial's observed frames."""
+        s = self.sim.run(self.held, [model])[0][0]
+        return float(np.sqrt(np.mean((s - self.held[0].q)[observed_frames(self.held[0])] ** 2)))
+
+
+@dataclass
+class Selection:
+    """Where the greedy selection stands: the current model, its data SSE, parameter count,
+    held-out RMSE (rad) and effective sample size, and the report entries so far."""
+
+    model: Model
+    sse: float
+    k: int
+    held: float
+    n_eff: float
+    accepted: list[dict] = field(default_factory=list)
+    rejected: list[dict] = field(default_factory=list)
+
+
+def run_joint_gap(
+    recs: list[JointResponse],
+    params: SimParams,
+    max_effects: int = 3,
+    library: dict[str, Effect] | None = None,
+    progress: bool = True,
+    gain_prior_sd: float = GAIN_PRIOR_LOG_SD,
+) -> dict:
+    """The joint half of `run_gap` (its report keys, `_traces` for the plots)."""
+    library = load_library() if library is None else library
+    fit_recs, held, test = split_trials(recs, "joint")
+    names = [n for n in library if library[n].subsystem == "joints"]
+    trials = JointTrials(Simulator(params, library, gain_prior_sd), library, fit_recs, held, test)
+    sim = trials.sim
+    given = Model(
+        np.log([np.mean(np.asarray(params.hand.kp)[g]) for g in GROUPS]),
+        np.log([np.mean(np.asarray(params.hand.kd)[g]) for g in GROUPS]),
+        {},
+    )
+    before_all = [s[0] for s in sim.run(trials.all, [given])]
+    diag_before = joint_diagnostics(trials.all, before_all)
+    # the nominal model converged: every candidate is judged against its best, not against
+    # gains that its own refit would go on improving
+    sim.prior_weight = diag_before["noise_floor_first_difference_rad"] / sim.gain_prior_sd
+    current, info = fit(sim, fit_recs, given, [], library, iterations=NOMINAL_ITERATIONS)
+    trials.n = len(info["residual"])
+    trials.frames = [int(observed_frames(r).sum()) for r in fit_recs]
+    sel = Selection(current, info["sse"], 6, trials.held_rmse(current), trials.n_eff_of(info))
+    _forward_rounds(trials, sel, names, given, max_effects, progress)
+    _backward_pass(trials, sel)
+    _final_refit(trials, sel, names)
+    return _joint_report(trials, sel, before_all, diag_before)
+
+
+def _forward_rounds(
+    trials: JointTrials,
+    sel: Selection,
+    names: list[str],
+    given: Model,
+    max_effects: int,
+    progress: bool,
+) -> None:
+    """Up to `max_effects` rounds: rank every effect not yet in the model cheaply (the best
+    start's SSE, forward simulations only), fit the best `RANKED_FITS`, and accept the best that
+    passes every gate (`judge_round`); stop at a round where none does."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)
+    for _ in range(max_effects):
+        round_no = len(sel.accepted) + 1
+        ranked = {
+            name: multistart(trials.sim, trials.fit, sel.model, name, trials.library, prior=given)
+            for name in names
+            if name not in sel.model.effects
+        }
+        order = sorted(ranked, key=lambda nm: ranked[nm][1])
+        for name in order[RANKED_FITS:]:
+            ratio = ranked[name][1] / ranked[order[0]][1]
+            sel.rejected.append(_ranked_out(name, round_no, ratio))
+        bar.update(len(order[RANKED_FITS:]))
+        candidates = []
+        for name in order[:RANKED_FITS]:
+            candidates.append(_candidate(trials, sel, name, ranked[name][0]))
+            bar.update(1)
+        best, entry, rejected_now = judge_round(
+            candidates, trials.library, round_no, "rad", sel.held
+        )
+        sel.rejected += rejected_now
+        if best is None:
+            break
+        sel.accepted.append(entry)
+        sel.model = best["model"]
+        sel.held, sel.sse, sel.k = best["held_rmse"], best["sse"], best["k"]
+        sel.n_eff = best["n_eff"]
+    bar.close()
+
+
+def _ranked_out(name: str, round_no: int, ratio: float) -> dict:
+    """The rejected entry of a candidate not fitted (`ratio`: its best start's SSE over the
+    best candidate's)."""
+    return {
+        "name": name,
+        "subsystem": "joints",
+        "round": round_no,
+        "reason": f"ranked out: its best start's SSE is {ratio:.2f}x the best candidate's "
+        f"(only the best {RANKED_FITS} are fitted)",
+        "delta_bic": None,
+    }
+
+
+def _candidate(trials: JointTrials, sel: Selection, name: str, starts: list[Model]) -> dict:
+    """Effect `name` fitted from `starts` jointly with the gains and the effects already
+    accepted (one that absorbed part of this one, a lag standing in for a delay, gives it
+    back), scored against the current model: a candidate for `judge_round`."""
+    free = [*sel.model.effects, name]
+    model, fi = fit_best(trials.sim, trials.fit, starts, free, trials.library)
+    k = 6 + len(sel.model.effects) + 1
+    n_eff = trials.n_eff_of(fi)
+    d_bic = delta_bic(fi["sse"], k, sel.sse, sel.k, n_eff)
+    half = half_width(fi, len(free) - 1, n_eff)
+    value = model.effects[name]
+    h = trials.held_rmse(model)
+    null = trials.library[name].param.null
+    return {
+        "name": name,
+        "model": model,
+        "sse": fi["sse"],
+        "dbic": d_bic,
+        "value": value,
+        "ci": [value - half, value + half],
+        "held_rmse": h,
+        "gates": candidate_gates(d_bic, value, half, null, h, sel.held, name in fi["at_bound"]),
+        "k": k,
+        "n_eff": n_eff,
+    }
+
+
+def _backward_pass(trials: JointTrials, sel: Selection) -> None:
+    """One backward pass: each accepted effect (where there are several) refitted away in turn,
+    and dropped where it no longer earns its place beside the others (BIC on the full model's
+    effective sample size, as it was judged going forward)."""
+    for name in list(sel.model.effects) if len(sel.model.effects) > 1 else []:
+        current = sel.model
+        rest = [e for e in current.effects if e != name]
+        start = Model(current.log_kp, current.log_kd, {e: current.effects[e] for e in rest})
+        model, fi = fit(trials.sim, trials.fit, start, rest, trials.library)
+        d_bic = delta_bic(sel.sse, sel.k, fi["sse"], sel.k - 1, sel.n_eff)
+        if d_bic > BIC_GATE:
+            sel.model, sel.sse, sel.k = model, fi["sse"], sel.k - 1
+            sel.n_eff = trials.n_eff_of(fi)
+            sel.accepted = [e for e in sel.accepted if e["name"] != name]
+            sel.rejected.append(backward_rejection(name, "joints", d_bic))
+
+
+def _final_refit(trials: JointTrials, sel: Selection, names: list[str]) -> None:
+    """The accepted set refitted with the gains; its entries get the final values, intervals
+    and held-out RMSE, an aliased one is `ambiguous` with the nominal parameter, and an aliased
+    effect not accepted is judged from how far the refitted nominal parameters stray from the
+    given ones (`_alias_entry`)."""
+    library = trials.library
+    current, final_fit = fit(trials.sim, trials.fit, sel.model, list(sel.model.effects), library)
+    sel.model = current
+    final_held, n_eff = trials.held_rmse(current), trials.n_eff_of(final_fit)
+    for i, name in enumerate(current.effects):  # the report gives the final values
+        entry = next(e for e in sel.accepted if e["name"] == name)
+        ((pname, p),) = entry["params"].items()
+        value, half = current.effects[name], half_width(final_fit, i, n_eff)
+        entry["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
+        entry["evidence"]["held_out_rmse_after_rad"] = final_held
+        if library[name].alias:  # won against a Kd held near the given one by the prior
+            entry["status"] = "ambiguous"
+            entry["competing"] = ALIAS_COMPETITOR[library[name].alias]
+            entry["experiment"] = library[name].experiment
+    for name in [n for n in names if library[n].alias and n not in current.effects]:
+        entry = _alias_entry(name, library[name], current, final_fit, trials.sim, n_eff, final_held)
+        if entry is not None:
+            sel.accepted.append(entry)
+
+
+def _joint_report(
+    trials: JointTrials, sel: Selection, before_all: list[np.ndarray], diag_before: dict
+) -> dict:
+    """The joints' part of the report for the selected model: diagnostics after, the
+    structure test on every recording and the gap on the untouched test trial."""
+    sim, current, test = trials.sim, sel.model, trials.test
+    all_recs = trials.all
+    after_all = [s[0] for s in sim.run(all_recs, [current])]
+    diag_after = joint_diagnostics(all_recs, after_all)
+    kp, kd = current.gains()
+    structure = residual_structure(
+        [(s - r.q)[1:] for r, s in zip(all_recs, after_all, strict=True)],
+        [joint_features(r.q_cmd, s, sim.rate) for r, s in zip(all_recs, after_all, strict=True)],
+    )
+    before_test, after_test = before_all[-1], after_all[-1]
+    floor = float(np.sqrt(np.mean(np.square(structure["noise_rms"]))))
+    return {
+        "effects": sel.accepted,
+        "rejected": sel.rejected,
+        "gap": _test_gap(test[0], before_test, after_test, structure["noise_rms"]),
+        "unexplained": {
+            "structure_remains": structure["structure_remains"],
+            "residual_variance_share": structure["explained_share"],
+            "rmse_rad": diag_after["rmse_rad"],
+            "noise_floor_rad": floor,
+            "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
+            "structure_test": structure,
+        },
+        "diagnostics": {"before": diag_before, "after": diag_after},
+        "fitted": {
+            "kp": kp.tolist(),
+            "kd": kd.tolist(),
+            "effects": dict(current.effects),
+            "gains_at_bound": gains_at_bound(current, sim),
+            "gain_prior_sd": sim.gain_prior_sd,
+        },
+        "unstable_simulations": sim.unstable,
+        "recordings": trial_counts(trials.fit, trials.held, test),
+        "_traces": {
+            "before": before_test,
+            "after": after_test,
+            "measured": test[0].q,
+            "t": test[0].t,
+        },
+    }
+
+
+def _test_gap(
+    test: JointResponse, before: np.ndarray, after: np.ndarray, noise_rms: list[float]
+) -> dict:
+    """Per joint, the test trial's RMSE (rad, observed frames) before and after, their ratio
+    and the structure test's noise floor."""
+    seen = observed_frames(test)
+    gap = {}
+    for j, joint in enumerate(test.joint_names):
+        b = float(np.sqrt(np.mean((before - test.q)[seen, j] ** 2)))
+        a = float(np.sqrt(np.mean((after - test.q)[seen, j] ** 2)))
+        gap[joint] = {
+            "held_out_rmse_before_rad": b,
+            "held_out_rmse_after_rad": a,
+            "shrink": b / max(a, 1e-12),
+            "noise_floor_rad": noise_rms[j],
+        }
+    return gap
+
+
+def _alias_entry(
+    name: str, effect: Effect, model: Model, fi: dict, sim: Simulator, n_eff: float, held: float
+) -> dict | None:
+    """The report entry of an effect aliased with the servo's Kd (`Effect.alias`), or None.
+
+    Its value is the damping the refit added to the given Kd, b = mean over joints of
+    (kd_fit - kd_given) with a 95% interval from the fit's covariance (its prior rows
+    included; inflated by n / n_eff). It is named, `ambiguous` with the servo's Kd, when that
+    interval excludes 0 and b exceeds the gains' prior sd (`Simulator.gain_prior_sd`) of the given
+    Kd: more damping than the given gains' tolerance allows. The refitted Kd already holds it:
+    the calibration file does not add it again (`held`: the model's held-out RMSE, rad)."""
+    if effect.alias != "kd":
+        raise CalibrationError(f"effect {name}: unknown alias {effect.alias!r}")
+    counts = np.array([len(g) for g in GROUPS], dtype=float)
+    kd_fit = np.exp(model.log_kd)
+    kd_given = np.exp(sim.prior_log_gains[3:6])
+    value = float(counts @ (kd_fit - kd_given) / counts.sum())
+    grad = np.zeros(fi["jacobian"].shape[1])
+    grad[3:6] = kd_fit * counts / counts.sum()
+    cov = covariance(fi, n_eff)
+    if cov is None:
+        return None
+    half = 1.96 * math.sqrt(max(float(grad @ cov @ grad), 0.0))
+    given = float(counts @ kd_given / counts.sum())
+    tolerance = given * (math.exp(sim.gain_prior_sd) - 1.0)
+    if not (value - half > 0 and value > tolerance):
+        return None
+    return {
+        "name": name,
+        "subsystem": effect.subsystem,
+        "description": effect.description,
+        "params": {
+            effect.param.name: {
+                "value": value,
+                "unit": effect.param.unit,
+                "ci95": [value - half, value + half],
+            }
+        },
+        "evidence": {
+            "delta_bic": None,
+            "kd_given": given,
+            "kd_refitted": float(counts @ kd_fit / counts.sum()),
+            "tolerance": tolerance,
+            "held_out_rmse_before_rad": held,
+            "held_out_rmse_after_rad": held,
+            "n_eff": n_eff,
+            "detectors": list(effect.detectors),
+            "note": "aliased with the servo's Kd: the refitted damping exceeds the given Kd "
+            "beyond its tolerance; already in the refitted kd (not added again)",
+        },
+        "status": "ambiguous",
+        "competing": ALIAS_COMPETITOR["kd"],
+        "experiment": effect.experiment,
+    }

@@ -1,0 +1,154 @@
+"""The gap workflow's outputs: `write_report` writes DIR/report.json (the report as
+`calibration.gap.workflow.run_gap` returns it, less its traces), DIR/report.md (`markdown`:
+the named effects, the gap per channel, what remains unexplained, the rejected candidates),
+the residual plots (`calibration.gap.plots`) and DIR/calibration.json (`calibration_update`:
+every named effect in its `SimParams` field, with the refitted gains and taxel curve).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from calibration.effects import load_library, params_update
+from calibration.files import write_calibration
+from calibration.gap.plots import plot_residuals
+from writing_rl.sim.params import SimParams, params_to_dict
+
+SCALE = {"joints": (1e3, "mrad", "rad"), "taxels": (1e3, "mV", "V")}
+"""Subsystem -> (factor, unit) that report.md shows its RMSEs in, and the report keys' SI unit."""
+
+
+def write_report(report: dict, out: str | Path, params: SimParams) -> None:
+    """DIR/report.json, DIR/report.md, DIR/residuals_<subsystem>.png and DIR/calibration.json
+    (the model the workflow started from, `params`, with the refitted gains and taxel curve and
+    every named effect in its `SimParams` field; the simulator loads it with `--params
+    DIR/calibration.json`; an earlier run's file there is replaced, not merged)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    traces = report.pop("_traces")
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(markdown(report))
+    for name, tr in traces.items():
+        plot_residuals(tr, out / f"residuals_{name}.png", name)
+    update, details = calibration_update(report["fitted"])
+    # the whole updated model: the one the workflow started from (`params`) with this run's
+    # refits and effects, never merged with an earlier run's file in the same folder
+    model = _merge_update(params_to_dict(params), update)
+    write_calibration(out / "calibration.json", model, "gap_effects", details, [], merge=False)
+    report["_traces"] = traces
+
+
+def markdown(report: dict) -> str:
+    """report.md: the named effects, the gap on the test trial, what remains, the rejected."""
+    lines = ["# Gap report", ""]
+    lines += _effect_lines(report)
+    lines += ["", "The gap on the test trial (the last recording of each subsystem):", ""]
+    lines += _gap_lines(report)
+    lines.append("")
+    lines += _unexplained_lines(report)
+    lines += [
+        "",
+        "Rejected: " + ", ".join(f"{r['name']} ({r['reason']})" for r in report["rejected"]),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _effect_lines(report: dict) -> list[str]:
+    """The table of named effects: status, value, interval, dBIC, validation RMSE."""
+    lines = [
+        "| subsystem | effect | status | parameter | value | 95% CI | dBIC | "
+        "validation RMSE before -> after |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in report["effects"]:
+        ((pname, p),) = e["params"].items()
+        ev = e["evidence"]
+        k, unit, si = SCALE[e["subsystem"]]
+        lines.append(
+            f"| {e['subsystem']} | {e['name']} | {e['status']}"
+            + (f" (vs {e['competing']}: {e['experiment']})" if "competing" in e else "")
+            + (
+                "; structure remains after it: it may stand in for an effect outside the library"
+                if e.get("residual_structure_remains")
+                else ""
+            )
+            + f" | {pname} ({p['unit']}) | {p['value']:.4g} | "
+            f"[{p['ci95'][0]:.4g}, {p['ci95'][1]:.4g}] | "
+            + ("-" if ev["delta_bic"] is None else f"{ev['delta_bic']:.1f}")
+            + " | "
+            f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
+            f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
+        )
+    return lines
+
+
+def _gap_lines(report: dict) -> list[str]:
+    """How each subsystem's recordings were used, and the gap table per channel."""
+    lines = []
+    for name, counts in report.get("recordings", {}).items():
+        untouched = "untouched" if counts["test_untouched"] else "also the validation trial"
+        lines.append(
+            f"- {name}: {counts['fit']} fit, {counts['validation']} validation, "
+            f"{counts['test']} test ({untouched})"
+        )
+    lines += ["", "| channel | test RMSE before | after | shrink | noise floor |"]
+    lines += ["|---|---|---|---|---|"]
+    for ch, g in report["gap"].items():
+        si = "rad" if "held_out_rmse_before_rad" in g else "V"
+        unit = "mrad" if si == "rad" else "mV"
+        lines.append(
+            f"| {ch} | {1e3 * g[f'held_out_rmse_before_{si}']:.3f} {unit} | "
+            f"{1e3 * g[f'held_out_rmse_after_{si}']:.3f} {unit} | {g['shrink']:.1f}x | "
+            f"{1e3 * g[f'noise_floor_{si}']:.3f} {unit} |"
+        )
+    return lines
+
+
+def _unexplained_lines(report: dict) -> list[str]:
+    """Per subsystem, whether structure remains and the test that says so."""
+    lines = []
+    for name, u in report["unexplained"]["subsystems"].items():
+        si = "rad" if name == "joints" else "V"
+        unit = "mrad" if si == "rad" else "mV"
+        if "common_mode_ratio" in u:
+            test = (
+                f"common-mode ratio {u['common_mode_ratio']:.2f}, "
+                f"{100 * u['residual_variance_share']:.0f}% of the residual variance unexplained"
+            )
+        else:
+            st = u["structure_test"]
+            test = (
+                f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit}; the motion and the "
+                f"command explain {100 * st['explained_share']:.1f}% of the residual, "
+                f"p = {st['p_value']:.2g} on n_eff = {st['n_eff']:.0f}"
+            )
+        lines.append(
+            f"{name}: unexplained structure remains: {u['structure_remains']} (residual "
+            f"{1e3 * u[f'rmse_{si}']:.3f} {unit}, {test})."
+        )
+    return lines
+
+
+def calibration_update(fitted: dict) -> tuple[dict, dict]:
+    """(the `SimParams` update, the calibration file's details) from a report's `fitted`: the
+    joints' refitted gains and named effects, the taxels' curve and named effects."""
+    update: dict = {}
+    details: dict = {"note": "fitted by inhand gap"}
+    library = load_library()
+    if "joints" in fitted:
+        j = fitted["joints"]
+        update = _merge_update(update, {"hand": {"kp": j["kp"], "kd": j["kd"]}})
+        update = _merge_update(update, params_update(j["effects"], library))
+        details["joint_effects"] = j["effects"]
+    if "taxels" in fitted:
+        t = dict(fitted["taxels"])
+        curve = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}
+        update = _merge_update(update, {"tactile": curve})
+        update = _merge_update(update, params_update(t, library))
+        details["taxel_effects"] = t
+    return update, details
+
+
+def _merge_update(a: dict, b: dict) -> dict:
+    return {k: {**a.get(k, {}), **b.get(k, {})} for k in {**a, **b}}

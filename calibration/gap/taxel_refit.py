@@ -1,0 +1,342 @@
+"""The taxels' refit: the fingertip's shared curve (a, b, c) with the taxel effects of the
+library, against tactile-press recordings (`calibration.taxel_model`).
+
+`PressData` holds the recordings' loaded samples on the usable taxels (dead and stuck ones,
+flagged as in `calibration.tactile_fit`, are left out; `usable_taxels`); `TaxelFit` simulates
+them for a parameter vector [log a, log b, c, effects..., (log gains [K])] and fits it
+(Levenberg-Marquardt on finite differences; `taxel_gain_spread` fits one gain per taxel, its
+Jacobian block taken from one simultaneous perturbation since each taxel's reading depends on
+its own gain). `starts_for` and `fit_with_line_search` start and finish a candidate's fit (a
+grid over the effect's bounds, a bounded 1-D search for thresholds), `value_and_interval` gives
+its value and 95% interval. Which effects to fit and keep is `calibration.gap.taxels`'.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calibration.recordings import TactilePress
+from calibration.taxel_model import TaxelModel, press_voltage
+from writing_rl.sim.params import SimParams
+
+GAIN_BOUNDS = (0.5, 2.0)
+
+
+class PressData:
+    """The recordings' platform forces and voltages on the usable taxels, and the rows that
+    count (loaded samples)."""
+
+    def __init__(self, recs: list[TactilePress], use: np.ndarray):
+        self.recs = recs
+        self.use = use
+        self.loaded = [r.force[:, use] > 0 for r in recs]
+
+    def residual(self, voltages: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(
+            [
+                (v[:, self.use] - r.voltage[:, self.use])[m]
+                for r, v, m in zip(self.recs, voltages, self.loaded, strict=True)
+            ]  # fmt: skip
+        )
+
+    def taxel_of_rows(self) -> np.ndarray:
+        """The usable-taxel index (0..K-1) of every residual row."""
+        return np.concatenate([np.nonzero(m)[1] for m in self.loaded])
+
+
+def usable_taxels(recs: list[TactilePress]) -> tuple[np.ndarray, list[str]]:
+    """[K] bool (not dead, not stuck) and the flags per taxel."""
+    force = np.concatenate([r.force for r in recs])
+    volt = np.concatenate([r.voltage for r in recs])
+    flags = []
+    for k in range(force.shape[1]):
+        if np.all(volt[:, k] == 0.0) and force[:, k].max() > 0.05:
+            flags.append("dead")
+        elif np.ptp(volt[:, k]) < 1e-9 and volt[:, k].max() > 0 and np.ptp(force[:, k]) > 0:
+            flags.append("stuck")
+        else:
+            flags.append("ok")
+    return np.array([f == "ok" for f in flags]), flags
+
+
+class TaxelFit:
+    """Simulates press recordings for a parameter vector [log a, log b, c, effects..., (log
+    gains [K] when `gains`)] and fits it."""
+
+    def __init__(self, data: PressData, params: SimParams, names: list[str], library, gains):
+        self.data, self.params, self.names, self.library = data, params, names, library
+        self.gains = gains
+        self.k = int(data.use.sum())
+        t = params.tactile
+        p = [library[n].param for n in names]
+        # the gain spread's own entry is a placeholder held at its null: the gains carry it
+        fixed = [n == "taxel_gain_spread" for n in names]
+        self.lo = np.array(
+            [-np.inf, -np.inf, 0.0] + [q.null if f else q.lo for q, f in zip(p, fixed, strict=True)]
+        )
+        self.hi = np.array(
+            [np.inf, np.inf, 1.0] + [q.null if f else q.hi for q, f in zip(p, fixed, strict=True)]
+        )
+        self.free_globals = [i for i in range(3 + len(names)) if i < 3 or not fixed[i - 3]]
+        # thresholds (saturation, dead zone) need steps that cross samples
+        self.steps = np.array([1e-4, 1e-4, 1e-5] + [1e-2 * (q.hi - q.lo) for q in p])
+        if gains:
+            lg = np.log(GAIN_BOUNDS)
+            self.lo = np.concatenate([self.lo, np.full(self.k, lg[0])])
+            self.hi = np.concatenate([self.hi, np.full(self.k, lg[1])])
+        self.v_max = t.v_max
+        self.rows_taxel = data.taxel_of_rows()
+
+    def model(self, x: np.ndarray) -> TaxelModel:
+        x = np.clip(x, self.lo, self.hi)
+        g = len(self.names)
+        effects = {n: float(v) for n, v in zip(self.names, x[3 : 3 + g], strict=True)}
+        gains = None
+        if self.gains:
+            gains = np.ones(len(self.data.use))
+            gains[self.data.use] = np.exp(x[3 + g :])
+        return TaxelModel(math.exp(x[0]), math.exp(x[1]), float(x[2]), effects, gains)
+
+    def simulate(self, x: np.ndarray, recs: list[TactilePress] | None = None) -> list[np.ndarray]:
+        m, t = self.model(x), self.params.tactile
+        recs = self.data.recs if recs is None else recs
+        return [press_voltage(r.force, r.rate_hz, m, t.rows, t.cols, self.v_max) for r in recs]
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        """The data residual (V); with per-taxel gains one more entry pins their mean log to 0
+        (the curve's a carries the common scale)."""
+        r = self.data.residual(self.simulate(x))
+        if self.gains:
+            r = np.append(r, self._pin(len(r)) * np.mean(x[3 + len(self.names) :]))
+        return r
+
+    @staticmethod
+    def _pin(n_rows: int) -> float:
+        return math.sqrt(n_rows)  # V per unit mean log gain, over all rows
+
+    def fit(
+        self, x0: np.ndarray, iterations: int = 30, only: list[int] | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """Levenberg-Marquardt on the normal equations (dense global block, diagonal gain
+        block), on every entry or `only` those; returns x and {residual, jtj, sse, at_bound}."""
+        x = np.clip(x0, self.lo, self.hi)
+        r = self.residual(x)
+        cost = r @ r
+        lam = 1e-3
+        jtj = np.eye(len(x))
+        keep = None if only is None else np.isin(np.arange(len(x)), only)
+        for _ in range(iterations):
+            jtj, jtr = self._normal_equations(x, r, only)
+            if keep is not None:  # the other entries held: unit rows, no gradient
+                jtj = np.where(keep[:, None] & keep[None, :], jtj, np.diag(~keep * 1.0))
+                jtr = np.where(keep, jtr, 0.0)
+            accepted = False
+            for _ in range(6):
+                a = jtj + lam * np.diag(np.maximum(np.diag(jtj), 1e-12))
+                try:
+                    dx = -np.linalg.solve(a, jtr)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                x_new = np.clip(x + dx, self.lo, self.hi)
+                r_new = self.residual(x_new)
+                c_new = r_new @ r_new
+                if c_new < cost:
+                    rel = (cost - c_new) / max(cost, 1e-300)
+                    x, r, cost, lam, accepted = x_new, r_new, c_new, lam / 10, True
+                    break
+                lam *= 10
+            if not accepted or rel < 1e-9:
+                break
+        jtj, _ = self._normal_equations(x, r)
+        g = 3 + len(self.names)
+        at_bound = [
+            n
+            for i, n in enumerate(self.names)
+            if 3 + i in self.free_globals
+            and min(abs(x[3 + i] - self.lo[3 + i]), abs(x[3 + i] - self.hi[3 + i]))
+            < 0.2 * self.steps[3 + i]
+        ]
+        return x, {"residual": r, "jtj": jtj, "sse": float(cost), "at_bound": at_bound, "g": g}
+
+    def _normal_equations(
+        self, x: np.ndarray, r: np.ndarray, only: list[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        g = 3 + len(self.names)
+        nd = len(self.rows_taxel)  # data rows (the pin, if any, is the last entry)
+        rd = r[:nd]
+        jg = np.zeros((nd, g))
+        for i in self.free_globals:
+            if only is not None and i not in only:
+                continue
+            step = self.steps[i] if x[i] + self.steps[i] <= self.hi[i] else -self.steps[i]
+            xp = x.copy()
+            xp[i] += step
+            jg[:, i] = (self.residual(xp)[:nd] - rd) / step
+        p = len(x)
+        jtj = np.zeros((p, p))
+        jtr = np.zeros(p)
+        jtj[:g, :g] = jg.T @ jg
+        jtr[:g] = jg.T @ rd
+        if self.gains and (only is None or any(i >= g for i in only)):
+            h = 1e-4
+            xp = x.copy()
+            xp[g:] += h
+            jd = (self.residual(xp)[:nd] - rd) / h  # row i: d r_i / d log g_(taxel of row i)
+            tax = self.rows_taxel
+            jtj[g:, g:] = np.diag(np.bincount(tax, jd * jd, self.k))
+            jtr[g:] = np.bincount(tax, jd * rd, self.k)
+            cross = np.stack([np.bincount(tax, jg[:, i] * jd, self.k) for i in range(g)])
+            jtj[:g, g:] = cross
+            jtj[g:, :g] = cross.T
+            w = self._pin(nd) / self.k  # the pin's derivative by each log gain
+            jtj[g:, g:] += w * w
+            jtr[g:] += w * r[nd]
+        return jtj, jtr
+
+
+def fit_with_line_search(
+    f: TaxelFit, x0: np.ndarray, i: int, width_share: float = 0.15
+) -> tuple[np.ndarray, dict]:
+    """LM, then a bounded 1-D search on entry i (the new effect: thresholds such as a
+    saturation or a dead zone have derivatives only where samples cross them), then LM again."""
+    from scipy.optimize import minimize_scalar
+
+    x, fi = f.fit(x0)
+    if i not in f.free_globals:
+        return x, fi
+    lo, hi = f.lo[i], f.hi[i]
+    width = width_share * (hi - lo)
+
+    def sse(v: float) -> float:
+        xv = x.copy()
+        xv[i] = v
+        return float(np.sum(f.residual(xv) ** 2))
+
+    res = minimize_scalar(
+        sse,
+        bounds=(max(lo, x[i] - width), min(hi, x[i] + width)),
+        method="bounded",
+        options={"xatol": 1e-4 * (hi - lo)},
+    )
+    if res.fun < fi["sse"]:
+        x = x.copy()
+        x[i] = res.x
+        x, fi = f.fit(x)
+    return x, fi
+
+
+THRESHOLD_STARTS = 3
+"""Starts fitted for a threshold effect (a saturation, a dead zone): the best grid points. The
+curve trades off against a threshold (a dead zone against c) and its SSE is a staircase in
+it, so from one start the fit keeps the grid point it started at: a 0.05 N dead zone came back
+0.033 N (the grid point below) on one seed of ten, with structure left."""
+
+
+def starts_for(
+    f: TaxelFit, cur: TaxelFit, x_cur: np.ndarray, current: list[str], name, library
+) -> list[np.ndarray]:
+    """Starts for fitting the new effect `name` with the kept ones: the current fit's values
+    for those, and for the new one the best of a grid (a threshold: the best
+    `THRESHOLD_STARTS` grid points, each with the curve briefly refitted)."""
+    g_cur = 3 + len(current)
+    x0 = np.concatenate([x_cur[:g_cur], [library[name].param.null]])
+    if f.gains:
+        gains = x_cur[g_cur:] if cur.gains else np.zeros(f.k)
+        x0 = np.concatenate([x0, gains])
+    p = library[name].param
+    if name == "taxel_gain_spread":
+        x0[g_cur] = p.null
+        return [x0]
+    # a grid over the bounds; for thresholds each point with the curve refitted briefly (they
+    # trade off against it: a dead zone against c, a saturation against a and b)
+    threshold = library[name].hook in ("voltage_clip", "force_deadband")
+    scored = []
+    for v in np.linspace(p.lo, p.hi, 13):
+        if abs(v - p.null) < 1e-12:
+            continue
+        x = x0.copy()
+        x[g_cur] = v
+        if threshold:
+            x, fi = f.fit(x, iterations=2, only=[0, 1, 2])
+            sse = fi["sse"]
+        else:
+            sse = float(np.sum(f.residual(x) ** 2))
+        scored.append((sse, len(scored), x))
+    scored.sort(key=lambda t: (t[0], t[1]))
+    return [x for _, _, x in scored[: THRESHOLD_STARTS if threshold else 1]]
+
+
+def value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
+    """The effect's value and its 95% half-width (Gauss-Newton covariance inflated by
+    n / n_eff). For the gain spread: sigma = the per-taxel gains' spread, less the part their
+    own uncertainty explains, with a chi-square interval over the K taxels."""
+    k = len(x)
+    s2 = fi["sse"] / max(n - k, 1)
+    free = np.array(f.free_globals + list(range(3 + len(f.names), k)))
+    cov = np.full((k, k), np.inf)
+    try:  # over the free entries (the gain spread's placeholder is held)
+        cov[np.ix_(free, free)] = np.linalg.inv(fi["jtj"][np.ix_(free, free)]) * s2 * (n / n_eff)
+    except np.linalg.LinAlgError:
+        pass
+    g = fi["g"]
+    if name == "taxel_gain_spread":
+        gains = np.exp(x[g:])
+        # the estimates' own variance about their mean (the common mode is the curve's a)
+        c = cov[g:, g:]
+        centered = np.diag(c) - 2 * c.mean(axis=1) + c.mean()
+        var_est = float(np.mean(np.clip(centered, 0, None) * gains**2))
+        var = max(float(np.var(gains, ddof=1)) - var_est, 0.0)
+        sigma = math.sqrt(var)
+        half = 1.96 * math.sqrt(var / (2 * max(len(gains) - 1, 1)) + var_est / len(gains))
+        return sigma, half
+    i = f.names.index(name)
+    if f.library[name].hook in STEP_HOOKS:
+        return float(x[3 + i]), profile_half_width(f, x, 3 + i, fi["sse"], s2 * n / n_eff)
+    return float(x[3 + i]), 1.96 * math.sqrt(max(cov[3 + i, 3 + i], 0.0))
+
+
+STEP_HOOKS = ("force_deadband",)
+"""Effects whose voltages jump where a sample crosses the parameter (a dead zone's edge): the
+SSE is a staircase in it, its derivative zero almost everywhere, so a Gauss-Newton interval
+is meaningless; `profile_half_width` gives theirs."""
+
+
+def profile_half_width(f: TaxelFit, x: np.ndarray, i: int, sse0: float, s2_eff: float) -> float:
+    """The 95% half-width of entry i from its profile, the others held: how far it can move
+    either way before the SSE rises by chi2(1, 0.95) = 3.84 noise variances (`s2_eff`: the
+    variance inflated by n / n_eff). Steps outward (growing) to the first value over the limit,
+    then bisects the crossing; the larger side is the half-width."""
+    limit = sse0 + 3.84 * s2_eff
+    span = f.hi[i] - f.lo[i]
+
+    def sse(v: float) -> float:
+        xv = x.copy()
+        xv[i] = v
+        return float(np.sum(f.residual(xv) ** 2))
+
+    widths = []
+    for sign in (-1.0, 1.0):
+        ok, step, bad = 0.0, 1e-4 * span, None
+        while bad is None:
+            d = ok + step
+            v = x[i] + sign * d
+            if not f.lo[i] <= v <= f.hi[i]:
+                break
+            if sse(v) > limit:
+                bad = d
+            else:
+                ok, step = d, step * 2.0
+        if bad is None:  # the bound is inside the interval
+            widths.append(abs((f.hi[i] if sign > 0 else f.lo[i]) - x[i]))
+            continue
+        for _ in range(12):
+            mid = 0.5 * (ok + bad)
+            if sse(x[i] + sign * mid) > limit:
+                bad = mid
+            else:
+                ok = mid
+        widths.append(bad)
+    return float(max(widths))

@@ -1,0 +1,311 @@
+"""The gap workflow for the taxels: tactile-press recordings against `calibration.taxel_model`
+(the refit: `calibration.gap.taxel_refit`); `run_tactile_gap` is the taxel half of
+`calibration.gap.workflow.run_gap`.
+
+1. The nominal model is the simulator's: one shared curve (a, b, c) for the fingertip, refitted
+   to the fit recordings (dead and stuck taxels, flagged as in `calibration.tactile_fit`, are
+   left out). Residuals are model minus measured voltage on every loaded sample (platform force
+   > 0) of every taxel.
+2. Diagnostics, before and after (`calibration.gap.diagnostics`): bias, lag-1
+   autocorrelation, the residual while loading minus while unloading (hysteresis, creep), its
+   trend during holds (creep), the spread of the per-taxel residual-vs-force slopes (gain
+   spread), its correlation with the neighbours' load minus the taxel's own (crosstalk), its
+   mean at high voltage (saturation) and at light load (a dead zone).
+3. Every taxel effect of the library is fitted jointly with the curve (Levenberg-Marquardt on
+   finite differences; `taxel_gain_spread` fits one gain per taxel, its Jacobian block taken
+   from one simultaneous perturbation since each taxel's reading depends on its own gain; a
+   multi-start over the effect's bounds, a 1-D search for thresholds) and scored as the
+   joints' are (`calibration.gap.joints`): BIC on the effective sample size (from the
+   candidate's own residual), a 95% interval, the held-out RMSE, the bounds.
+4. Greedy acceptance with the same gates (`calibration.gap.selection`), confounded runners-up
+   marked `ambiguous`; one backward pass drops an effect that no longer improves BIC by 10
+   beside the others; the accepted set is refitted together. What remains is judged by the
+   taxels' common-mode ratio (`calibration.gap.structure`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.effects import Effect
+from calibration.gap.diagnostics import taxel_diagnostics
+from calibration.gap.selection import (
+    BIC_GATE,
+    backward_rejection,
+    candidate_gates,
+    delta_bic,
+    effective_n,
+    every_trial,
+    judge_round,
+    split_trials,
+    trial_counts,
+)
+from calibration.gap.structure import COMMON_MODE_LIMIT, common_mode_ratio, independent_floor
+from calibration.gap.taxel_refit import (
+    PressData,
+    TaxelFit,
+    fit_with_line_search,
+    starts_for,
+    usable_taxels,
+    value_and_interval,
+)
+from calibration.recordings import TactilePress
+from writing_rl.sim.params import SimParams
+
+
+class TaxelTrials:
+    """The press recordings of one taxel workflow, split (`split_trials`), on the usable taxels;
+    `n` is the data rows of a fit's residual (set from the nominal fit)."""
+
+    def __init__(self, recs: list[TactilePress], params: SimParams, library: dict[str, Effect]):
+        self.fit, self.held, self.test = split_trials(recs, "tactile")
+        self.use, self.flags = usable_taxels(recs)
+        self.fit_data = PressData(self.fit, self.use)
+        self.held_data = PressData(self.held, self.use)
+        # every recording once: the fit trials, the validation trial, the test trial if distinct
+        self.all = every_trial(self.fit, self.held, self.test)
+        self.extra = self.all[len(self.fit) :]
+        self.params, self.library = params, library
+        self.n = 0
+
+    def fitter(self, free: list[str]) -> TaxelFit:
+        """A fit of the curve with the effects `free` on the fit recordings (per-taxel gains
+        where the gain spread is among them)."""
+        return TaxelFit(self.fit_data, self.params, free, self.library, "taxel_gain_spread" in free)
+
+    def simulate_all(self, f: TaxelFit, x: np.ndarray) -> list[np.ndarray]:
+        """Voltages [T, taxels] for every recording (`all`), for parameters x of `f`."""
+        return f.simulate(x) + f.simulate(x, self.extra)
+
+    def model_n_eff(self, f: TaxelFit, x: np.ndarray) -> float:
+        """`effective_n` from the model's own residual (in time, per taxel)."""
+        sims = f.simulate(x)
+        residuals = [(v - r.voltage)[:, self.use] for r, v in zip(self.fit, sims, strict=True)]
+        return effective_n(self.n, residuals)
+
+    def held_rmse(self, f: TaxelFit, x: np.ndarray) -> float:
+        """The model's RMSE (V) on the validation trial's loaded samples."""
+        r = self.held_data.residual(f.simulate(x, self.held))
+        return float(np.sqrt(np.mean(r**2)))
+
+
+def n_params(free: list[str]) -> int:
+    """The curve and one per effect: the per-taxel gains count as a random effect whose
+    one parameter is their spread sigma (127 free gains in the penalty would let the
+    autocorrelation that another missing effect leaves veto them; the held-out gate and
+    sigma's interval are what guard against fitting noise with them)."""
+    return 3 + len(free)
+
+
+@dataclass
+class Selection:
+    """Where the greedy selection stands: the effects in the model (`names`, in the order of
+    its parameter vector), its fit and parameters, its data SSE, parameter count and held-out
+    RMSE (V), and the report entries so far."""
+
+    names: list[str]
+    fit: TaxelFit
+    x: np.ndarray
+    sse: float
+    k: int
+    held: float
+    accepted: list[dict] = field(default_factory=list)
+    rejected: list[dict] = field(default_factory=list)
+
+
+def run_tactile_gap(
+    recs: list[TactilePress],
+    params: SimParams,
+    library: dict[str, Effect],
+    max_effects: int = 3,
+    progress: bool = True,
+) -> dict:
+    """The taxel half of `calibration.gap.workflow.run_gap` (same report keys)."""
+    trials = TaxelTrials(recs, params, library)
+    names = [n for n in library if library[n].subsystem == "taxels"]
+    tp = params.tactile
+    x_given = np.array([math.log(tp.curve_a), math.log(tp.curve_b), tp.curve_c])
+    nominal = trials.fitter([])
+    before_all = trials.simulate_all(nominal, x_given)
+    diag_before = taxel_diagnostics(PressData(trials.all, trials.use), before_all, params)
+    x_cur, info = nominal.fit(x_given)
+    trials.n = len(info["residual"])
+    sel = Selection([], nominal, x_cur, info["sse"], 3, trials.held_rmse(nominal, x_cur))
+    _forward_rounds(trials, sel, names, max_effects, progress)
+    _backward_pass(trials, sel)
+    if len(sel.names) > 1:
+        sel.x = _refit_accepted(trials, sel)
+    return _taxel_report(trials, sel, before_all, diag_before)
+
+
+def _forward_rounds(
+    trials: TaxelTrials, sel: Selection, names: list[str], max_effects: int, progress: bool
+) -> None:
+    """Up to `max_effects` rounds: fit every effect not yet in the model with those that are,
+    and accept the best that passes every gate (`judge_round`); stop at a round where none
+    does."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=max_effects * len(names), desc="gap taxels", disable=not progress)
+    for _ in range(max_effects):
+        candidates = []
+        for name in [n for n in names if n not in sel.names]:
+            candidates.append(_candidate(trials, sel, name))
+            bar.update(1)
+        best, entry, rejected_now = judge_round(
+            candidates, trials.library, len(sel.accepted) + 1, "V", sel.held
+        )
+        sel.rejected += rejected_now
+        if best is None:
+            break
+        sel.accepted.append(entry)
+        sel.names = sel.names + [best["name"]]
+        sel.fit, sel.x = best["fit"], best["x"]
+        sel.sse, sel.k, sel.held = best["sse"], best["k"], best["held_rmse"]
+    bar.close()
+
+
+def _candidate(trials: TaxelTrials, sel: Selection, name: str) -> dict:
+    """Effect `name` fitted with the curve and the effects already in the model, from its
+    starts (`starts_for`; the lowest SSE wins), scored against the current model: a
+    candidate for `judge_round`."""
+    library = trials.library
+    free = sel.names + [name]
+    f = trials.fitter(free)
+    fits = [
+        fit_with_line_search(f, x0, 3 + len(sel.names))
+        for x0 in starts_for(f, sel.fit, sel.x, sel.names, name, library)
+    ]
+    x, fi = min(fits, key=lambda xf: xf[1]["sse"])
+    k = n_params(free)
+    n_eff = trials.model_n_eff(f, x)
+    d_bic = delta_bic(fi["sse"], k, sel.sse, sel.k, n_eff)
+    value, half = value_and_interval(f, x, fi, name, trials.n, n_eff)
+    h = trials.held_rmse(f, x)
+    null = library[name].param.null
+    return {
+        "name": name,
+        "fit": f,
+        "x": x,
+        "sse": fi["sse"],
+        "dbic": d_bic,
+        "value": value,
+        "ci": [value - half, value + half],
+        "held_rmse": h,
+        "gates": candidate_gates(d_bic, value, half, null, h, sel.held, name in fi["at_bound"]),
+        "k": k,
+        "n_eff": n_eff,
+    }
+
+
+def _backward_pass(trials: TaxelTrials, sel: Selection) -> None:
+    """One backward pass: each accepted effect (where there are several) refitted away in turn
+    (the others from their current values), and dropped where it no longer earns its place
+    beside the others (BIC on the full model's effective sample size)."""
+    for name in list(sel.names) if len(sel.names) > 1 else []:
+        current = sel.names
+        rest = [c for c in current if c != name]
+        f = trials.fitter(rest)
+        i = current.index(name)
+        g = 3 + len(current)
+        x0 = np.concatenate([sel.x[: 3 + i], sel.x[3 + i + 1 : g]])
+        if f.gains:
+            x0 = np.concatenate([x0, sel.x[g:]])
+        x, fi = f.fit(x0)
+        n_eff = trials.model_n_eff(sel.fit, sel.x)
+        d_bic = delta_bic(sel.sse, sel.k, fi["sse"], n_params(rest), n_eff)
+        if d_bic > BIC_GATE:
+            sel.names, sel.fit, sel.x = rest, f, x
+            sel.sse, sel.k = fi["sse"], n_params(rest)
+            sel.accepted = [e for e in sel.accepted if e["name"] != name]
+            sel.rejected.append(backward_rejection(name, "taxels", d_bic))
+
+
+def _refit_accepted(trials: TaxelTrials, sel: Selection) -> np.ndarray:
+    """The last step: the accepted set refitted together, each effect in turn given a bounded
+    1-D search (a greedy round can leave an earlier effect in a local minimum that a later one
+    explains better: hysteresis fitted before creep), then LM on all; the accepted entries get
+    the final values, intervals and held-out RMSE. Returns the refitted parameters."""
+    f, x, current = sel.fit, sel.x, sel.names
+    fi = None
+    for i in range(len(current)):
+        x, fi = fit_with_line_search(f, x, 3 + i, width_share=0.5)
+    if fi is None:
+        return x
+    n_eff = trials.model_n_eff(f, x)
+    h = trials.held_rmse(f, x)
+    for e, name in zip(sel.accepted, current, strict=True):
+        value, half = value_and_interval(f, x, fi, name, trials.n, n_eff)
+        ((pname, p),) = e["params"].items()
+        e["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
+        e["evidence"]["held_out_rmse_after_V"] = h
+        e["evidence"]["refitted_with"] = [c for c in current if c != name]
+    return x
+
+
+def _taxel_report(
+    trials: TaxelTrials, sel: Selection, before_all: list[np.ndarray], diag_before: dict
+) -> dict:
+    """The taxels' part of the report for the selected model: diagnostics after, the
+    common-mode test on every recording and the gap on the untouched test trial."""
+    use, test = trials.use, trials.test
+    after_all = trials.simulate_all(sel.fit, sel.x)
+    all_data = PressData(trials.all, use)
+    diag_after = taxel_diagnostics(all_data, after_all, trials.params)
+    before_test, after_test, measured = before_all[-1], after_all[-1], test[0].voltage
+    common = common_mode_ratio(
+        [(v - r.voltage)[:, use] for r, v in zip(trials.all, after_all, strict=True)],
+        all_data.loaded,
+    )
+    model = sel.fit.model(sel.x)
+    fitted = {"curve_a": model.a, "curve_b": model.b, "curve_c": model.c, **model.effects}
+    if model.gains is not None:
+        fitted["taxel_gain_spread"] = next(e["params"]["sigma"]["value"] for e in sel.accepted
+                                           if e["name"] == "taxel_gain_spread")  # fmt: skip
+    return {
+        "effects": sel.accepted,
+        "rejected": sel.rejected,
+        "gap": _test_gap(trials, before_test, after_test),
+        "unexplained": {
+            "structure_remains": bool(common > COMMON_MODE_LIMIT),
+            "common_mode_ratio": common,
+            "test": "the taxels' mean residual against independent noise (1 = none in common)",
+            "residual_variance_share": max(0.0, 1.0 - 1.0 / max(common, 1e-12)),
+            "rmse_V": diag_after["rmse_V"],
+            "noise_floor_V": diag_after["noise_floor_V"],
+            "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
+        },
+        "diagnostics": {"before": diag_before, "after": diag_after},
+        "fitted": fitted,
+        "taxel_flags": {f: int(sum(x == f for x in trials.flags)) for f in ("ok", "dead", "stuck")},
+        "recordings": trial_counts(trials.fit, trials.held, test),
+        "_traces": {
+            "before": before_test[:, use],
+            "after": after_test[:, use],
+            "measured": measured[:, use],
+            "t": test[0].t,
+        },
+    }
+
+
+def _test_gap(trials: TaxelTrials, before: np.ndarray, after: np.ndarray) -> dict:
+    """The test trial's RMSE (V, loaded samples of the usable taxels) before and after, their
+    ratio and its noise floor (`independent_floor`), as one channel `<finger>:taxels`."""
+    use, test = trials.use, trials.test[0]
+    test_loaded = PressData(trials.test, use).loaded
+    m = test_loaded[0]
+    res_b = (before - test.voltage)[:, use][m]
+    res_a = (after - test.voltage)[:, use][m]
+    floor = independent_floor([(after - test.voltage)[:, use]], test_loaded)
+    rmse_b, rmse_a = float(np.sqrt(np.mean(res_b**2))), float(np.sqrt(np.mean(res_a**2)))
+    return {
+        f"{test.finger}:taxels": {
+            "held_out_rmse_before_V": rmse_b,
+            "held_out_rmse_after_V": rmse_a,
+            "shrink": rmse_b / max(rmse_a, 1e-12),
+            "noise_floor_V": floor,
+        }
+    }
