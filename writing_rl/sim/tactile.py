@@ -17,7 +17,7 @@ scale v_max through the paper's curve F = a b v / (1 - b v) + c, its dead zone (
 below c + deadband read zero), dead taxels (the layout's dead zones), rounding to
 `quantization`, and per-pad dropout with zero-order hold (a dropped frame repeats the previous
 one). The effects (`crosstalk_mix`, `CreepHysteresis`) are the same operators the gap workflow
-fits to press recordings (`calibration.tactile_gap`), so a calibration file that names them
+fits to press recordings (`calibration.gap.taxels`), so a calibration file that names them
 puts them in the simulator. Contact detection is
 threshold based: taxels above `taxel_threshold` are active; a pad is in contact when its active
 taxels sum above `contact_threshold`; its contact position is the pressure-weighted mean of the
