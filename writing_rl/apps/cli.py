@@ -230,7 +230,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
     print(json.dumps(report["shapes"], indent=2))
-    print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}", file=sys.stderr)
+    text_png = out.with_name(out.stem + "_text.png")
+    print(
+        f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}, {text_png}",
+        file=sys.stderr,
+    )
     return 0
 
 
