@@ -224,6 +224,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, evaluate_checkpoint, write_report
 
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
+    _at_least("--size", args.size, 0.1)  # mm
     report, runs = evaluate_checkpoint(
         path, text=args.text, progress=not args.quiet, size_mm=args.size
     )
@@ -243,7 +244,8 @@ def _write(args: argparse.Namespace) -> int:
     from writing_rl.learn.write import glyph_metrics, plot_text, write_text
     from writing_rl.task.strokes import glyph_line
 
-    glyph_line(args.text, size=args.size / 1000.0)  # bad text or size: refused before loading
+    _at_least("--size", args.size, 0.1)  # mm
+    glyph_line(args.text, size=args.size / 1000.0)  # bad text: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
     run = write_text(actor, params, config, args.text, args.size, progress=not args.quiet)
     out = Path(args.out)
