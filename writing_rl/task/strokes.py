@@ -182,6 +182,22 @@ def centred(stroke: Stroke) -> Stroke:
     return Stroke(stroke.name, tuple(p - centre for p in stroke.paths))
 
 
+def _font(font: str):
+    """A loaded Hershey font, its cap height and its baseline (the bottom of "H"), in font
+    units (the font's y axis points down)."""
+    from HersheyFonts import HersheyFonts
+
+    fonts = HersheyFonts()
+    if font not in fonts.default_font_names:
+        raise ParameterError(
+            f"unknown Hershey font {font!r}: expected one of {sorted(fonts.default_font_names)}"
+        )
+    fonts.load_default_font(font)
+    cap = [pt for line in fonts.strokes_for_text("H") for pt in line]
+    top, bottom = min(p[1] for p in cap), max(p[1] for p in cap)
+    return fonts, bottom - top, bottom
+
+
 def text_stroke(
     text: str,
     *,
@@ -193,18 +209,9 @@ def text_stroke(
     """`text` in a Hershey single-line font: cap height `height` (m), scaled down further if
     the string's bounding box exceeds `max_extent` (m) either way, centred on the origin.
     Paths are in reading order (glyph by glyph, left to right)."""
-    from HersheyFonts import HersheyFonts
-
     if not text.strip():
         raise ParameterError(f"text stroke {text!r} has nothing to write")
-    fonts = HersheyFonts()
-    if font not in fonts.default_font_names:
-        raise ParameterError(
-            f"unknown Hershey font {font!r}: expected one of {sorted(fonts.default_font_names)}"
-        )
-    fonts.load_default_font(font)
-    cap = [pt for line in fonts.strokes_for_text("H") for pt in line]
-    cap_height = max(p[1] for p in cap) - min(p[1] for p in cap)
+    fonts, cap_height, _ = _font(font)
     paths = []
     for line in fonts.strokes_for_text(text):
         pts = np.array(line, dtype=float) * [1.0, -1.0]  # the font's y axis points down
@@ -238,21 +245,12 @@ def glyph_line(text: str, *, size: float = GLYPH_SIZE, font: str = "futural") ->
     hand along the line and writes each glyph where the fingers reach best: every glyph is
     centred on the origin, and `centre` says where it belongs. No squeezing: a long word is
     as long as it is."""
-    from HersheyFonts import HersheyFonts
-
     if not (math.isfinite(size) and size > 0):
         raise ParameterError(f"glyph size = {size!r} must be a positive number of m")
     if not text.strip():
         raise ParameterError(f"text {text!r} has nothing to write")
-    fonts = HersheyFonts()
-    if font not in fonts.default_font_names:
-        raise ParameterError(
-            f"unknown Hershey font {font!r}: expected one of {sorted(fonts.default_font_names)}"
-        )
-    fonts.load_default_font(font)
-    cap = [pt for line in fonts.strokes_for_text("H") for pt in line]
-    scale = size / (max(p[1] for p in cap) - min(p[1] for p in cap))
-    baseline = max(p[1] for p in cap)  # the font's y axis points down: the bottom of "H"
+    fonts, cap_height, baseline = _font(font)
+    scale = size / cap_height
     glyphs, drawn = [], 0
     for k, char in enumerate(text):
         lines = list(fonts.strokes_for_text(text[: k + 1]))
