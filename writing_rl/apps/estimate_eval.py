@@ -85,6 +85,26 @@ def true_pad_contacts(sim: HandSim) -> tuple[np.ndarray, np.ndarray]:
     return pos, touching
 
 
+def _record_step(sim, sources: dict, measured: np.ndarray, ids, rec: dict, est_rec: dict) -> None:
+    """One step's estimates (every formulation, from the measured taxels [N, 3, T]) and the
+    simulator's truth, appended to the per-step records."""
+    for f, src in sources.items():
+        src.estimate(sim, measured, ids)
+        e = src.last
+        est_rec[f]["tip"].append(e.tip.numpy().copy())
+        est_rec[f]["axis"].append(e.axis.numpy().copy())
+        est_rec[f]["force"].append(e.tip_force.numpy().copy())
+        est_rec[f]["pads"].append(e.contact_pos.numpy().copy())
+        est_rec[f]["gates"].append(e.in_contact.numpy().copy())
+    tip, axis = sim.pen_pose()
+    rec["tip"].append(tip)
+    rec["axis"].append(axis)
+    rec["force"].append(sim.tip_force())
+    pads, touching = true_pad_contacts(sim)
+    rec["pads"].append(pads)
+    rec["touching"].append(touching)
+
+
 def run_scenario(
     params: SimParams,
     scenario: str,
@@ -129,21 +149,7 @@ def run_scenario(
         if scenario == "spikes":
             spikes = rng.random(measured.shape) < 0.005
             measured = np.where(spikes, rng.uniform(0.5, 2.0, measured.shape), measured)
-        for f, src in sources.items():
-            src.estimate(sim, measured, ids)
-            e = src.last
-            est_rec[f]["tip"].append(e.tip.numpy().copy())
-            est_rec[f]["axis"].append(e.axis.numpy().copy())
-            est_rec[f]["force"].append(e.tip_force.numpy().copy())
-            est_rec[f]["pads"].append(e.contact_pos.numpy().copy())
-            est_rec[f]["gates"].append(e.in_contact.numpy().copy())
-        tip, axis = sim.pen_pose()
-        rec["tip"].append(tip)
-        rec["axis"].append(axis)
-        rec["force"].append(sim.tip_force())
-        pads, touching = true_pad_contacts(sim)
-        rec["pads"].append(pads)
-        rec["touching"].append(touching)
+        _record_step(sim, sources, measured, ids, rec, est_rec)
     truth = {k: np.stack(v, axis=1) for k, v in rec.items()}  # [N, S, ...]
     est = {f: {k: np.stack(v, axis=1) for k, v in r.items()} for f, r in est_rec.items()}
     return {
@@ -208,21 +214,7 @@ def run_on_policy(
         pen_down = task.targets()[:, TARGET["pen_down"]][:, 0] > 0.5
         rec["valid"].append(active & pen_down)
         active = active & ~(r.terminated | r.truncated)
-        for f, src in sources.items():
-            src.estimate(sim, task.last_measured, ids)
-            e = src.last
-            est_rec[f]["tip"].append(e.tip.numpy().copy())
-            est_rec[f]["axis"].append(e.axis.numpy().copy())
-            est_rec[f]["force"].append(e.tip_force.numpy().copy())
-            est_rec[f]["pads"].append(e.contact_pos.numpy().copy())
-            est_rec[f]["gates"].append(e.in_contact.numpy().copy())
-        tip, axis = sim.pen_pose()
-        rec["tip"].append(tip)
-        rec["axis"].append(axis)
-        rec["force"].append(sim.tip_force())
-        pads, touching = true_pad_contacts(sim)
-        rec["pads"].append(pads)
-        rec["touching"].append(touching)
+        _record_step(sim, sources, task.last_measured, ids, rec, est_rec)
         if not active.any():
             break
     truth = {k: np.stack(v, axis=1) for k, v in rec.items()}

@@ -232,24 +232,23 @@ def read_run_config(path: str | Path) -> tuple[TrainConfig, SimParams, dict[str,
         raise ParameterError(f"{path}: {e}") from None
 
 
+def _git(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["git", *args],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parent,
+        timeout=10,
+    )
+
+
 def git_revision() -> str:
+    """The checkout's commit, `+dirty` with uncommitted changes; `unknown` outside git."""
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        ).stdout.strip()
-        return (
-            out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
-        )
+        out = _git("rev-parse", "HEAD")
+        if out.returncode != 0:
+            return "unknown"
+        dirty = _git("status", "--porcelain").stdout.strip()
+        return out.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -26,11 +26,12 @@ from tqdm import tqdm
 
 from writing_rl.errors import InhandError
 from writing_rl.learn.networks import make_networks
+from writing_rl.learn.traces import new_trace, trace_step
 from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import DIGITS, SHAPES, make_stroke
-from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
+from writing_rl.task.writing_task import WritingTask
 
 TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
     "circle_small": {"perimeter_m": 0.094, "x_err_mm": 0.087, "y_err_mm": 0.074},
@@ -86,23 +87,6 @@ def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") ->
     Checkpoint(format="archive", actor=actor).save(out)
     (folder / "config.json").write_text(json.dumps(saved, indent=2) + "\n")
     return out
-
-
-def new_trace() -> dict[str, list]:
-    """An empty per-step trace for `trace_step` (`metrics` reads it, stacked)."""
-    return {k: [] for k in ("tip", "estimate", "target", "pen_down", "force", "active")}
-
-
-def trace_step(rec: dict[str, list], r, now: np.ndarray, active: np.ndarray) -> None:
-    """Append one step of a `WritingTask` result `r`: the true tip, the tip the policy observes
-    (its pose source's estimate, stroke frame), the target now (`now` [n, 6]), the pen state,
-    the tip force and which environments are still running."""
-    rec["tip"].append(r.truth["tip_pos"].copy())
-    rec["estimate"].append(r.observation[:, observation_slices()["ext_pos"]].copy())
-    rec["target"].append(now[:, TARGET["pos"]].copy())
-    rec["pen_down"].append(now[:, TARGET["pen_down"]][:, 0] > 0.5)
-    rec["force"].append(r.truth["tip_force"][:, 0].copy())
-    rec["active"].append(active)
 
 
 def rollout(

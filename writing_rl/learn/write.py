@@ -27,15 +27,16 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from writing_rl.errors import ParameterError
+from writing_rl.learn.traces import new_trace, trace_step
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
-from writing_rl.task.writing_task import TARGET, WritingTask, observation_slices
+from writing_rl.task.writing_task import WritingTask
 
 DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
 """The digits' size (15 mm), the size the glyphs are trained and evaluated at."""
-OBS = observation_slices()
 CARRY_SPEED = 0.05  # m/s: the arm's speed along the line between glyphs
+_XY = ("tip", "estimate", "target")
 RETURN_STEPS = 10  # policy steps for the fingers to return to the grasp (0.2 s at 50 Hz)
 SETTLE_STEPS = 5  # policy steps at rest before the next glyph
 
@@ -88,7 +89,7 @@ def write_text(
     r = task.reset(strokes=np.zeros(1, np.int64))
     origin0 = task.origin[0].copy()
     stage0 = task.sim.wrist_xy()[0]
-    out = {k: [] for k in ("tip", "estimate", "target", "pen_down", "active", "force")}
+    out = {k: [] for k in new_trace()}
     completed = np.zeros(len(glyphs), dtype=bool)
     alive = True
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
@@ -103,7 +104,7 @@ def write_text(
         alive = trace.pop("alive")
         completed[k] = trace.pop("completed")
         for key, v in trace.items():
-            if key in ("tip", "estimate", "target"):
+            if key in _XY:
                 v = v + glyph.centre  # glyph frame -> line frame
             out[key].append(v)
     bar.close()
@@ -121,26 +122,18 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
     """One glyph's stroke with the policy, from result `r`; traces in the glyph's frame."""
     k = int(task.stroke[0])
     steps = int(task.stroke_len[k]) - 1
-    rec = {k_: [] for k_ in ("tip", "estimate", "target", "pen_down", "active", "force")}
+    rec = new_trace()
     for _ in range(steps if alive else 0):
         r = task.step(_actor_action(actor, r.observation))
-        now = task.targets()
-        rec["tip"].append(r.truth["tip_pos"][0, :2].copy())
-        rec["estimate"].append(r.observation[0, OBS["ext_pos"]][:2].astype(float))
-        rec["target"].append(now[0, TARGET["pos"]].copy())
-        rec["pen_down"].append(bool(now[0, TARGET["pen_down"]][0] > 0.5))
-        rec["active"].append(True)
-        rec["force"].append(float(r.truth["tip_force"][0, 0]))
+        trace_step(rec, r, task.targets(), np.ones(1, dtype=bool))
         bar.update(1)
         if r.terminated[0] or r.unstable[0]:
             alive = False
             break
-    trace = {
-        key: np.array(v, dtype=bool if key in ("pen_down", "active") else float).reshape(
-            (len(v), 2) if key in ("tip", "estimate", "target") else (len(v),)
-        )
-        for key, v in rec.items()
-    }
+    n = len(rec["tip"])  # one environment: keep x, y of the positions, drop the batch axis
+    trace = {k: np.array(rec[k], dtype=float).reshape(n, -1)[:, :2] for k in _XY}
+    trace |= {k: np.array(rec[k], dtype=float).reshape(n) for k in ("force",)}
+    trace |= {k: np.array(rec[k], dtype=bool).reshape(n) for k in ("pen_down", "active")}
     trace["completed"] = alive and int(task.t[0]) >= steps
     trace["alive"] = alive
     return trace

@@ -16,8 +16,8 @@ target paths (m, the same frame):
   `MAX_DISTANCE` (8% of the glyph's size: a reader also refuses a scrawl that is merely less
   unlike a "7" than anything else; measured: a "7" missing its bar sits at 0.11 from the "7",
   a 15 mm "1" tracked with 0.3 mm of jitter at 0.03, and the font's own "8" at 0.06 from its
-  "9", which is why the nearest glyph decides first); `margin` is the
-  nearest other candidate's distance over its own (> 1: its own glyph is the nearest). Candidates are the digits
+  "9", which is why the nearest glyph decides first); `margin` is the nearest other
+  candidate's distance over its own (> 1: its own glyph is the nearest). Candidates are the digits
   0-9 for a digit and the digits and letters for a character of text, in the same font. Scale
   invariance is what a reader allows: a "0" drawn half size is still a "0". An empty or
   nearly empty drawing (under 5% of the glyph's size across) is never recognized.

@@ -434,16 +434,7 @@ class WritingTask:
         q[:, flex] = np.clip(target, grasp - cfg.max_offset, grasp + cfg.max_offset)
         sim.set_finger_targets(q)
         # the wrist lifts / lowers the pen when the target's pen state differs from its own
-        want_down = self.targets(self.t + 1)[:, TARGET["wrist_down"]][:, 0] > 0.5
-        lift, lower = (
-            np.flatnonzero(~want_down & ~self.lifted),
-            np.flatnonzero(want_down & self.lifted),
-        )
-        if len(lift):
-            sim.wrist.move_to(lift, sim.wrist.z_cmd[lift] + cfg.lift_height)
-        if len(lower):
-            sim.wrist.move_to(lower, self.z_down[lower])
-        self.lifted = ~want_down
+        self._hold_pen(self.targets(self.t + 1)[:, TARGET["wrist_down"]][:, 0] > 0.5)
         t1 = time.perf_counter()
         unstable = sim.policy_step(f_ext=self.f_ext.copy())
         self.timings["action"] += t1 - t0
@@ -451,6 +442,18 @@ class WritingTask:
         self.t += 1
         self._last = self._observe(np.arange(self.num_envs), action, unstable, reset=False)
         return self._last
+
+    def _hold_pen(self, want_down: np.ndarray) -> None:
+        """The wrist lifts the pen `lift_height` where it is down and should not be, and lowers
+        it to its writing height where it is lifted and should write ([N] bool)."""
+        sim = self.sim
+        lift = np.flatnonzero(~want_down & ~self.lifted)
+        lower = np.flatnonzero(want_down & self.lifted)
+        if len(lift):
+            sim.wrist.move_to(lift, sim.wrist.z_cmd[lift] + self.config.lift_height)
+        if len(lower):
+            sim.wrist.move_to(lower, self.z_down[lower])
+        self.lifted = ~want_down
 
     # --- a writer's moves between strokes (the arm carries the hand) -------------------------
 
@@ -461,17 +464,11 @@ class WritingTask:
         or lowers it again. Touch and the pose source run as in `step` (the estimator keeps
         tracking); the stroke's step counter does not advance. A writer moving the hand
         between glyphs calls this, then `begin_stroke`."""
-        sim, cfg = self.sim, self.config
+        sim = self.sim
         every = np.arange(self.num_envs)
         sim.set_wrist_xy(np.asarray(wrist_xy, dtype=float).reshape(self.num_envs, 2))
         sim.set_finger_targets(np.asarray(finger_q, dtype=float).reshape(self.num_envs, 8))
-        lift = every[~self.lifted] if pen_up else np.empty(0, np.int64)
-        lower = every[self.lifted] if not pen_up else np.empty(0, np.int64)
-        if len(lift):
-            sim.wrist.move_to(lift, sim.wrist.z_cmd[lift] + cfg.lift_height)
-        if len(lower):
-            sim.wrist.move_to(lower, self.z_down[lower])
-        self.lifted[:] = pen_up
+        self._hold_pen(np.full(self.num_envs, not pen_up))
         unstable = sim.policy_step(f_ext=self.f_ext.copy())
         self._last = self._observe(every, np.zeros((self.num_envs, NUM_ACTIONS)), unstable, False)
         return self._last
