@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensordict.nn import TensorDictModule
 
 from writing_rl.learn.config import make_config
 from writing_rl.learn.evaluate import SHIPPED, load_policy
 from writing_rl.learn.train import Trainer
-from writing_rl.learn.write import glyph_metrics, write_text
+from writing_rl.learn.write import glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import DIGITS, glyph_line, make_stroke, sample_stroke
@@ -76,6 +78,28 @@ def test_the_writer_carries_the_hand_between_glyphs():
     assert x[1] - x[0] == pytest.approx(gap, abs=0.004)
     m = glyph_metrics(run)
     assert set(m["glyphs"]) == {"0:1", "1:1"} and 0.0 <= m["recognized_fraction"] <= 1.0
+
+
+class _PushOneFinger(torch.nn.Module):
+    """An "actor" that drives one finger's flexion to its limit: it throws the pen away."""
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        action = torch.zeros(observation.shape[0], 6)
+        action[:, :2] = 1.0
+        return action
+
+
+def test_after_a_dropped_pen_the_writer_stops_and_says_where(tmp_path):
+    _, config, params = load_policy(SHIPPED)
+    actor = TensorDictModule(_PushOneFinger(), in_keys=["observation"], out_keys=["action"])
+    run = write_text(actor, params, config, "1 1 1", size_mm=10.0)
+    assert run["dropped_at"] == 0 and not run["completed"].any()
+    assert len(run["tip"][0]) > 0 and [len(t) for t in run["tip"][1:]] == [0, 0]
+    assert all(t.shape == (0, 2) for t in run["target"][1:])
+    m = glyph_metrics(run)
+    assert m["dropped_at_glyph"] == 0 and m["recognized_fraction"] == 0.0
+    plot_text(run, tmp_path / "w.png")  # the picture of a dropped pen still draws
+    assert (tmp_path / "w.png").stat().st_size > 0
 
 
 def test_training_logs_the_writing_picture_and_legibility(tmp_path):

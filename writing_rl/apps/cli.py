@@ -252,6 +252,13 @@ def _write(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_text(run, out)
     print(json.dumps(glyph_metrics(run), indent=2))
+    if run["dropped_at"] is not None:
+        k = run["dropped_at"]
+        print(
+            f"the hand dropped the pen (or its simulation went unstable) in glyph {k} "
+            f"({run['glyphs'][k].char!r}): nothing after it was written",
+            file=sys.stderr,
+        )
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from writing_rl.errors import ParameterError
+from writing_rl.learn.networks import CRITIC_INPUTS, CriticInputs
 from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
 from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig
 
@@ -70,6 +71,10 @@ class TrainConfig:
     picture_minutes: float = 5.0
     """How often the writing picture and the legibility scalars go to TensorBoard
     (`writing_rl.learn.pictures`; about 5 s each); 0: never."""
+    critic_inputs: CriticInputs = "observation"
+    """What the value network sees: `observation` (the policy's input, the paper's PPO) or
+    `observation+truth` (asymmetric actor-critic: also the simulator's ground truth of the step,
+    `writing_rl.learn.networks.TruthCritic`; the policy still sees touch alone)."""
     critic_warmup_frames: int = 0
     """Frames at the start of a run in which only the critic learns (the actor's PPO loss and
     entropy are not applied): for fine-tuning an actor-only checkpoint such as the shipped
@@ -87,6 +92,10 @@ class TrainConfig:
             raise ParameterError(
                 f"train.frames_per_batch = {self.frames_per_batch} must be a multiple of "
                 f"train.num_envs = {self.num_envs}"
+            )
+        if self.critic_inputs not in CRITIC_INPUTS:
+            raise ParameterError(
+                f"train.critic_inputs = {self.critic_inputs!r}: expected one of {CRITIC_INPUTS}"
             )
         self.task()  # the task's own checks (strokes, action mode, pose source, pool), before work
 
@@ -212,6 +221,7 @@ def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
     if unknown:
         raise ParameterError(f"unknown training settings {sorted(unknown)}")
+    d.setdefault("critic_inputs", "observation")  # runs from before the setting existed
     if "strokes" in d:
         if not isinstance(d["strokes"], list | tuple):
             raise ParameterError(f"train.strokes = {d['strokes']!r}: expected a list of names")

@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 from writing_rl.errors import InhandError
 from writing_rl.learn.config import TrainConfig, config_to_dict, git_revision, read_run_config
-from writing_rl.learn.networks import make_networks
+from writing_rl.learn.networks import make_networks, truth_vector
 from writing_rl.learn.run_lock import RunLock
 from writing_rl.learn.safe_load import load_checkpoint
 from writing_rl.sim.params import SimParams, params_to_dict
@@ -131,7 +131,10 @@ class Trainer:
         self.env = WritingEnv(
             c.num_envs, self.params, c.task(), seed=c.seed, nthread=c.physics_threads
         )
-        self.actor, self.critic, self.norm = make_networks(c.hidden, c.layers, c.init_scale)
+        self.actor, self.critic, self.norm = make_networks(
+            c.hidden, c.layers, c.init_scale, c.critic_inputs
+        )
+        self.truth_norm = getattr(self.critic.module, "truth_norm", None)  # TruthCritic's
         self.advantage = GAE(
             gamma=c.gamma, lmbda=c.lmbda, value_network=self.critic, average_gae=True
         )
@@ -384,6 +387,8 @@ class Trainer:
         c = self.config
         warmup = self.frames < c.critic_warmup_frames
         self.norm.update(batch["observation"])
+        if self.truth_norm is not None:
+            self.truth_norm.update(truth_vector(batch))
         with torch.no_grad():
             self.advantage(batch)
         self.buffer.empty()

@@ -78,8 +78,9 @@ def write_text(
     """Write `text` at cap height `size_mm` with the policy `actor` (the run's `TrainConfig`
     `config` sets the task; no randomization). Returns the traces, per glyph: `glyphs` (the
     `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
-    [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool); and
-    `touch_force`."""
+    [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
+    (the glyph in which the pen was dropped or the simulation went unstable, after which
+    nothing more is written: its glyphs' traces are empty; None); and `touch_force`."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
     glyphs = glyph_line(text, size=size_mm / 1000.0)
@@ -91,7 +92,7 @@ def write_text(
     stage0 = task.sim.wrist_xy()[0]
     out = {k: [] for k in new_trace()}
     completed = np.zeros(len(glyphs), dtype=bool)
-    alive = True
+    alive, dropped_at = True, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
     for k, glyph in enumerate(glyphs):
         shift = glyph.centre - glyphs[0].centre  # the glyph's place on the line (m)
@@ -101,6 +102,8 @@ def write_text(
                 r = _carry(task, task.sim.wrist_xy()[0], stage0 + shift, q_now)
             r = task.begin_stroke(k, origin0 + [*shift, 0.0])
         trace = _write_glyph(task, actor, r, alive, bar)
+        if alive and not trace["alive"]:
+            dropped_at = k
         alive = trace.pop("alive")
         completed[k] = trace.pop("completed")
         for key, v in trace.items():
@@ -112,6 +115,7 @@ def write_text(
         **out,
         "glyphs": glyphs,
         "completed": completed,
+        "dropped_at": dropped_at,
         "touch_force": cfg.touch_force,
         "text": text,
         "size_mm": size_mm,
@@ -131,7 +135,11 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
             alive = False
             break
     n = len(rec["tip"])  # one environment: keep x, y of the positions, drop the batch axis
-    trace = {k: np.array(rec[k], dtype=float).reshape(n, -1)[:, :2] for k in _XY}
+    # (n is 0 for a glyph after the pen was dropped: nothing written, empty traces)
+    trace = {
+        k: np.array(rec[k], dtype=float).reshape(n, -1)[:, :2] if n else np.zeros((0, 2))
+        for k in _XY
+    }
     trace |= {k: np.array(rec[k], dtype=float).reshape(n) for k in ("force",)}
     trace |= {k: np.array(rec[k], dtype=bool).reshape(n) for k in ("pen_down", "active")}
     trace["completed"] = alive and int(task.t[0]) >= steps
@@ -142,7 +150,7 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
 def glyph_metrics(run: dict) -> dict:
     """Per glyph (`<index>:<char>`) and for the whole text: Table I's errors (mm) and the
     legibility figures (`writing_rl.task.legibility`)."""
-    per_glyph, errs = {}, []
+    per_glyph, errs, nan = {}, [], float("nan")
     for k, glyph in enumerate(run["glyphs"]):
         m = run["pen_down"][k] & run["active"][k]
         tip, tg = run["tip"][k][m], run["target"][k][m]
@@ -151,8 +159,8 @@ def glyph_metrics(run: dict) -> dict:
         leg = legibility(glyph.char, tip, tg, paths)
         err = (tip - tg) * 1000
         per_glyph[f"{k}:{glyph.char}"] = {
-            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else float("nan"),
-            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else float("nan"),
+            "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,
+            "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else nan,
             "completed": bool(run["completed"][k]),
             **leg.as_dict(),
         }
@@ -161,11 +169,12 @@ def glyph_metrics(run: dict) -> dict:
     return {
         "text": run["text"],
         "size_mm": run["size_mm"],
-        "x_err_mm": float(np.abs(allerr[:, 0]).mean()) if len(allerr) else float("nan"),
-        "y_err_mm": float(np.abs(allerr[:, 1]).mean()) if len(allerr) else float("nan"),
-        "rmse_share_mean": float(np.nanmean(shares)) if shares else float("nan"),
+        "x_err_mm": float(np.abs(allerr[:, 0]).mean()) if len(allerr) else nan,
+        "y_err_mm": float(np.abs(allerr[:, 1]).mean()) if len(allerr) else nan,
+        "rmse_share_mean": float(np.nanmean(shares)) if np.isfinite(shares).any() else nan,
         "recognized_fraction": float(np.mean([g["recognized"] for g in per_glyph.values()])),
         "completed": bool(run["completed"].all()),
+        "dropped_at_glyph": run.get("dropped_at"),
         "glyphs": per_glyph,
     }
 
