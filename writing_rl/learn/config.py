@@ -48,6 +48,11 @@ class TrainConfig:
     randomize: float = TaskConfig.randomize
     pool_size: int = TaskConfig.pool_size
     pose_source: PoseSourceName = TaskConfig.pose_source
+    track_termination_mm: float = 0.0
+    """Early termination on a lost track in training (`TaskConfig.max_track_error`, mm): a
+    pen-down step whose tip is further than this from the target ends the episode; 0: off.
+    Never applied when evaluating, writing or exporting (`TrainConfig.task` leaves it out;
+    `training_task` adds it)."""
     lr: float = 3e-4
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -99,6 +104,13 @@ class TrainConfig:
             )
         self.task()  # the task's own checks (strokes, action mode, pose source, pool), before work
 
+    def training_task(self) -> TaskConfig:
+        """The task the trainer's environments run: `task()` with the training-only early
+        termination (`track_termination_mm`)."""
+        if self.track_termination_mm <= 0:
+            return self.task()
+        return dataclasses.replace(self.task(), max_track_error=self.track_termination_mm / 1000)
+
     def task(self) -> TaskConfig:
         return TaskConfig(
             strokes=self.strokes,
@@ -148,6 +160,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "randomize",
             "picture_minutes",
             "critic_warmup_frames",
+            "track_termination_mm",
         )
     },
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),

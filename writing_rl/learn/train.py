@@ -129,7 +129,7 @@ class Trainer:
         torch.manual_seed(c.seed)
         torch.set_num_threads(1)
         self.env = WritingEnv(
-            c.num_envs, self.params, c.task(), seed=c.seed, nthread=c.physics_threads
+            c.num_envs, self.params, c.training_task(), seed=c.seed, nthread=c.physics_threads
         )
         self.actor, self.critic, self.norm = make_networks(
             c.hidden, c.layers, c.init_scale, c.critic_inputs

@@ -94,6 +94,11 @@ class TaskConfig:
     max_off_paper_time: float = 0.3  # s with the tip off the paper while writing: terminate
     drop_distance: float = 0.01  # m the grasp may slide along / across the pen: terminate
     max_tilt_deg: float = 45.0  # deg the pen axis may tilt from its start: terminate
+    max_track_error: float = math.inf
+    """m: a pen-down step with the true tip further than this from the target ends the episode
+    (training's early termination on a lost track, `TrainConfig.track_termination_mm`, as in
+    motion imitation: staying on the stroke is what keeps the episode's rewards coming). Off
+    (inf) by default, and so whenever a policy is evaluated, writes or is exported."""
     touch_force: float = 0.02  # N: the tip touches the paper above this force
     pool_size: int = 32  # grasped model variants (domain randomization draws)
     randomize: float = 1.0  # scale of the randomization table (0: off)
@@ -124,6 +129,8 @@ class TaskConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ParameterError(f"task.{name} = {v!r} must be >= 0")
+        if not (self.max_track_error > 0):  # inf allowed (off); nan and <= 0 refused
+            raise ParameterError(f"task.max_track_error = {self.max_track_error!r} must be > 0")
         if not 0 < self.max_tilt_deg <= 90:
             raise ParameterError(f"task.max_tilt_deg = {self.max_tilt_deg!r}: allowed (0, 90]")
         if self.pool_size < 1:
@@ -584,8 +591,9 @@ class WritingTask:
         )
 
     def _termination(self, ids, truth, now, unstable) -> tuple[np.ndarray, np.ndarray]:
-        """`terminated` [n] (the pen dropped: no grip, slid, tilted; or off the paper too long
-        while writing) and `truncated` [n] (the stroke's end, or an unstable step)."""
+        """`terminated` [n] (the pen dropped: no grip, slid, tilted; off the paper too long
+        while writing; or, in training with `max_track_error`, too far from the target) and
+        `truncated` [n] (the stroke's end, or an unstable step)."""
         cfg, sim = self.config, self.sim
         pen_down = now[:, TARGET["pen_down"]][:, 0] > 0.5
         touching = truth["tip_force"][:, 0] > cfg.touch_force
@@ -596,7 +604,8 @@ class WritingTask:
         tilt_cos = np.einsum("ni,ni->n", truth["pen_axis"], self.axis0[ids])
         lost = truth["pad_force"].sum(axis=1) < cfg.touch_force
         dropped = (slid > cfg.drop_distance) | (tilt_cos < math.cos(math.radians(cfg.max_tilt_deg)))
-        terminated = (dropped | lost | (off_paper > off_limit)) & ~unstable
+        off_track = pen_down & (np.linalg.norm(truth["track_err"], axis=1) > cfg.max_track_error)
+        terminated = (dropped | lost | (off_paper > off_limit) | off_track) & ~unstable
         truncated = (self.t[ids] >= self.stroke_len[self.stroke[ids]] - 1) | unstable
         return terminated, truncated
 
