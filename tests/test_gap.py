@@ -15,10 +15,11 @@ from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
 from calibration.gap.benchmark import GAIN_PERTURBATION, _summary, run_case, scenarios
 from calibration.gap.selection import split_trials, trial_counts
+from calibration.gap.workflow import held_out_verdict
 from calibration.record_sim import excitation, record_joint_response, record_tactile_press
 from calibration.recordings import RecordingError, held_frames, save_recording
 from writing_rl.apps.cli import main
-from writing_rl.sim.params import SimParams, load_params
+from writing_rl.sim.params import SimParams, load_params, params_to_dict
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.tactile import TactileSignalModel
 
@@ -138,6 +139,24 @@ def test_a_hidden_delay_is_named_and_its_value_recovered(tmp_path):
     assert (tmp_path / "gap" / "residuals_joints.png").read_bytes()[:4] == b"\x89PNG"
     cal = json.loads((tmp_path / "gap" / "calibration.json").read_text())
     assert cal["kind"] == "inhand-calibration" and "gap_effects" in cal
+    assert report["calibration"]["joints"]["written"]  # better on the test trial: written
+    assert cal["params"]["hand"]["kp"] == report["fitted"]["joints"]["kp"]
+    # the same refit, had it made the held-out trial worse, is reported and not written
+    worse = copy.deepcopy({k: v for k, v in report.items() if k != "_traces"})
+    for g in worse["gap"].values():
+        g["held_out_rmse_after_rad"] = 2.0 * g["held_out_rmse_before_rad"]
+    verdict = held_out_verdict("joints", worse["gap"])
+    assert (
+        not verdict["written"] and verdict["test_rmse_after_rad"] > verdict["test_rmse_before_rad"]
+    )
+    worse["calibration"] = {"joints": verdict}
+    worse["_traces"] = report["_traces"]
+    write_report(worse, tmp_path / "worse", SimParams())
+    kept = json.loads((tmp_path / "worse" / "calibration.json").read_text())
+    given = params_to_dict(SimParams())["hand"]["kp"]
+    assert kept["params"]["hand"]["kp"] == given  # the given model, not the refit
+    assert kept["gap_effects"]["withheld"] == ["joints"]
+    assert "refit NOT written" in (tmp_path / "worse" / "report.md").read_text()
     # the named effect enters the simulator's servo model from the file
     assert load_params(tmp_path / "gap" / "calibration.json").hand.command_delay == (
         pytest.approx(0.03, rel=0.1)

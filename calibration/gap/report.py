@@ -31,7 +31,8 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     (out / "report.md").write_text(markdown(report))
     for name, tr in traces.items():
         plot_residuals(tr, out / f"residuals_{name}.png", name)
-    update, details = calibration_update(report["fitted"])
+    withheld = {k for k, v in report.get("calibration", {}).items() if not v["written"]}
+    update, details = calibration_update(report["fitted"], withheld)
     # the whole updated model: the one the workflow started from (`params`) with this run's
     # refits and effects, never merged with an earlier run's file in the same folder
     model = _merge_update(params_to_dict(params), update)
@@ -45,7 +46,7 @@ def markdown(report: dict) -> str:
     lines += _effect_lines(report)
     lines += ["", "The gap on the test trial (the last recording of each subsystem):", ""]
     lines += _gap_lines(report)
-    lines.append("")
+    lines += ["", *_calibration_lines(report), ""]
     lines += _unexplained_lines(report)
     lines += [
         "",
@@ -105,6 +106,25 @@ def _gap_lines(report: dict) -> list[str]:
     return lines
 
 
+def _calibration_lines(report: dict) -> list[str]:
+    """Per subsystem, whether calibration.json holds its refit, and the test RMSEs why."""
+    lines = []
+    for name, v in report.get("calibration", {}).items():
+        k, unit, si = SCALE[name]
+        rmse = (
+            f"test RMSE {k * v[f'test_rmse_before_{si}']:.3f} -> "
+            f"{k * v[f'test_rmse_after_{si}']:.3f} {unit}"
+        )
+        if v["written"]:
+            lines.append(f"calibration.json: the {name}' refit written ({rmse}).")
+        else:
+            lines.append(
+                f"calibration.json: the {name}' refit NOT written ({rmse}): it made the held-out "
+                "test trial worse; the file keeps the given model for them."
+            )
+    return lines
+
+
 def _unexplained_lines(report: dict) -> list[str]:
     """Per subsystem, whether structure remains and the test that says so."""
     lines = []
@@ -130,12 +150,17 @@ def _unexplained_lines(report: dict) -> list[str]:
     return lines
 
 
-def calibration_update(fitted: dict) -> tuple[dict, dict]:
+def calibration_update(fitted: dict, withheld: set[str] = frozenset()) -> tuple[dict, dict]:
     """(the `SimParams` update, the calibration file's details) from a report's `fitted`: the
-    joints' refitted gains and named effects, the taxels' curve and named effects."""
+    joints' refitted gains and named effects, the taxels' curve and named effects; nothing of
+    a `withheld` subsystem (its refit was worse on the test trial: the given model stays),
+    which the details name."""
     update: dict = {}
     details: dict = {"note": "fitted by inhand gap"}
+    if withheld:
+        details["withheld"] = sorted(withheld)
     library = load_library()
+    fitted = {k: v for k, v in fitted.items() if k not in withheld}
     if "joints" in fitted:
         j = fitted["joints"]
         update = _merge_update(update, {"hand": {"kp": j["kp"], "kd": j["kd"]}})

@@ -7,6 +7,8 @@ their reports; `calibration.gap.report.write_report` writes the result.
 
 from __future__ import annotations
 
+import numpy as np
+
 from calibration.effects import Effect, load_library
 from calibration.errors import CalibrationError
 from calibration.gap.joint_refit import GAIN_PRIOR_LOG_SD
@@ -14,6 +16,27 @@ from calibration.gap.joints import run_joint_gap
 from calibration.gap.taxels import run_tactile_gap
 from calibration.recordings import JointResponse, TactilePress
 from writing_rl.sim.params import SimParams
+
+
+def held_out_verdict(subsystem: str, gap: dict) -> dict:
+    """Whether a subsystem's refit goes into calibration.json: only when it is no worse on
+    the untouched test trial than the model it started from (the RMS over the subsystem's
+    channels of the test-trial RMSE, before and after, SI units). A refit that makes the
+    held-out trial worse is reported and not written: the file keeps the given model."""
+    si = "rad" if subsystem == "joints" else "V"
+    before = float(np.sqrt(np.mean([g[f"held_out_rmse_before_{si}"] ** 2 for g in gap.values()])))
+    after = float(np.sqrt(np.mean([g[f"held_out_rmse_after_{si}"] ** 2 for g in gap.values()])))
+    written = bool(after <= before)
+    return {
+        "written": written,
+        f"test_rmse_before_{si}": before,
+        f"test_rmse_after_{si}": after,
+        "reason": (
+            "no worse on the test trial"
+            if written
+            else "the refit made the held-out test trial worse: the given model is kept"
+        ),
+    }
 
 
 def run_gap(
@@ -27,7 +50,8 @@ def run_gap(
     """The gap workflow on joint-response recordings, tactile-press recordings, or both (each
     subsystem on its own recordings, at least two of its kind: the last is held out), merged
     into one report: `effects`, `rejected`, `gap` (per channel), `unexplained` (any subsystem;
-    each under `subsystems`), `diagnostics` and `fitted` per subsystem. `gain_prior_sd`: how
+    each under `subsystems`), `calibration` (per subsystem: whether its refit is written,
+    `held_out_verdict`), `diagnostics` and `fitted` per subsystem. `gain_prior_sd`: how
     well the given servo gains are known (1 sd, log scale: 0.1 = about 10%)."""
     library = load_library() if library is None else library
     joints = [r for r in recs if isinstance(r, JointResponse)]
@@ -42,6 +66,7 @@ def run_gap(
     if not parts:
         raise CalibrationError("the gap workflow needs joint-response or tactile-press recordings")
     unexplained = {k: p["unexplained"] for k, p in parts.items()}
+    calibration = {k: held_out_verdict(k, p["gap"]) for k, p in parts.items()}
     for p in parts.values():
         for e in p["effects"]:
             # named, but not a clean fit: it may be the library's nearest to an effect outside it
@@ -57,6 +82,7 @@ def run_gap(
             ),
             "subsystems": unexplained,
         },
+        "calibration": calibration,
         "diagnostics": {k: p["diagnostics"] for k, p in parts.items()},
         "fitted": {k: p["fitted"] for k, p in parts.items()},
         "recordings": {k: p["recordings"] for k, p in parts.items()},
