@@ -1,6 +1,7 @@
 """The `inhand` command: the one place that sees every package (subcommands import lazily).
 
 inhand sim-demo [--out DIR] [--params FILE]   grasp, descend, hold 0.5 N, scripted circle
+inhand grasp-probe [--amplitude MM] [--params FILE]   how far the tip follows the fingers
 inhand bench sim [--json]                     raw physics vs the full step with touch
 inhand bench env [--json] [--num-envs 1 12 64 256]   the TorchRL environment vs raw physics
 inhand strokes [--out PNG] [NAME ...]         plot target strokes (shapes, digits, text:...)
@@ -450,6 +451,27 @@ def _parser_sim_demo(sub) -> None:
     demo.set_defaults(func=_sim_demo)
 
 
+def _grasp_probe(args: argparse.Namespace) -> int:
+    from writing_rl.apps.grasp_probe import grasp_probe
+    from writing_rl.sim.params import load_params
+
+    _at_least("--amplitude", args.amplitude, 0.05)  # mm
+    print(json.dumps(grasp_probe(load_params(args.params), args.amplitude / 1000), indent=2))
+    return 0
+
+
+def _parser_grasp_probe(sub) -> None:
+    """`inhand grasp-probe`."""
+    probe = sub.add_parser(
+        "grasp-probe", help="the tip's response to scripted finger moves, direction by direction"
+    )
+    probe.add_argument(
+        "--amplitude", type=float, default=3.0, help="mm of pad motion (default: %(default)s)"
+    )
+    probe.add_argument("--params", default=None, help="JSON parameter file (default: built-in)")
+    probe.set_defaults(func=_grasp_probe)
+
+
 def _parser_bench(sub) -> None:
     """`inhand bench`."""
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
@@ -692,6 +714,7 @@ def _parser_strokes(sub) -> None:
 
 SUBCOMMANDS = (
     _parser_sim_demo,
+    _parser_grasp_probe,
     _parser_bench,
     _parser_estimate,
     _parser_train,
