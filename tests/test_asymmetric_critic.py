@@ -79,7 +79,29 @@ def test_a_run_from_before_the_setting_keeps_its_observation_critic(tmp_path):
     trainer.close()
     path = tmp_path / "old" / "config.json"
     saved = json.loads(path.read_text())
-    del saved["train"]["critic_inputs"]  # as written before the setting existed
+    del saved["train"]["critic_inputs"]  # as written before the settings existed
+    del saved["train"]["track_termination_mm"]
     path.write_text(json.dumps(saved))
     config, _, _ = read_run_config(path)
-    assert config.critic_inputs == "observation"
+    assert config.critic_inputs == "observation" and config.track_termination_mm == 0.0
+
+
+def test_fine_tuning_from_a_run_with_another_critic_keeps_its_actor(tmp_path, capsys):
+    old = Trainer.create(
+        make_config(total_frames=64, critic_inputs="observation", **TINY_TRAIN),
+        SimParams(),
+        tmp_path / "old",
+    )
+    old.train(progress=False)
+    old.checkpoint.save(tmp_path / "old" / "policy.torchrl")
+    old.close()
+    new = Trainer.create(
+        make_config(total_frames=64, **TINY_TRAIN),
+        SimParams(),
+        tmp_path / "new",
+        init_from=tmp_path / "old" / "policy.torchrl",
+    )
+    assert "the critic starts fresh" in capsys.readouterr().err
+    for a, b in zip(old.actor.parameters(), new.actor.parameters(), strict=True):
+        assert torch.equal(a, b)  # the actor carried over
+    new.close()

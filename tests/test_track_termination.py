@@ -40,7 +40,8 @@ def test_training_terminates_on_a_lost_track_but_evaluation_does_not():
     cfg = make_config(track_termination_mm=8.0)
     assert cfg.training_task().max_track_error == pytest.approx(0.008)
     assert math.isinf(cfg.task().max_track_error)  # what evaluate, write and export build
-    assert math.isinf(make_config().training_task().max_track_error)  # default: off
+    assert make_config().training_task().max_track_error == pytest.approx(0.010)  # default
+    assert math.isinf(make_config(track_termination_mm=0.0).training_task().max_track_error)
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])

@@ -48,11 +48,13 @@ class TrainConfig:
     randomize: float = TaskConfig.randomize
     pool_size: int = TaskConfig.pool_size
     pose_source: PoseSourceName = TaskConfig.pose_source
-    track_termination_mm: float = 0.0
+    track_termination_mm: float = 10.0
     """Early termination on a lost track in training (`TaskConfig.max_track_error`, mm): a
     pen-down step whose tip is further than this from the target ends the episode; 0: off.
     Never applied when evaluating, writing or exporting (`TrainConfig.task` leaves it out;
-    `training_task` adds it)."""
+    `training_task` adds it). With it (and the asymmetric critic) seed 0 left the ~10 mm
+    plateau by 1.6M frames; without it, with or without that critic, it stayed there (README,
+    "The default training configuration")."""
     lr: float = 3e-4
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -76,7 +78,7 @@ class TrainConfig:
     picture_minutes: float = 5.0
     """How often the writing picture and the legibility scalars go to TensorBoard
     (`writing_rl.learn.pictures`; about 5 s each); 0: never."""
-    critic_inputs: CriticInputs = "observation"
+    critic_inputs: CriticInputs = "observation+truth"
     """What the value network sees: `observation` (the policy's input, the paper's PPO) or
     `observation+truth` (asymmetric actor-critic: also the simulator's ground truth of the step,
     `writing_rl.learn.networks.TruthCritic`; the policy still sees touch alone)."""
@@ -234,7 +236,9 @@ def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
     if unknown:
         raise ParameterError(f"unknown training settings {sorted(unknown)}")
-    d.setdefault("critic_inputs", "observation")  # runs from before the setting existed
+    # runs from before these settings existed ran without them
+    d.setdefault("critic_inputs", "observation")
+    d.setdefault("track_termination_mm", 0.0)
     if "strokes" in d:
         if not isinstance(d["strokes"], list | tuple):
             raise ParameterError(f"train.strokes = {d['strokes']!r}: expected a list of names")

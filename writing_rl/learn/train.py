@@ -30,6 +30,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +55,7 @@ from writing_rl.errors import InhandError
 from writing_rl.learn.config import TrainConfig, config_to_dict, git_revision, read_run_config
 from writing_rl.learn.networks import make_networks, truth_vector
 from writing_rl.learn.run_lock import RunLock
-from writing_rl.learn.safe_load import load_checkpoint
+from writing_rl.learn.safe_load import load_checkpoint, read_checkpoint
 from writing_rl.sim.params import SimParams, params_to_dict
 from writing_rl.task.env import WritingEnv
 from writing_rl.task.reward import TERMS
@@ -229,12 +230,24 @@ class Trainer:
         return trainer
 
     def initialize_from(self, path: Path) -> None:
-        """Load the actor (and the critic, where the checkpoint has one: the shipped policy is
-        actor-only and gets a fresh critic) from `path`."""
+        """Load the actor (and the critic, where the checkpoint has one that fits this run's
+        `critic_inputs`: the shipped policy is actor-only, an older run's critic saw only the
+        observation; then the critic starts fresh, which `--critic-warmup-frames` is for)
+        from `path`."""
         try:
-            load_checkpoint(path, {"actor": self.actor, "critic": self.critic}, ("critic",))
+            _, states = read_checkpoint(path, ["critic"])
+            critic = states.get("critic")
+            fits = critic is not None and set(critic) == set(self.critic.state_dict())
+            targets = {"actor": self.actor, **({"critic": self.critic} if fits else {})}
+            load_checkpoint(path, targets)
         except InhandError as e:
             raise InhandError(f"cannot initialize from {path}: {e}") from None
+        if not fits:
+            print(
+                f"{path}: no critic for this run's critic_inputs ({self.config.critic_inputs}); "
+                "the critic starts fresh (--critic-warmup-frames lets it learn first)",
+                file=sys.stderr,
+            )
 
     @classmethod
     def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
