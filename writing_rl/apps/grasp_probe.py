@@ -21,9 +21,8 @@ import math
 
 import numpy as np
 
-from writing_rl.sim.model import grasp_pose
 from writing_rl.sim.params import SimParams
-from writing_rl.sim.scripted import closing_directions
+from writing_rl.sim.scripted import closing_directions, pad_jacobian
 from writing_rl.task.writing_task import TaskConfig, WritingTask
 
 MOVES = {  # name -> ("x" | "y", sign) for a translation, ("z", per-finger shares [3]) a tilt
@@ -40,13 +39,8 @@ MOVES = {  # name -> ("x" | "y", sign) for a translation, ("z", per-finger share
 
 def _pad_inverses(params: SimParams) -> tuple[np.ndarray, np.ndarray]:
     """(d q_mcp, d q_pip) per metre of pad motion, radial and vertical, at the grasp [2] each
-    (the finger's planar 2x2 Jacobian, as `writing_rl.sim.scripted`)."""
-    hand = params.hand
-    g = grasp_pose(hand, params.pen)
-    l1, l2 = hand.proximal_length, hand.distal_length
-    c1, s1 = math.cos(g.q_mcp), math.sin(g.q_mcp)
-    cp, sp = math.cos(g.distal_pitch), math.sin(g.distal_pitch)
-    jac = np.array([[l1 * c1 + l2 * cp, l2 * cp], [l1 * s1 + l2 * sp, l2 * sp]])
+    (the finger's planar Jacobian, `writing_rl.sim.scripted.pad_jacobian`)."""
+    jac = pad_jacobian(params)
     return np.linalg.solve(jac, [1.0, 0.0]), np.linalg.solve(jac, [0.0, 1.0])
 
 

@@ -25,15 +25,20 @@ def closing_directions(params: SimParams) -> np.ndarray:
     return np.array([[math.cos(a), math.sin(a)] for a in angles])
 
 
-def radial_jacobian_inverse(params: SimParams) -> np.ndarray:
-    """Joint increments (d q_mcp, d q_pip) per metre of radial pad motion at constant height [2]."""
+def pad_jacobian(params: SimParams) -> np.ndarray:
+    """d (x, z) / d (q_mcp, q_pip) of a finger's pad centre at its grasp pose [2, 2] (m/rad,
+    finger frame: x radial, z vertical)."""
     hand = params.hand
     g = grasp_pose(hand, params.pen)
     l1, l2 = hand.proximal_length, hand.distal_length
     c1, s1 = math.cos(g.q_mcp), math.sin(g.q_mcp)
     cp, sp = math.cos(g.distal_pitch), math.sin(g.distal_pitch)
-    jac = np.array([[l1 * c1 + l2 * cp, l2 * cp], [l1 * s1 + l2 * sp, l2 * sp]])
-    return np.linalg.solve(jac, np.array([1.0, 0.0]))
+    return np.array([[l1 * c1 + l2 * cp, l2 * cp], [l1 * s1 + l2 * sp, l2 * sp]])
+
+
+def radial_jacobian_inverse(params: SimParams) -> np.ndarray:
+    """Joint increments (d q_mcp, d q_pip) per metre of radial pad motion at constant height [2]."""
+    return np.linalg.solve(pad_jacobian(params), np.array([1.0, 0.0]))
 
 
 def flexion_offsets(params: SimParams, displacement_xy: np.ndarray) -> np.ndarray:
