@@ -4,9 +4,9 @@ A person writes a word by moving the wrist along the line while the fingers form
 the fingers alone reach a few centimetres at best (Sec. V-A). The writer does the same with the
 simulated hand: the line is laid out in a Hershey single-line font at the glyph size the user
 sets (`strokes.glyph_line`), and each glyph is written by the policy as its own stroke, centred
-on where the pen stood when the glyph began (the grasp's neutral tip position: the middle of
-the fingers' reach). Between glyphs the arm carries the hand (`WritingTask.carry`): the wrist
-lifts the pen, the fingers return to the grasp's commands, the wrist stage moves in x and y by
+on the first glyph's start (the grasp's neutral tip position: the middle of the fingers'
+reach) moved along the line. Between glyphs the arm carries the hand (`WritingTask.carry`):
+the wrist lifts the pen, the fingers hold their commands, the wrist stage moves in x and y by
 the distance between the glyphs' centres on the line, and the next glyph begins with the pen
 still lifted (its stroke starts with a pen-up move to its first point and lowers the pen).
 
@@ -37,7 +37,7 @@ DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
 """The digits' size (15 mm), the size the glyphs are trained and evaluated at."""
 CARRY_SPEED = 0.05  # m/s: the arm's speed along the line between glyphs
 _XY = ("tip", "estimate", "target")
-RETURN_STEPS = 10  # policy steps for the fingers to return to the grasp (0.2 s at 50 Hz)
+LIFT_STEPS = 10  # policy steps for the wrist to lift the pen before the arm moves (0.2 s)
 SETTLE_STEPS = 5  # policy steps at rest before the next glyph
 
 
@@ -47,22 +47,24 @@ def _actor_action(actor, observation: np.ndarray) -> np.ndarray:
         return actor(TensorDict({"observation": obs}, [len(obs)]))["action"].numpy()
 
 
-def _carry(task: WritingTask, start_xy: np.ndarray, end_xy: np.ndarray, q_from: np.ndarray):
-    """The arm's move between two glyphs, pen lifted: fingers back to the grasp, the wrist
-    stage from `start_xy` to `end_xy` [2] (m) at `CARRY_SPEED`, a short rest. Returns the
-    last step's result."""
-    q_grasp = task.q_grasp[0]
+def _carry(task: WritingTask, start_xy: np.ndarray, end_xy: np.ndarray, q_hold: np.ndarray):
+    """The arm's move between two glyphs, pen lifted: the fingers hold their commands `q_hold`
+    [8] (rad) while the wrist lifts the pen (`LIFT_STEPS`), the wrist stage moves from
+    `start_xy` to `end_xy` [2] (m) at `CARRY_SPEED`, and a short rest. Returns the last step's
+    result. (Returning the fingers to the grasp's commands here made the hand drop the pen
+    within a few glyphs, the pen having slid in the grasp since: "hello 42" in the 4th glyph,
+    the digits in the 5th, with a policy that writes both through when its fingers stay.)"""
     dt = 1.0 / task.params.physics.policy_hz
     travel = max(1, math.ceil(float(np.linalg.norm(end_xy - start_xy)) / (CARRY_SPEED * dt)))
+    hold = q_hold[None]
     r = None
-    for i in range(RETURN_STEPS):
-        w = (i + 1) / RETURN_STEPS
-        r = task.carry(start_xy[None], ((1 - w) * q_from + w * q_grasp)[None], pen_up=True)
+    for _ in range(LIFT_STEPS):
+        r = task.carry(start_xy[None], hold, pen_up=True)
     for i in range(travel):
         xy = start_xy + (end_xy - start_xy) * (i + 1) / travel
-        r = task.carry(xy[None], q_grasp[None], pen_up=True)
+        r = task.carry(xy[None], hold, pen_up=True)
     for _ in range(SETTLE_STEPS):
-        r = task.carry(end_xy[None], q_grasp[None], pen_up=True)
+        r = task.carry(end_xy[None], hold, pen_up=True)
     return r
 
 
