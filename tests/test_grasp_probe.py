@@ -9,13 +9,13 @@ import json
 import pytest
 
 from writing_rl.apps.cli import main
-from writing_rl.apps.grasp_probe import MOVES, grasp_probe, probe_move
+from writing_rl.apps.grasp_probe import MOVES, grasp_probe, probe_move, probe_task
 from writing_rl.sim.params import SimParams
 
 
 def test_mirrored_moves_give_mirrored_tip_motions():
-    p = SimParams()
-    up, down = probe_move(p, MOVES["translate +y"]), probe_move(p, MOVES["translate -y"])
+    task = probe_task(SimParams())
+    up, down = probe_move(task, MOVES["translate +y"]), probe_move(task, MOVES["translate -y"])
     assert up["tip_mm"][1] == pytest.approx(-down["tip_mm"][1], abs=0.02)
     assert up["tip_mm"][0] == pytest.approx(down["tip_mm"][0], abs=0.02)
     f = down["pad_force_N"]

@@ -13,6 +13,7 @@ from calibration.effects import Effect, load_library
 from calibration.errors import CalibrationError
 from calibration.gap.joint_refit import GAIN_PRIOR_LOG_SD
 from calibration.gap.joints import run_joint_gap
+from calibration.gap.report import SCALE
 from calibration.gap.taxels import run_tactile_gap
 from calibration.recordings import JointResponse, TactilePress
 from writing_rl.sim.params import SimParams
@@ -23,7 +24,7 @@ def held_out_verdict(subsystem: str, gap: dict) -> dict:
     the untouched test trial than the model it started from (the RMS over the subsystem's
     channels of the test-trial RMSE, before and after, SI units). A refit that makes the
     held-out trial worse is reported and not written: the file keeps the given model."""
-    si = "rad" if subsystem == "joints" else "V"
+    si = SCALE[subsystem][2]
     before = float(np.sqrt(np.mean([g[f"held_out_rmse_before_{si}"] ** 2 for g in gap.values()])))
     after = float(np.sqrt(np.mean([g[f"held_out_rmse_after_{si}"] ** 2 for g in gap.values()])))
     written = bool(after <= before)

@@ -57,14 +57,20 @@ def _offsets(params: SimParams, move, amount: float) -> np.ndarray:
     return (radial[:, None] * radial_inv + vertical[:, None] * vertical_inv).reshape(6)
 
 
-def probe_move(
-    params: SimParams, move, amplitude: float = 0.003, ramp_steps: int = 20, hold_steps: int = 20
-) -> dict:
-    """One move from the settled grasp: the tip's displacement at the end (mm, stroke frame),
-    the pen's tilt from its start (deg), the pad normal forces (N) and whether the pen dropped
-    (the episode's termination tests), with the step it happened at."""
+def probe_task(params: SimParams) -> WritingTask:
+    """One nominal hand (no randomization) whose every reset starts from the same settled grasp."""
     cfg = TaskConfig(strokes=("circle_small",), randomize=0.0, pool_size=1)
-    task = WritingTask(params, cfg, 1, seed=0)
+    return WritingTask(params, cfg, 1, seed=0)
+
+
+def probe_move(
+    task: WritingTask, move, amplitude: float = 0.003, ramp_steps: int = 20, hold_steps: int = 20
+) -> dict:
+    """One move of `task`'s hand from its settled grasp (a reset): the tip's displacement at
+    the end (mm, stroke frame), the pen's tilt from its start (deg), the pad normal forces (N)
+    and whether the pen dropped (the episode's termination tests), with the step it happened
+    at."""
+    params, cfg = task.params, task.config
     flex = task.sim.index.flexion
     r = task.reset(strokes=np.zeros(1, np.int64))
     tip0, axis0 = r.truth["tip_pos"][0].copy(), r.truth["pen_axis"][0].copy()
@@ -95,8 +101,8 @@ def grasp_probe(params: SimParams | None = None, amplitude: float = 0.003) -> di
     """Every move of `MOVES` at `amplitude` m of pad motion; per move `probe_move`'s result,
     and `gain_x` / `gain_y`: tip displacement over grasp displacement for the four
     translations (1 is a tip that follows the grasp point)."""
-    params = params or SimParams()
-    results = {name: probe_move(params, move, amplitude) for name, move in MOVES.items()}
+    task = probe_task(params or SimParams())
+    results = {name: probe_move(task, move, amplitude) for name, move in MOVES.items()}
     mm = 1000 * amplitude
     gains = {}
     for name, (axis, sign) in MOVES.items():
@@ -105,4 +111,4 @@ def grasp_probe(params: SimParams | None = None, amplitude: float = 0.003) -> di
     return {"amplitude_mm": mm, "moves": results, "translation_gain": gains}
 
 
-__all__ = ["MOVES", "grasp_probe", "probe_move"]
+__all__ = ["MOVES", "grasp_probe", "probe_move", "probe_task"]

@@ -604,7 +604,11 @@ class WritingTask:
         tilt_cos = np.einsum("ni,ni->n", truth["pen_axis"], self.axis0[ids])
         lost = truth["pad_force"].sum(axis=1) < cfg.touch_force
         dropped = (slid > cfg.drop_distance) | (tilt_cos < math.cos(math.radians(cfg.max_tilt_deg)))
-        off_track = pen_down & (np.linalg.norm(truth["track_err"], axis=1) > cfg.max_track_error)
+        off_track = np.zeros_like(pen_down)
+        if math.isfinite(cfg.max_track_error):  # training's early termination only
+            off_track = pen_down & (
+                np.linalg.norm(truth["track_err"], axis=1) > cfg.max_track_error
+            )
         terminated = (dropped | lost | (off_paper > off_limit) | off_track) & ~unstable
         truncated = (self.t[ids] >= self.stroke_len[self.stroke[ids]] - 1) | unstable
         return terminated, truncated
