@@ -136,6 +136,18 @@ class Estimator:
                      "tip", "x_before2", "age")  # fmt: skip
             self._np = {name: getattr(self, name).numpy() for name in names}
             self._sigmas = compiled.sigma_vector(config.sigmas_default)
+            st, lm = self._np, config.lm
+            # the kernel's state and constant arguments, gathered once (the config is frozen;
+            # the state arrays are updated in place): at B = 1 building them per step was a
+            # tenth of the step
+            self._kernel_state = tuple(st[name] for name in names)
+            self._kernel_constants = (
+                self._sigmas, config.pen_radius, config.contact_offset, config.plane_height,
+                config.pen_mass, paper.GRAVITY, config.motion_beta, compiled.LOSSES[lm.loss],
+                lm.loss_scale, lm.max_iter, lm.tol, lm.lambda0, lm.up, lm.down, lm.lambda_max,
+                lm.max_rejects,
+            )  # fmt: skip
+            self._all_ids = np.arange(b, dtype=np.int64)
 
     def reset(
         self,
@@ -265,13 +277,15 @@ class Estimator:
 
     def _ids(self, ids) -> np.ndarray:
         if ids is None:
-            return np.arange(self.num_envs, dtype=np.int64)
+            return self._all_ids
         return np.ascontiguousarray(np.asarray(ids), dtype=np.int64)
 
     def _threads(self, n: int) -> int:
         """Threads for n environments (1 below PARALLEL_MIN_ENVS); sets numba's count."""
+        if n < PARALLEL_MIN_ENVS or self.config.threads <= 1:
+            return 1
         threads = min(self.config.threads, numba.config.NUMBA_NUM_THREADS)
-        if threads <= 1 or n < PARALLEL_MIN_ENVS:
+        if threads <= 1:
             return 1
         numba.set_num_threads(threads)
         return threads
@@ -302,11 +316,9 @@ class Estimator:
                                   f_meas)  # fmt: skip
 
     def _run_compiled(self, ids, in_contact, position, force, direction, bad, f_meas):
-        c, lm = self.config, self.config.lm
         n = len(ids)
         has_f = f_meas is not None
         f_np = _as_f64(f_meas).reshape(n) if has_f else np.zeros(n)
-        st = self._np
         out_axis, out_tip, out_x = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 5))
         out_force, out_cost, out_lam = np.empty(n), np.empty(n), np.empty(n)
         out_pos, out_fint = np.empty((n, 3, 3)), np.empty((n, 3, 3))
@@ -315,12 +327,7 @@ class Estimator:
         out_status, out_iters, out_lm_status = (np.empty(n, dtype=np.int64) for _ in range(3))
         args = (
             ids, in_contact, position, force, direction, bad, f_np, has_f,
-            st["contact_pos"], st["contact_force"], st["tip_force"], st["first"],
-            st["axis_prior"], st["x_before"], st["win_x"], st["win_a"], st["win_n"],
-            st["win_g"], st["win_first"], st["axis"], st["tip"], st["x_before2"], st["age"],
-            self._sigmas, c.pen_radius, c.contact_offset, c.plane_height, c.pen_mass,
-            paper.GRAVITY, c.motion_beta, compiled.LOSSES[lm.loss], lm.loss_scale, lm.max_iter,
-            lm.tol, lm.lambda0, lm.up, lm.down, lm.lambda_max, lm.max_rejects,
+            *self._kernel_state, *self._kernel_constants,
             out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
             out_held, out_x, out_cost, out_lam, out_lm_status,
         )  # fmt: skip
@@ -455,10 +462,20 @@ class Estimator:
 
 
 def _as_f64(t) -> np.ndarray:
-    a = t.detach().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
-    return np.ascontiguousarray(a, dtype=np.float64)
+    return _as_array(t, np.float64)
 
 
 def _as_bool(t) -> np.ndarray:
-    a = t.detach().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
-    return np.ascontiguousarray(a, dtype=np.bool_)
+    return _as_array(t, np.bool_)
+
+
+def _as_array(t, dtype) -> np.ndarray:
+    """A C-contiguous numpy array of `dtype` for a tensor or array: the tensor's own memory
+    when it already is one (no copy, no detached tensor made)."""
+    if isinstance(t, torch.Tensor):
+        a = t.detach().numpy() if t.requires_grad else t.numpy()
+    else:
+        a = np.asarray(t)
+    if a.dtype == dtype and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=dtype)
