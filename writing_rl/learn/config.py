@@ -18,6 +18,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from writing_rl.errors import ParameterError
 from writing_rl.learn.networks import CRITIC_INPUTS, CriticInputs
 from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
+from writing_rl.task.reward import RewardConfig
 from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig
 
 MAX_SEED = 2**32 - 1
@@ -55,6 +56,10 @@ class TrainConfig:
     `training_task` adds it). With it (and the asymmetric critic) seed 0 left the ~10 mm
     plateau by 1.6M frames; without it, with or without that critic, it stayed there (README,
     "The default training configuration")."""
+    reward_sigma_pos_mm: float = 5.0
+    """The tracking reward's scale (`RewardConfig.sigma_pos`, mm): r_pos = exp(-d / sigma),
+    whose slope 1 / sigma is what pays for the last millimetres (5 mm: 0.24 per step between
+    2 and 0.5 mm off; 2 mm: 0.41)."""
     lr: float = 3e-4
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -122,6 +127,7 @@ class TrainConfig:
             randomize=self.randomize,
             pool_size=self.pool_size,
             pose_source=self.pose_source,
+            reward=RewardConfig(sigma_pos=self.reward_sigma_pos_mm / 1000),
         )
 
 
@@ -165,6 +171,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "track_termination_mm",
         )
     },
+    "reward_sigma_pos_mm": ("> 0", _positive),
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
     "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),
     "clip_epsilon": ("(0, 1)", lambda v: 0 < v < 1),
