@@ -117,6 +117,10 @@ def calibrate_joints(
     generations: int,
     plot: str | None,
     progress: bool,
+    *,
+    polish: str = "none",
+    threads: int = 2,
+    popsize: int | None = None,
 ) -> dict:
     _check_out(out)
     if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
@@ -125,7 +129,14 @@ def calibrate_joints(
     for p, r in zip(paths, recs, strict=True):
         check_fittable(r, params, str(p))
     fit = fit_joints(
-        recs, params, grouping=grouping, max_generations=generations, progress=progress
+        recs,
+        params,
+        grouping=grouping,
+        max_generations=generations,
+        progress=progress,
+        polish=polish,
+        threads=threads,
+        popsize=popsize,
     )
     update = {"hand": {"kp": fit["kp"], "kd": fit["kd"]}}
     _check_finite(fit, "joint_fit")
@@ -138,6 +149,9 @@ def calibrate_joints(
         "groups": fit["groups"],
         "fit_error": fit["fit_error"],
         "rmse_before_rad": fit["rmse_before_rad"],
+        "generations": fit["generations"],
+        "stopped_by": fit["stopped_by"],
+        "wall_s": fit["wall_s"],
         "out": out,
     }
 
@@ -176,34 +190,85 @@ def record(
     return str(save_recording(rec, out))
 
 
-def bench_calibrate(params: SimParams) -> dict:
-    """Wall time of each fit on simulated recordings, and CMA-ES's simulated seconds per wall
-    second beside the raw simulation limit (one rollout of the same batch, no fitting)."""
+def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
+    """Wall time of each fit on simulated recordings, in one run.
+
+    Tactile: `fit_tactile` on one press. Joints: two 2 s recordings (a step, a sine) of a hand
+    whose shared gains are Kp 30, Kd 3.0, the two shared unknowns fitted from the configured
+    gains by CMA-ES as before (popsize 16, one thread, no noise stop), by CMA-ES now (its own
+    population, `threads` threads, the noise stop), by CMA-ES with `polish="lm"`, and by the
+    least-squares peer alone (`mujoco.minimize.least_squares`, as `mujoco.sysid` drives it,
+    replaying through the same batched simulation); each row's gains, their errors against
+    the truth, the RMSE and the wall time, and `ratio_to_peer` (wall time over the peer's).
+    Also CMA-ES's simulated seconds per wall second beside the raw simulation limit."""
+    import io
+
+    from mujoco import minimize
+
+    from calibration.joint_fit import JointCost, full_commands
     from calibration.joint_sim import JointReplay
 
     press = record_tactile_press(params, seed=0)
     t0 = time.perf_counter()
     fit_tactile([press], params.tactile.v_max)
     tactile_s = time.perf_counter() - t0
+    truth = {"kp": 30.0, "kd": 3.0}
+    true_params = params.replace(hand={"kp": [truth["kp"]] * 8, "kd": [truth["kd"]] * 8})
     recs = [
-        record_joint_response(params, s, duration=2.0, seed=i)
+        record_joint_response(true_params, s, duration=2.0, seed=i)
         for i, s in enumerate(("step", "sine"))
     ]
-    joint = fit_joints(recs, params, max_generations=40, progress=False)
+    settings = {
+        "cma_before": {"popsize": 16, "threads": 1, "noise_stop": 0.0},
+        "cma": {"threads": threads},
+        "cma_polish_lm": {"threads": threads, "polish": "lm"},
+    }
+    rows = {}
+    for name, kw in settings.items():
+        fit = fit_joints(recs, params, grouping="shared", progress=False, **kw)
+        rows[name] = _joint_row(fit["groups"]["all"], fit["fit_error"], fit["wall_s"], truth)
+        rows[name] |= {k: fit[k] for k in ("generations", "evaluations", "popsize", "stopped_by")}
+    # the peer: least squares alone from the configured gains, the same simulation
+    cost = JointCost(recs, params, [list(range(8))], list(range(8)), 2, threads)
+    x0 = np.log([np.mean(params.hand.kp), np.mean(params.hand.kd)])
+    t0 = time.perf_counter()
+    x, trace = minimize.least_squares(
+        x0, lambda x: np.nan_to_num(cost.residuals(np.atleast_2d(x.T)), posinf=1.0).T,
+        verbose=0, output=io.StringIO(),
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    rmse = float(np.sqrt(cost.costs(x[None])[0] / cost.samples))
+    rows["least_squares_peer"] = _joint_row(
+        {"kp": float(np.exp(x[0])), "kd": float(np.exp(x[1]))}, rmse, wall, truth
+    ) | {"iterations": len(trace), "rollouts": cost.rollouts - 2}
+    peer = rows["least_squares_peer"]["wall_s"]
+    for row in rows.values():
+        row["ratio_to_peer"] = row["wall_s"] / peer
     replay = JointReplay(params, 16)
     kp = np.tile(np.asarray(params.hand.kp), (16, 1))
     kd = np.tile(np.asarray(params.hand.kd), (16, 1))
     t0 = time.perf_counter()
     for r in recs:
-        replay.replay(r.q_cmd, r.q[0], kp, kd)
+        q_cmd, q0, _ = full_commands(r, params)
+        replay.replay(q_cmd, q0, kp, kd)
     raw = time.perf_counter() - t0
     sim_s = 16 * sum(r.t[-1] - r.t[0] for r in recs)
     return {
         "tactile_fit_s": tactile_s,
         "tactile_taxels": 128,
-        "joint_fit_s": joint["wall_s"],
-        "joint_generations": joint["generations"],
-        "joint_simulated_s_per_wall_s": joint["simulated_s_per_wall_s"],
+        "joints_truth": truth,
+        "joints": rows,
         "raw_simulated_s_per_wall_s": sim_s / raw,
-        "popsize": 16,
+        "threads": threads,
+    }
+
+
+def _joint_row(gains: dict, rmse: float, wall: float, truth: dict) -> dict:
+    return {
+        "kp": gains["kp"],
+        "kd": gains["kd"],
+        "kp_rel_err": abs(gains["kp"] - truth["kp"]) / truth["kp"],
+        "kd_rel_err": abs(gains["kd"] - truth["kd"]) / truth["kd"],
+        "rmse_rad": rmse,
+        "wall_s": wall,
     }

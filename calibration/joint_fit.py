@@ -112,21 +112,119 @@ def check_fittable(rec: JointResponse, params: SimParams, name: str = "recording
             )
 
 
+NOISE_STOP = 0.1
+"""CMA-ES stops once its best cost has improved by less than this many noise variances
+(sigma^2 = best SSE / samples, the residual's own level) over `STALL_GENERATIONS`
+generations: the gains are then within about a third of a standard error of their optimum
+(the SSE rises by one sigma^2 at one standard error), and further generations only chase
+the noise."""
+POLISH_SPREAD = 0.02
+"""With `--polish lm`, CMA-ES also stops once its search has narrowed to this standard
+deviation in every log-gain (2%): it has found the basin, and least squares, which converges
+there in a few steps, finishes."""
+STALL_GENERATIONS = 8
+PRIOR_LOG_SD = 0.3
+"""CMA-ES's initial step in log-gain: the configured gains are taken as known to about 30%."""
+
+
+def default_popsize(unknowns: int) -> int:
+    """CMA-ES's own population for n unknowns, 4 + floor(3 ln n) (Hansen's default): 6 for
+    the shared pair, 9 for the three groups, 12 per joint."""
+    return 4 + int(3 * np.log(unknowns))
+
+
+class JointCost:
+    """The fit's residual, simulated for many gain vectors in one batched rollout: log-gains
+    x [k, 2G] (Kp of each group, then Kd) -> residuals [k, M] (rad, simulated minus measured
+    angle over every recording's fitted columns; inf where the simulation went unstable).
+    Every recording of every gain vector is one simulation of the same rollout (recordings
+    shorter than the longest hold their last command; their tails are not counted), so a
+    CMA-ES generation is one `mujoco.batch` call spread over `threads` threads."""
+
+    def __init__(self, recordings, params, groups, covered, batch: int, threads: int):
+        self.recordings, self.groups, self.covered = recordings, groups, covered
+        self.kp0 = np.asarray(params.hand.kp, float)
+        self.kd0 = np.asarray(params.hand.kd, float)
+        self.batch = batch
+        self.full = [full_commands(r, params) for r in recordings]
+        steps = max(len(r.t) for r in recordings)
+        self.q_cmd = np.stack(
+            [np.concatenate([c, np.repeat(c[-1:], steps - len(c), 0)]) for c, _, _ in self.full]
+        )  # [R, T, 8]
+        self.q0 = np.stack([q0 for _, q0, _ in self.full])  # [R, 8]
+        self.replay = JointReplay(params, batch * len(recordings), nthread=threads)
+        self.samples = sum(r.q.size for r in recordings)
+        self.rollouts = 0
+
+    def gains(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Kp, Kd [k, 8] for log-gains [k, 2G]; the joints no recording covers keep theirs."""
+        kp, kd = _expand(x, self.groups)
+        rest = [j for j in range(8) if j not in self.covered]
+        kp[:, rest], kd[:, rest] = self.kp0[rest], self.kd0[rest]
+        return kp, kd
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        out, n_rec = [], len(self.recordings)
+        for i in range(0, len(x), self.batch):
+            chunk = x[i : i + self.batch]
+            pad = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch - len(chunk), 0)])
+            kp, kd = self.gains(pad)
+            # simulation b * R + r: gain vector b on recording r
+            q, unstable = self.replay.replay(
+                np.tile(self.q_cmd, (self.batch, 1, 1)),
+                np.tile(self.q0, (self.batch, 1)),
+                np.repeat(kp, n_rec, axis=0),
+                np.repeat(kd, n_rec, axis=0),
+            )
+            self.rollouts += 1
+            q = q.reshape(self.batch, n_rec, *q.shape[1:])
+            unstable = unstable.reshape(self.batch, n_rec).any(axis=1)
+            parts = [
+                (q[:, k, : len(r.t)][..., cols] - r.q[None]).reshape(self.batch, -1)
+                for k, (r, (_, _, cols)) in enumerate(zip(self.recordings, self.full, strict=True))
+            ]
+            err = np.concatenate(parts, axis=1)
+            out.append(np.where(unstable[:, None], np.inf, err)[: len(chunk)])
+        return np.concatenate(out)
+
+    def costs(self, x: np.ndarray) -> np.ndarray:
+        """The SSE [k] (rad^2) of each gain vector."""
+        r = self.residuals(x)
+        return np.where(np.isfinite(r).all(axis=1), (np.nan_to_num(r) ** 2).sum(axis=1), np.inf)
+
+
 def fit_joints(
     recordings: list[JointResponse],
     params: SimParams,
     grouping: str = "per_group",
-    popsize: int = 16,
+    popsize: int | None = None,
     max_generations: int = 150,
     seed: int = 0,
     progress: bool = True,
+    threads: int = 2,
+    polish: str = "none",
+    noise_stop: float | None = None,
 ) -> dict:
-    """Fitted gains, RMSE before and after (rad), and the simulated responses for plots."""
+    """Fitted gains, RMSE before and after (rad), and the simulated responses for plots.
+
+    CMA-ES over log-gains (`popsize` None: `default_popsize`; the initial step
+    `PRIOR_LOG_SD`), each generation one batched rollout of every candidate on every
+    recording (`JointCost`) on `threads` MuJoCo threads, stopped by `max_generations`,
+    CMA-ES's own criteria or the noise level (`NOISE_STOP`; `noise_stop` 0 turns it off).
+    `polish="lm"` stops CMA-ES once its search has narrowed (`POLISH_SPREAD`) and finishes
+    from its best with least squares (`mujoco.minimize.least_squares`; each of its residual
+    calls, the finite-difference columns included, is one batched rollout)."""
     if grouping not in GROUPINGS:
         raise CalibrationError(f"grouping = {grouping!r}: expected one of {sorted(GROUPINGS)}")
+    if polish not in POLISHES:
+        raise CalibrationError(f"polish = {polish!r}: expected one of {POLISHES}")
     if not recordings:
         raise CalibrationError("no recordings to fit")
-    for name, value, least in (("max_generations", max_generations, 1), ("popsize", popsize, 2)):
+    for name, value, least in (
+        ("max_generations", max_generations, 1),
+        ("popsize", 2 if popsize is None else popsize, 2),
+        ("threads", threads, 1),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise CalibrationError(f"{name} = {value!r}: expected an integer >= {least}")
     for i, r in enumerate(recordings):
@@ -137,61 +235,54 @@ def fit_joints(
     keep = [i for i, g in enumerate(groups_all) if set(g) & set(covered)]
     groups = [[j for j in groups_all[i] if j in covered] for i in keep]
     names = [names_all[i] for i in keep]
-    kp0, kd0 = np.asarray(params.hand.kp, float), np.asarray(params.hand.kd, float)
-    replay = JointReplay(params, popsize)
+    unknowns = 2 * len(groups)
+    popsize = default_popsize(unknowns) if popsize is None else popsize
+    noise_stop = NOISE_STOP if noise_stop is None else noise_stop
+    batch = max(popsize, unknowns if polish == "lm" else 0)
+    cost = JointCost(recordings, params, groups, covered, batch, threads)
+    kp0, kd0 = cost.kp0, cost.kd0
     start = np.log(
         np.concatenate([[np.mean(kp0[j]) for j in groups], [np.mean(kd0[j]) for j in groups]])
     )
-    samples = sum(r.q.size for r in recordings)
-    full = [full_commands(r, params) for r in recordings]
-
-    def gains(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        kp, kd = _expand(x, groups)
-        rest = [j for j in range(8) if j not in covered]
-        kp[:, rest], kd[:, rest] = kp0[rest], kd0[rest]
-        return kp, kd
-
-    def costs(x: np.ndarray) -> np.ndarray:
-        kp, kd = gains(x)
-        total = np.zeros(len(x))
-        for r, (q_cmd, q0, cols) in zip(recordings, full, strict=True):
-            q, unstable = replay.replay(q_cmd, q0, kp, kd)
-            err = ((q[..., cols] - r.q[None]) ** 2).sum(axis=(1, 2))
-            total += np.where(unstable, np.inf, err)
-        return total
-
-    def evaluate(x: np.ndarray) -> np.ndarray:
-        out = []
-        for i in range(0, len(x), popsize):
-            chunk = x[i : i + popsize]
-            pad = np.concatenate([chunk, np.repeat(chunk[-1:], popsize - len(chunk), 0)])
-            out.append(costs(pad)[: len(chunk)])
-        return np.concatenate(out)
-
+    samples = cost.samples
     es = cma.CMAEvolutionStrategy(
         start,
-        0.3,
+        PRIOR_LOG_SD,
         {"popsize": popsize, "seed": seed + 1, "verbose": -9, "tolfun": 1e-12, "tolx": 1e-6},
     )
     t0 = time.perf_counter()
     sim_seconds = 0.0
     bar = tqdm(total=max_generations, desc="CMA-ES", disable=not progress)
-    gen = 0
-    while not es.stop() and gen < max_generations:
+    gen, history, stopped_by = 0, [], "max_generations"
+    while gen < max_generations:
+        if es.stop():
+            stopped_by = "cma: " + ", ".join(sorted(es.stop()))
+            break
         x = np.array(es.ask())
-        f = evaluate(x)
+        f = cost.costs(x)
         f = np.where(np.isfinite(f), f, 1e6 * (1 + np.nanmax(np.where(np.isfinite(f), f, 0))))
         es.tell(list(x), list(f))
         sim_seconds += popsize * sum(r.t[-1] - r.t[0] for r in recordings)
         gen += 1
+        history.append(float(es.result.fbest))
         bar.update(1)
         bar.set_postfix(rmse_rad=f"{np.sqrt(es.result.fbest / samples):.2e}")
+        if _at_noise_level(history, samples, noise_stop):
+            stopped_by = "noise level"
+            break
+        if polish == "lm" and float(np.max(es.result.stds)) < POLISH_SPREAD:
+            stopped_by = "search spread (least squares finishes)"
+            break
     bar.close()
-    wall = time.perf_counter() - t0
     best = np.asarray(es.result.xbest)
-    kp, kd = gains(best[None])
-    before = float(np.sqrt(evaluate(start[None])[0] / samples))
-    after = float(np.sqrt(evaluate(best[None])[0] / samples))
+    cma_wall = time.perf_counter() - t0
+    polish_report = None
+    if polish == "lm":
+        best, polish_report = _polish_lm(cost, best)
+    wall = time.perf_counter() - t0
+    kp, kd = cost.gains(best[None])
+    before = float(np.sqrt(cost.costs(start[None])[0] / samples))
+    after = float(np.sqrt(cost.costs(best[None])[0] / samples))
     if not np.isfinite(after):
         raise CalibrationError(
             "no gains found that replay the recordings stably (the simulation diverged for "
@@ -211,9 +302,54 @@ def fit_joints(
         "rmse_before_rad": before if np.isfinite(before) else None,  # None: unstable
         "generations": gen,
         "evaluations": int(es.result.evaluations),
+        "popsize": popsize,
+        "threads": threads,
+        "stopped_by": stopped_by,
+        "polish": polish_report,
         "wall_s": wall,
-        "simulated_s_per_wall_s": sim_seconds / wall,
+        "cma_wall_s": cma_wall,
+        "simulated_s_per_wall_s": sim_seconds / cma_wall,
         "start": {"kp": np.exp(start[:g]).tolist(), "kd": np.exp(start[g:]).tolist()},
+    }
+
+
+POLISHES = ("none", "lm")
+
+
+def _at_noise_level(history: list[float], samples: int, noise_stop: float) -> bool:
+    """True once the best SSE improved by less than `noise_stop` noise variances over the last
+    `STALL_GENERATIONS` generations (`NOISE_STOP`)."""
+    if noise_stop <= 0 or len(history) <= STALL_GENERATIONS:
+        return False
+    sigma2 = history[-1] / samples
+    return history[-1 - STALL_GENERATIONS] - history[-1] < noise_stop * sigma2
+
+
+def _polish_lm(cost: JointCost, x0: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Least squares from CMA-ES's best (`mujoco.minimize.least_squares`, vectorized: each
+    residual call, its finite-difference columns included, is one batched rollout per
+    recording); the CMA-ES point is kept if least squares does not improve on it."""
+    import io
+
+    from mujoco import minimize
+
+    def residual(x: np.ndarray) -> np.ndarray:  # x [n, k] -> [M, k]
+        r = cost.residuals(np.atleast_2d(x.T))
+        return np.nan_to_num(r, nan=1.0, posinf=1.0, neginf=-1.0).T
+
+    rollouts0 = cost.rollouts
+    t0 = time.perf_counter()
+    x, trace = minimize.least_squares(x0.copy(), residual, verbose=0, output=io.StringIO())
+    f0, f1 = cost.costs(np.stack([x0, x]))
+    better = bool(f1 <= f0)
+    return (x if better else x0), {
+        "method": "lm (mujoco.minimize.least_squares)",
+        "iterations": len(trace),
+        "rollouts": cost.rollouts - rollouts0,
+        "wall_s": time.perf_counter() - t0,
+        "sse_before": float(f0),
+        "sse_after": float(f1),
+        "kept": better,
     }
 
 

@@ -308,6 +308,9 @@ def _calibrate(args: argparse.Namespace) -> int:
             args.generations,
             args.plot,
             progress=not args.quiet,
+            polish=args.polish,
+            threads=args.threads,
+            popsize=args.popsize,
         )
     print(json.dumps(result))
     return 0
@@ -632,7 +635,19 @@ def _parser_calibrate(sub) -> None:
     cal.add_argument(
         "--grouping", default="per_group", choices=["per_group", "per_joint", "shared"]
     )
-    cal.add_argument("--generations", type=int, default=150, help="joints: CMA-ES generations")
+    cal.add_argument(
+        "--generations", type=int, default=150, help="joints: CMA-ES generations at most"
+    )
+    cal.add_argument(
+        "--polish",
+        default="none",
+        choices=["none", "lm"],
+        help="joints: finish CMA-ES with least squares (lm: mujoco.minimize)",
+    )
+    cal.add_argument(
+        "--popsize", type=int, default=None, help="joints: CMA-ES population (default 4 + 3 ln n)"
+    )
+    cal.add_argument("--threads", type=int, default=2, help="joints: MuJoCo threads per rollout")
     cal.add_argument("--plot", default=None, help="joints: PNG of responses before and after")
     cal.add_argument("--quiet", action="store_true")
     cal.set_defaults(func=_calibrate)
