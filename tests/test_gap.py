@@ -6,6 +6,7 @@ import copy
 import functools
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -435,3 +436,23 @@ if __name__ == "__main__":
     if sys.argv[1:] != ["--write-golden"]:
         raise SystemExit("usage: python tests/test_gap.py --write-golden")
     write_golden()
+
+
+def test_the_report_is_standard_json_with_null_for_what_could_not_be_computed():
+    from calibration.gap.report import standard_json
+
+    report = {
+        "effects": [{"value": float("nan"), "ci": (-math.inf, np.float64(math.inf))}],
+        "floor": np.float64("nan"),
+        "kept": 0.5,
+        "count": 3,
+        "name": "taxel_gain_spread",
+    }
+    text = json.dumps(standard_json(report), allow_nan=False)
+
+    def refuse(constant):
+        raise AssertionError(f"non-standard JSON constant {constant}")
+
+    back = json.loads(text, parse_constant=refuse)
+    assert back["effects"][0] == {"value": None, "ci": [None, None]}
+    assert back["floor"] is None and back["kept"] == 0.5 and back["count"] == 3

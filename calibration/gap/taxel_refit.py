@@ -272,7 +272,9 @@ def starts_for(
 def value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
     """The effect's value and its 95% half-width (Gauss-Newton covariance inflated by
     n / n_eff). For the gain spread: sigma = the per-taxel gains' spread, less the part their
-    own uncertainty explains, with a chi-square interval over the K taxels."""
+    own uncertainty explains, with a chi-square interval over the K taxels (where the Gauss-
+    Newton covariance is singular: the gains' raw spread and an infinite interval, so the
+    candidate fails the interval gate with a number, not NaN)."""
     k = len(x)
     s2 = fi["sse"] / max(n - k, 1)
     free = np.array(f.free_globals + list(range(3 + len(f.names), k)))
@@ -288,6 +290,8 @@ def value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
         c = cov[g:, g:]
         centered = np.diag(c) - 2 * c.mean(axis=1) + c.mean()
         var_est = float(np.mean(np.clip(centered, 0, None) * gains**2))
+        if not math.isfinite(var_est):  # a singular Jacobian: the gains' errors are unknown
+            return math.sqrt(float(np.var(gains, ddof=1))), math.inf
         var = max(float(np.var(gains, ddof=1)) - var_est, 0.0)
         sigma = math.sqrt(var)
         half = 1.96 * math.sqrt(var / (2 * max(len(gains) - 1, 1)) + var_est / len(gains))
