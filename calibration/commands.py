@@ -195,18 +195,14 @@ def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
 
     Tactile: `fit_tactile` on one press. Joints: two 2 s recordings (a step, a sine) of a hand
     whose shared gains are Kp 30, Kd 3.0, the two shared unknowns fitted from the configured
-    gains by CMA-ES as before (popsize 16, one thread, no noise stop), by CMA-ES now (its own
-    population, `threads` threads, the noise stop), by CMA-ES with `polish="lm"`, and by the
-    least-squares peer alone (`mujoco.minimize.least_squares`, as `mujoco.sysid` drives it,
-    replaying through the same batched simulation); each row's gains, their errors against
-    the truth, the RMSE and the wall time, and `ratio_to_peer` (wall time over the peer's).
-    Also CMA-ES's simulated seconds per wall second beside the raw simulation limit."""
-    import io
-
-    from mujoco import minimize
-
-    from calibration.joint_fit import JointCost, full_commands
-    from calibration.joint_sim import JointReplay
+    gains by CMA-ES with the old settings (popsize 16, one thread, no noise stop), by CMA-ES now
+    (its own population, `threads` threads, the noise stop), by CMA-ES with `polish="lm"`, and
+    by the least-squares peer alone (`mujoco.minimize.least_squares`, as `mujoco.sysid` drives
+    it, replaying through the same batched simulation); each row's gains, their errors against
+    the truth, the RMSE, the wall time and `ratio_to_peer` (wall time over the peer's), and for
+    the CMA-ES rows the simulated seconds per wall second beside `raw_simulated_s_per_wall_s`,
+    the rate of one bare rollout of 16 candidates on both recordings on `threads` threads."""
+    from calibration.joint_fit import JointCost, least_squares_fit
 
     press = record_tactile_press(params, seed=0)
     t0 = time.perf_counter()
@@ -219,7 +215,7 @@ def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
         for i, s in enumerate(("step", "sine"))
     ]
     settings = {
-        "cma_before": {"popsize": 16, "threads": 1, "noise_stop": 0.0},
+        "cma_old_settings": {"popsize": 16, "threads": 1, "noise_stop": 0.0},
         "cma": {"threads": threads},
         "cma_polish_lm": {"threads": threads, "polish": "lm"},
     }
@@ -227,38 +223,32 @@ def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
     for name, kw in settings.items():
         fit = fit_joints(recs, params, grouping="shared", progress=False, **kw)
         rows[name] = _joint_row(fit["groups"]["all"], fit["fit_error"], fit["wall_s"], truth)
-        rows[name] |= {k: fit[k] for k in ("generations", "evaluations", "popsize", "stopped_by")}
-    # the peer: least squares alone from the configured gains, the same simulation
-    cost = JointCost(recs, params, [list(range(8))], list(range(8)), 2, threads)
-    x0 = np.log([np.mean(params.hand.kp), np.mean(params.hand.kd)])
-    t0 = time.perf_counter()
-    x, trace = minimize.least_squares(
-        x0, lambda x: np.nan_to_num(cost.residuals(np.atleast_2d(x.T)), posinf=1.0).T,
-        verbose=0, output=io.StringIO(),
-    )  # fmt: skip
-    wall = time.perf_counter() - t0
+        keys = ("generations", "evaluations", "popsize", "stopped_by", "simulated_s_per_wall_s")
+        rows[name] |= {k: fit[k] for k in keys}
+    # the peer: least squares alone from the configured gains, through the same simulation
+    every = list(range(8))
+    cost = JointCost(recs, params, [every], every, 2, threads)
+    x, peer = least_squares_fit(cost, cost.start_point())
     rmse = float(np.sqrt(cost.costs(x[None])[0] / cost.samples))
-    rows["least_squares_peer"] = _joint_row(
-        {"kp": float(np.exp(x[0])), "kd": float(np.exp(x[1]))}, rmse, wall, truth
-    ) | {"iterations": len(trace), "rollouts": cost.rollouts - 2}
-    peer = rows["least_squares_peer"]["wall_s"]
+    gains = {"kp": float(np.exp(x[0])), "kd": float(np.exp(x[1]))}
+    rows["least_squares_peer"] = _joint_row(gains, rmse, peer["wall_s"], truth) | {
+        "iterations": peer["iterations"],
+        "rollouts": peer["rollouts"],
+    }
     for row in rows.values():
-        row["ratio_to_peer"] = row["wall_s"] / peer
-    replay = JointReplay(params, 16)
-    kp = np.tile(np.asarray(params.hand.kp), (16, 1))
-    kd = np.tile(np.asarray(params.hand.kd), (16, 1))
+        row["ratio_to_peer"] = row["wall_s"] / peer["wall_s"]
+    bare = JointCost(recs, params, [every], every, 16, threads)
+    x16 = np.tile(bare.start_point(), (16, 1))
+    bare.residuals(x16)  # warm
     t0 = time.perf_counter()
-    for r in recs:
-        q_cmd, q0, _ = full_commands(r, params)
-        replay.replay(q_cmd, q0, kp, kd)
+    bare.residuals(x16)
     raw = time.perf_counter() - t0
-    sim_s = 16 * sum(r.t[-1] - r.t[0] for r in recs)
     return {
         "tactile_fit_s": tactile_s,
         "tactile_taxels": 128,
         "joints_truth": truth,
         "joints": rows,
-        "raw_simulated_s_per_wall_s": sim_s / raw,
+        "raw_simulated_s_per_wall_s": 16 * sum(r.t[-1] - r.t[0] for r in recs) / raw,
         "threads": threads,
     }
 

@@ -3,8 +3,8 @@
 Minimizes sum_t |theta_sim,t - theta_meas,t|^2 over the recordings (Sec. IV-C.2) by replaying
 their commands in simulation. Unknowns are log-gains (so Kp, Kd > 0), one pair per group:
 `per_group` (default: MCP, PIP and spread joints, the paper notes the groups differ),
-`per_joint` (16 unknowns) or `shared` (2). Each CMA-ES population is simulated in one
-`mujoco.batch` rollout per recording (`calibration.joint_sim.JointReplay`).
+`per_joint` (16 unknowns) or `shared` (2). Each CMA-ES generation, every candidate on every
+recording, is one `mujoco.batch` rollout (`JointCost`, `calibration.joint_sim.JointReplay`).
 
 A recording's `joint_names` say which model joint each column is (any order); a recording of
 some joints calibrates those: the others are held at the open hand, left out of the cost, and
@@ -115,9 +115,9 @@ def check_fittable(rec: JointResponse, params: SimParams, name: str = "recording
 NOISE_STOP = 0.1
 """CMA-ES stops once its best cost has improved by less than this many noise variances
 (sigma^2 = best SSE / samples, the residual's own level) over `STALL_GENERATIONS`
-generations: the gains are then within about a third of a standard error of their optimum
-(the SSE rises by one sigma^2 at one standard error), and further generations only chase
-the noise."""
+generations: what is still being gained is a tenth of what one standard error of the gains
+is worth (the SSE rises by one sigma^2 at one standard error from the optimum), and further
+generations only chase the noise."""
 POLISH_SPREAD = 0.02
 """With `--polish lm`, CMA-ES also stops once its search has narrowed to this standard
 deviation in every log-gain (2%): it has found the basin, and least squares, which converges
@@ -178,6 +178,8 @@ class JointCost:
             )
             self.rollouts += 1
             q = q.reshape(self.batch, n_rec, *q.shape[1:])
+            # (a simulation that goes unstable only in a shorter recording's padded tail counts
+            # as unstable too: a candidate that unstable is no fit anyway)
             unstable = unstable.reshape(self.batch, n_rec).any(axis=1)
             parts = [
                 (q[:, k, : len(r.t)][..., cols] - r.q[None]).reshape(self.batch, -1)
@@ -186,6 +188,19 @@ class JointCost:
             err = np.concatenate(parts, axis=1)
             out.append(np.where(unstable[:, None], np.inf, err)[: len(chunk)])
         return np.concatenate(out)
+
+    def lm_residual(self, x: np.ndarray) -> np.ndarray:
+        """`residuals` in `mujoco.minimize.least_squares`' convention: points as columns,
+        x [2G, k] -> [M, k]; an unstable simulation's residuals read 1 rad (large, finite:
+        the LM rejects the step)."""
+        r = self.residuals(np.atleast_2d(x.T))
+        return np.nan_to_num(r, nan=1.0, posinf=1.0, neginf=-1.0).T
+
+    def start_point(self) -> np.ndarray:
+        """The configured gains as log-gains [2G]: each group's mean Kp, then its mean Kd."""
+        kp = [np.mean(self.kp0[j]) for j in self.groups]
+        kd = [np.mean(self.kd0[j]) for j in self.groups]
+        return np.log(np.concatenate([kp, kd]))
 
     def costs(self, x: np.ndarray) -> np.ndarray:
         """The SSE [k] (rad^2) of each gain vector."""
@@ -240,10 +255,7 @@ def fit_joints(
     noise_stop = NOISE_STOP if noise_stop is None else noise_stop
     batch = max(popsize, unknowns if polish == "lm" else 0)
     cost = JointCost(recordings, params, groups, covered, batch, threads)
-    kp0, kd0 = cost.kp0, cost.kd0
-    start = np.log(
-        np.concatenate([[np.mean(kp0[j]) for j in groups], [np.mean(kd0[j]) for j in groups]])
-    )
+    start = cost.start_point()
     samples = cost.samples
     es = cma.CMAEvolutionStrategy(
         start,
@@ -326,30 +338,32 @@ def _at_noise_level(history: list[float], samples: int, noise_stop: float) -> bo
 
 
 def _polish_lm(cost: JointCost, x0: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Least squares from CMA-ES's best (`mujoco.minimize.least_squares`, vectorized: each
-    residual call, its finite-difference columns included, is one batched rollout per
-    recording); the CMA-ES point is kept if least squares does not improve on it."""
+    """Least squares from CMA-ES's best (`mujoco.minimize.least_squares` on
+    `JointCost.lm_residual`: each residual call, its finite-difference columns included, is one
+    batched rollout); the CMA-ES point is kept if least squares does not improve on it."""
+    x, report = least_squares_fit(cost, x0)
+    f0, f1 = cost.costs(np.stack([x0, x]))
+    better = bool(f1 <= f0)
+    report |= {"sse_before": float(f0), "sse_after": float(f1), "kept": better}
+    return (x if better else x0), report
+
+
+def least_squares_fit(cost: JointCost, x0: np.ndarray) -> tuple[np.ndarray, dict]:
+    """`mujoco.minimize.least_squares` from x0 on the cost's residuals: the solution and
+    its iterations, rollouts and wall time (the polish, and the peer `inhand bench calibrate`
+    measures CMA-ES against)."""
     import io
 
     from mujoco import minimize
 
-    def residual(x: np.ndarray) -> np.ndarray:  # x [n, k] -> [M, k]
-        r = cost.residuals(np.atleast_2d(x.T))
-        return np.nan_to_num(r, nan=1.0, posinf=1.0, neginf=-1.0).T
-
     rollouts0 = cost.rollouts
     t0 = time.perf_counter()
-    x, trace = minimize.least_squares(x0.copy(), residual, verbose=0, output=io.StringIO())
-    f0, f1 = cost.costs(np.stack([x0, x]))
-    better = bool(f1 <= f0)
-    return (x if better else x0), {
+    x, trace = minimize.least_squares(x0.copy(), cost.lm_residual, verbose=0, output=io.StringIO())
+    return x, {
         "method": "lm (mujoco.minimize.least_squares)",
-        "iterations": len(trace),
+        "iterations": len(trace) - 1,  # the trace ends with the final point's own entry
         "rollouts": cost.rollouts - rollouts0,
         "wall_s": time.perf_counter() - t0,
-        "sse_before": float(f0),
-        "sse_after": float(f1),
-        "kept": better,
     }
 
 

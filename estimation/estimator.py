@@ -134,13 +134,12 @@ class Estimator:
             names = ("contact_pos", "contact_force", "tip_force", "first", "axis_prior",
                      "x_before", "win_x", "win_a", "win_n", "win_g", "win_first", "axis",
                      "tip", "x_before2", "age")  # fmt: skip
-            self._np = {name: getattr(self, name).numpy() for name in names}
             self._sigmas = compiled.sigma_vector(config.sigmas_default)
-            st, lm = self._np, config.lm
+            lm = config.lm
             # the kernel's state and constant arguments, gathered once (the config is frozen;
-            # the state arrays are updated in place): at B = 1 building them per step was a
-            # tenth of the step
-            self._kernel_state = tuple(st[name] for name in names)
+            # the state tensors are only ever updated in place, so these numpy views of them
+            # stay theirs): at B = 1 building them per step was a tenth of the step
+            self._kernel_state = tuple(getattr(self, name).numpy() for name in names)
             self._kernel_constants = (
                 self._sigmas, config.pen_radius, config.contact_offset, config.plane_height,
                 config.pen_mass, paper.GRAVITY, config.motion_beta, compiled.LOSSES[lm.loss],
@@ -471,7 +470,7 @@ def _as_bool(t) -> np.ndarray:
 
 def _as_array(t, dtype) -> np.ndarray:
     """A C-contiguous numpy array of `dtype` for a tensor or array: the tensor's own memory
-    when it already is one (no copy, no detached tensor made)."""
+    when it already is one (no copy; `detach` only for a tensor that requires grad)."""
     if isinstance(t, torch.Tensor):
         a = t.detach().numpy() if t.requires_grad else t.numpy()
     else:

@@ -430,14 +430,6 @@ def test_the_benchmark_report_is_byte_identical_to_the_golden_one(name, seed):
     assert _golden_text(name, seed) == golden
 
 
-if __name__ == "__main__":
-    import sys
-
-    if sys.argv[1:] != ["--write-golden"]:
-        raise SystemExit("usage: python tests/test_gap.py --write-golden")
-    write_golden()
-
-
 def test_the_report_is_standard_json_with_null_for_what_could_not_be_computed():
     from calibration.gap.report import standard_json
 
@@ -456,3 +448,11 @@ def test_the_report_is_standard_json_with_null_for_what_could_not_be_computed():
     back = json.loads(text, parse_constant=refuse)
     assert back["effects"][0] == {"value": None, "ci": [None, None]}
     assert back["floor"] is None and back["kept"] == 0.5 and back["count"] == 3
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write-golden"]:
+        raise SystemExit("usage: python tests/test_gap.py --write-golden")
+    write_golden()

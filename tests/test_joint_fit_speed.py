@@ -56,7 +56,9 @@ def test_the_least_squares_polish_reaches_the_optimum_in_fewer_generations(recor
     params = SimParams()
     long = fit_joints(recordings, params, grouping="shared", progress=False, noise_stop=0.0)
     polished = fit_joints(recordings, params, grouping="shared", progress=False, polish="lm")
-    assert polished["polish"]["kept"] and polished["polish"]["iterations"] >= 1
+    polish = polished["polish"]
+    assert polish["kept"] and polish["sse_after"] < polish["sse_before"]  # it did improve
+    assert polish["iterations"] >= 1 and polish["rollouts"] > 2
     assert polished["generations"] < long["generations"]
     assert polished["stopped_by"].startswith("search spread")
     for key in ("kp", "kd"):  # the same optimum: well inside the gains' statistical error

@@ -58,7 +58,7 @@ class TrainConfig:
     "The default training configuration")."""
     reward_sigma_pos_mm: float = 5.0
     """The tracking reward's scale (`RewardConfig.sigma_pos`, mm): r_pos = exp(-d / sigma),
-    whose slope 1 / sigma is what pays for the last millimetres (5 mm: 0.24 per step between
+    whose slope 1 / sigma is what pays for the last millimetres (5 mm: 0.23 per step between
     2 and 0.5 mm off; 2 mm: 0.41)."""
     lr: float = 3e-4
     gamma: float = 0.99
