@@ -124,7 +124,8 @@ class Estimator:
         self.x_before2 = z(b, dflt.STATE)  # the motion model's second state back
         self.age = torch.zeros(b, dtype=torch.int64)  # steps since the episode's start
         self.paper_x = z(b, paper.STATE)
-        self.last_result = None
+        self._last_result: LMResult | None = None
+        self._last_lm: tuple | None = None  # the compiled path's LM outputs (numpy)
         self.compiled = (
             config.backend != "torch" and config.compiled_applies and dtype == torch.float64
         )
@@ -147,6 +148,21 @@ class Estimator:
                 lm.max_rejects,
             )  # fmt: skip
             self._all_ids = np.arange(b, dtype=np.int64)
+
+    @property
+    def last_result(self) -> LMResult | None:
+        """The last step's LM result (`LMResult`: x, cost, status, iterations, damping [n])."""
+        if self._last_result is None and self._last_lm is not None:
+            x, cost, status, iterations, damping = self._last_lm
+            t = torch.from_numpy
+            self._last_result = LMResult(
+                x=t(x), cost=t(cost), status=t(status), iterations=iterations, damping=t(damping)
+            )
+        return self._last_result
+
+    @last_result.setter
+    def last_result(self, result: LMResult | None) -> None:
+        self._last_result, self._last_lm = result, None
 
     def reset(
         self,
@@ -337,10 +353,10 @@ class Estimator:
             compiled.default_step(*args)
         t = torch.from_numpy
         iterations = t(out_iters)
-        self.last_result = LMResult(
-            x=t(out_x), cost=t(out_cost), status=t(out_lm_status), iterations=iterations,
-            damping=t(out_lam),
-        )  # fmt: skip
+        # the LM's own result becomes tensors only if asked for (`last_result`): at B = 1 the
+        # conversions are a tenth of the step
+        self._last_lm = (out_x, out_cost, out_lm_status, iterations, out_lam)
+        self._last_result = None
         return Estimate(
             axis=t(out_axis),
             tip=t(out_tip),
