@@ -118,7 +118,11 @@ def test_estimate_runs_on_the_policy(tmp_path):
     out = tmp_path / "est.json"
     args = ["estimate", "--scenarios", "on_policy", "--steps", "12", "--json", str(out), "--quiet"]
     assert main(args) == 0
-    report = json.loads(out.read_text())
+
+    def refuse(constant):
+        raise AssertionError(f"non-standard JSON constant {constant}")
+
+    report = json.loads(out.read_text(), parse_constant=refuse)  # empty bins: null, not NaN
     assert report["steps_measured"]["on_policy"] > 0
     for formulation in ("default", "paper"):
         metrics = report["formulations"][formulation]["on_policy"]

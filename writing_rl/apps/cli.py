@@ -120,6 +120,7 @@ def _strokes(args: argparse.Namespace) -> int:
 
 
 def _estimate(args: argparse.Namespace) -> int:
+    from calibration.gap.report import standard_json
     from writing_rl.apps.estimate_eval import SCENARIOS, evaluate, plot
     from writing_rl.sim.params import load_params
 
@@ -132,7 +133,8 @@ def _estimate(args: argparse.Namespace) -> int:
     report, runs = evaluate(
         params, scenarios=scenarios, max_steps=args.steps, progress=not args.quiet
     )
-    text = json.dumps(report, indent=2)
+    # standard JSON: an empty bin's statistics (NaN) are written as null
+    text = json.dumps(standard_json(report), indent=2, allow_nan=False)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text)
