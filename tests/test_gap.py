@@ -431,7 +431,7 @@ def test_the_benchmark_report_is_byte_identical_to_the_golden_one(name, seed):
 
 
 def test_the_report_is_standard_json_with_null_for_what_could_not_be_computed():
-    from calibration.gap.report import standard_json
+    from calibration.files import standard_json
 
     report = {
         "effects": [{"value": float("nan"), "ci": (-math.inf, np.float64(math.inf))}],

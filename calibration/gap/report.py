@@ -8,13 +8,10 @@ every named effect in its `SimParams` field, with the refitted gains and taxel c
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
-import numpy as np
-
 from calibration.effects import load_library, params_update
-from calibration.files import write_calibration
+from calibration.files import standard_json, write_calibration
 from calibration.gap.plots import plot_residuals
 from writing_rl.sim.params import SimParams, params_to_dict
 
@@ -41,19 +38,6 @@ def write_report(report: dict, out: str | Path, params: SimParams) -> None:
     model = _merge_update(params_to_dict(params), update)
     write_calibration(out / "calibration.json", model, "gap_effects", details, [], merge=False)
     report["_traces"] = traces
-
-
-def standard_json(value):
-    """`value` with every non-finite float (an interval that could not be computed, a gate's
-    infinite bound) as None, so report.json is standard JSON (`json.loads` in any language;
-    Python's NaN and Infinity literals are not JSON)."""
-    if isinstance(value, dict):
-        return {k: standard_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [standard_json(v) for v in value]
-    if isinstance(value, float | np.floating) and not math.isfinite(value):
-        return None
-    return value
 
 
 def markdown(report: dict) -> str:

@@ -120,7 +120,7 @@ def _strokes(args: argparse.Namespace) -> int:
 
 
 def _estimate(args: argparse.Namespace) -> int:
-    from calibration.gap.report import standard_json
+    from calibration.files import standard_json
     from writing_rl.apps.estimate_eval import SCENARIOS, evaluate, plot
     from writing_rl.sim.params import load_params
 

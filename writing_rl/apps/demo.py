@@ -152,12 +152,9 @@ def write_demo(result: dict, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     summary = result["summary"]
 
-    def finite(v):
-        if isinstance(v, list):
-            return [finite(x) for x in v]
-        return None if isinstance(v, float) and not math.isfinite(v) else v
+    from calibration.files import standard_json
 
-    safe = {k: finite(v) for k, v in summary.items()}
+    safe = standard_json(summary)
     bad = [k for k in summary if safe[k] != summary[k]]
     (out / "summary.json").write_text(json.dumps(safe, indent=2, allow_nan=False) + "\n")
     if bad or summary.get("unstable"):
