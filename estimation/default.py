@@ -36,10 +36,14 @@ meets the line {p_i + s n_i}, and the distance between the two lines, (p_i - x_t
 free: it is where the model the project used before (a_i = p_i + (R - d) n_i on the axis) went
 wrong on the policy's motion, because the pads sink 0.3-4 mm into the pen (median 1.3 mm) and a
 footprint cut off by the patch's edge at large tilt moves the centroid inwards, so R - d is not
-the centroid's distance from the axis. Measured along the shipped policy's trajectories, the
-normals are 1.3-1.6 deg (median) from the true contact normal at any tilt, with a tail to 12 deg
-(p95 at 20-30 deg) along the axis where the true contact lies 40-50 deg off the patch's centre
-(the footprint cut off at the patch's edge): the robust loss is on these measurement factors.
+the centroid's distance from the axis. The normals n_i come best from the footprint model
+(`estimation.footprint`, which the hand's sense layer runs before this solver: the taxels'
+pressure pattern fitted with the pen's penetration of the pad's shell): measured along the
+shipped policy's trajectories, the pressure-weighted mean normal is 1.2-1.4 deg (median) from
+the true contact normal at every tilt, 4.1-4.6 deg at p95, its part along the axis growing with
+the tilt as the patch cuts the long footprint off; the footprint's normal is 0.13-0.27 deg
+(median) off. Where a pad's footprint is a few taxels wide both stay off by degrees: the robust
+loss is on these measurement factors.
 
 The motion model (`axis_motion`, `tip_motion`). The zero-motion prior u_t - u_t-1 pulls every
 step back by the pen's motion, and the policy moves the pen ~0.6 deg and ~0.65 mm per step:

@@ -152,7 +152,7 @@ def test_observation_takes_pose_from_the_source_and_truth_stays_apart():
         def reset(self, sim, ids):
             pass
 
-        def estimate(self, sim, measured, ids, contacts=None):
+        def estimate(self, sim, measured, ids, touch=None):
             n = len(ids)
             return PoseEstimate(np.tile([0, 0, 1.0], (n, 1)), np.zeros((n, 3)), np.full(n, 9.0))
 

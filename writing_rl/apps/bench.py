@@ -270,6 +270,7 @@ def bench_estimator(
         "memory_floor": _memory_floor(max(batches)),
         "fk": _bench_fk(),
         "env_share": _estimator_share(params or SimParams(), env_share_envs),
+        "footprint": _bench_footprint(params or SimParams(), threads=threads),
         "steps": steps,
         "dtype": "float64",
         "threads": 1,
@@ -429,6 +430,58 @@ def _estimator_share(params: SimParams, n: int, steps: int = 40) -> dict:
         "estimator_share_of_step": task.timings["estimator"] / total,
         "estimator_ms_per_step": 1e3 * task.timings["estimator"] / (steps - 5),
     }
+
+
+def _bench_footprint(
+    params: SimParams, batches=(1, 64, 1024), steps: int = 30, threads: int = 2
+) -> dict:
+    """The footprint model's cost (`HandKinematics.footprint_contacts`: the fit and the move to
+    the world) beside the touch it refines (`HandKinematics.touch`: the spike test, the
+    mean-normal reductions and the fingertips' FK), per environment,
+    on real footprints: the measured taxels of 64 environments writing with random actions,
+    tiled to each batch; median over the steps after 5. Also with `threads` numba threads."""
+    from writing_rl.task.writing_task import TaskConfig, WritingTask
+
+    n = 64
+    task = WritingTask(params, TaskConfig(pool_size=8), n, seed=0)
+    task.reset()
+    rng = np.random.default_rng(0)
+    frames = []
+    for _ in range(steps):
+        r = task.step(rng.uniform(-0.1, 0.1, (n, 6)))
+        idx = task.sim.index
+        frames.append((task.last_measured.copy(), task.sim.finger_qpos().copy(),
+                       task.sim.qpos[:, idx.wrist_qpos].copy()))  # fmt: skip
+        done = r.terminated | r.truncated
+        if done.any():
+            task.reset(done)
+    kin, tactile = task.kin, params.tactile
+    axis = np.tile([0.0, 0.0, 1.0], (max(batches), 1))
+    rows = []
+    for b in batches:
+        reps = -(-b // n)
+        tiled = [tuple(np.concatenate([x] * reps)[:b] for x in f) for f in frames]
+        row = {"batch": b}
+        times = {"touch": [], "footprint": [], "footprint_threads": []}
+        for k, (m, q, w) in enumerate(tiled):
+            t0 = time.perf_counter()
+            touch = kin.touch(m, q, w, tactile)
+            t1 = time.perf_counter()
+            kin.footprint_contacts(touch, tactile, axis[:b], params.pen.radius)
+            t2 = time.perf_counter()
+            kin.footprint_contacts(touch, tactile, axis[:b], params.pen.radius, threads=threads)
+            t3 = time.perf_counter()
+            if k >= 5:
+                for key, dt in (("touch", t1 - t0), ("footprint", t2 - t1),
+                                ("footprint_threads", t3 - t2)):  # fmt: skip
+                    times[key].append(dt)
+        row["touch_us_per_env"] = 1e6 * statistics.median(times["touch"]) / b
+        row["footprint_us_per_env"] = 1e6 * statistics.median(times["footprint"]) / b
+        row[f"footprint_{threads}_threads_us_per_env"] = (
+            1e6 * statistics.median(times["footprint_threads"]) / b
+        )
+        rows.append(row)
+    return {"results": rows, "environments_recorded": n, "steps": steps}
 
 
 def bench_train(

@@ -15,7 +15,7 @@ import torch
 
 from estimation.estimator import Estimate, Estimator, EstimatorConfig
 from estimation.measurements import ContactMeasurement
-from writing_rl.sense.kinematics import HandKinematics
+from writing_rl.sense.kinematics import HandKinematics, Touch
 from writing_rl.sim.params import SimParams
 
 
@@ -36,7 +36,10 @@ def estimator_config(params: SimParams, formulation: str = "default", **kw) -> E
 
 class TactileEstimator:
     """The estimator for `num_envs` hands of one parameter set; `kin` shares a
-    `HandKinematics` of the same hand."""
+    `HandKinematics` of the same hand. `footprint`: refine each pad's contact normal with the
+    footprint model (`estimation.footprint`) before the estimator; default on for the default
+    formulation, off for the paper's (which keeps the pressure-weighted means it was written
+    for)."""
 
     def __init__(
         self,
@@ -45,11 +48,13 @@ class TactileEstimator:
         formulation: str = "default",
         *,
         kin: HandKinematics | None = None,
+        footprint: bool | None = None,
         **config,
     ):
         self.name = f"estimator:{formulation}"
         self.kin = HandKinematics(params) if kin is None else kin
         self.estimator = Estimator(estimator_config(params, formulation, **config), num_envs)
+        self.footprint = formulation == "default" if footprint is None else bool(footprint)
         self.last: Estimate | None = None
         self.last_contacts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -69,13 +74,26 @@ class TactileEstimator:
         f_meas: np.ndarray,
         ids: np.ndarray,
         params: SimParams,
-        contacts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        touch: Touch | None = None,
     ) -> Estimate:
         """The estimate from raw inputs: taxel forces [n, 3, T] (N), joint angles [n, 8],
-        wrist stage positions [n, 3] and the wrist-load force measurement [n] (N); `contacts`:
-        `HandKinematics.contacts` of the same inputs, if already computed."""
-        if contacts is None:
-            contacts = self.kin.contacts(measured_taxels, q, wrist_q, params.tactile)
+        wrist stage positions [n, 3] and the wrist-load force measurement [n] (N); `touch`:
+        `HandKinematics.touch` of the same inputs, if already computed. Its world features
+        are kept as `last_contacts` (the policy's touch features); with the footprint model
+        on, the estimator reads `HandKinematics.footprint_contacts` instead."""
+        if touch is None:
+            touch = self.kin.touch(measured_taxels, q, wrist_q, params.tactile)
+        contacts = touch.world()
+        self.last_contacts = contacts
+        if self.footprint:
+            ids_t = torch.from_numpy(np.asarray(ids))
+            contacts = self.kin.footprint_contacts(
+                touch,
+                params.tactile,
+                axis_hint=self.estimator.axis[ids_t].numpy(),
+                pen_radius=self.estimator.config.pen_radius,
+                threads=self.estimator.config.threads,
+            )
         in_contact, pos, force = contacts
         norm = np.linalg.norm(force, axis=-1, keepdims=True)
         direction = np.where(norm > 0, force / np.maximum(norm, 1e-12), 0.0)
@@ -91,5 +109,4 @@ class TactileEstimator:
             torch.from_numpy(np.asarray(ids)),
         )
         self.last = est
-        self.last_contacts = (in_contact, pos, force)
         return est

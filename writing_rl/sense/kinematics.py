@@ -8,6 +8,8 @@ poses. Every pose source and the deployed controller use it; it never steps MuJo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -15,10 +17,33 @@ from estimation.measurements import reject_spikes
 from kinematics import FusedHandFK, build_chain
 from writing_rl.sim.model import FINGERS, make_spec
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
-from writing_rl.sim.tactile import contact_features
+from writing_rl.sim.tactile import contact_features, dead_taxel_mask
 
 SPIKE_RATIO = 3.0  # a taxel above 3x its largest neighbour ...
 SPIKE_FLOOR = 0.1  # ... plus 0.1 N is a spike (a contact's peak taxel is within ~2x of its)
+
+
+@dataclass(frozen=True)
+class Touch:
+    """One step's touch in the fingertips' link frames: the spike-rejected taxel forces
+    `clean` [n, 3, T] (N), per pad `in_contact` [n, 3], the pressure-weighted contact position
+    `pos_link` [n, 3, 3] (m) and force `force_link` [n, 3, 3] (N, the vector sum of the taxels'
+    normal forces), and the links' origins `link_pos` [n, 3, 3] (m, world) and rotations
+    `link_rot` [n, 3, 3, 3] (link to world)."""
+
+    clean: np.ndarray
+    in_contact: np.ndarray
+    pos_link: np.ndarray
+    force_link: np.ndarray
+    link_pos: np.ndarray
+    link_rot: np.ndarray
+
+    def world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """In contact [n, 3], contact positions [n, 3, 3] (m, world; zeros where none) and
+        forces [n, 3, 3] (N, world)."""
+        pos = (self.link_rot @ self.pos_link[..., None])[..., 0] + self.link_pos
+        force = (self.link_rot @ self.force_link[..., None])[..., 0]
+        return self.in_contact, np.where(self.in_contact[..., None], pos, 0.0), force
 
 
 class HandKinematics:
@@ -35,6 +60,11 @@ class HandKinematics:
         self.taxel_pos = torch.from_numpy(pos)
         self.taxel_normal = torch.from_numpy(normal)
         self.layout_pos, self.layout_normal = pos, normal
+        # each pad's taxels lie on a shell sphere about the pad's centre (link frame, m)
+        self.pad_radius = params.hand.pad_radius
+        self.shell_radius = params.hand.pad_radius + params.tactile.shell_offset
+        self.pad_centre = (pos - self.shell_radius * normal).mean(axis=1)  # [3, 3]
+        self.alive = ~dead_taxel_mask(params.tactile)  # [T]: the layout's responding taxels
         # the wrist stages are pure translations along x, y, z from the first stage's origin
         self.stage_origin = torch.from_numpy(model.body("wrist_x_stage").pos.copy())
 
@@ -44,23 +74,73 @@ class HandKinematics:
         pos, rot = self.fk.forward(torch.from_numpy(q), base)
         return pos.numpy(), rot.numpy()
 
+    def touch(
+        self, measured_taxels: np.ndarray, q: np.ndarray, wrist_q: np.ndarray, tactile
+    ) -> Touch:
+        """One step's touch in the fingertips' link frames, from measured taxel forces [n, 3, T]
+        (N), joint angles [n, 8] and the wrist's stage positions [n, 3]: the taxels with spikes
+        rejected (`estimation.measurements.reject_spikes`, `SPIKE_RATIO`, `SPIKE_FLOOR`), the
+        per-pad reductions (`writing_rl.sim.tactile.contact_features`, linear in the taxel
+        frames, so they run in the link frames of the layout) and the links' poses."""
+        clean = self.reject_spikes(measured_taxels, tactile)
+        in_contact, pos_link, force_link = contact_features(
+            clean, self.layout_pos, self.layout_normal, tactile
+        )
+        link_pos, link_rot = self.links(q, wrist_q)
+        return Touch(clean, in_contact, pos_link, force_link, link_pos, link_rot)
+
     def contacts(
         self, measured_taxels: np.ndarray, q: np.ndarray, wrist_q: np.ndarray, tactile
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Touch features in the world frame from measured taxel forces [n, 3, T] (N), joint
-        angles [n, 8] and the wrist's stage positions [n, 3]: in contact [n, 3], pressure-
-        weighted contact positions [n, 3, 3] (m, zeros where none) and forces [n, 3, 3] (N).
-        The reduction is linear in the taxel frames: it runs in each fingertip's link frame
-        (the layout), and kinematics moves the three results to the world. Taxel spikes are
-        rejected first (`estimation.measurements.reject_spikes`, `SPIKE_RATIO`, `SPIKE_FLOOR`)."""
-        measured_taxels = self.reject_spikes(measured_taxels, tactile)
-        in_contact, pos_link, force_link = contact_features(
-            measured_taxels, self.layout_pos, self.layout_normal, tactile
+        """Touch features in the world frame (`touch(...).world()`): in contact [n, 3],
+        pressure-weighted contact positions [n, 3, 3] (m, zeros where none) and forces
+        [n, 3, 3] (N)."""
+        return self.touch(measured_taxels, q, wrist_q, tactile).world()
+
+    def footprint_contacts(
+        self,
+        touch: Touch,
+        tactile,
+        axis_hint: np.ndarray,
+        pen_radius: float,
+        threads: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`touch`'s world features with each pad's contact normal refined by the footprint
+        model (`estimation.footprint`): in contact [n, 3], contact points [n, 3, 3] (m, world:
+        on the refined normal, midway between the pad's surface and the fitted pen surface;
+        zeros where none) and
+        forces [n, 3, 3] (N: the pad's total along the refined normal). `axis_hint` [n, 3]:
+        the pen axis in the world (the estimator's previous estimate); `pen_radius` (m) the
+        pen the estimator assumes. A pad the fit does not resolve keeps its mean normal."""
+        from estimation.footprint import footprint_directions
+
+        link_rot = touch.link_rot
+        total = np.linalg.norm(touch.force_link, axis=-1, keepdims=True)
+        start = np.where(total > 0, touch.force_link / np.maximum(total, 1e-12), 0.0)
+        hint = (np.swapaxes(link_rot, -1, -2) @ axis_hint[:, None, :, None])[..., 0]
+        e, refined, info = footprint_directions(
+            touch.clean,
+            self.layout_normal,
+            self.alive,
+            tactile.cols,
+            start,
+            hint,
+            shell_radius=self.shell_radius,
+            pen_radius=pen_radius,
+            taxel_threshold=tactile.taxel_threshold,
+            zero_level=tactile.curve_c + tactile.deadband,
+            threads=threads,
         )
-        link_pos, link_rot = self.links(q, wrist_q)
-        pos = (link_rot @ pos_link[..., None])[..., 0] + link_pos
-        force = (link_rot @ force_link[..., None])[..., 0]
-        return in_contact, np.where(in_contact[..., None], pos, 0.0), force
+        # the contact point: midway between the pad's surface and the pen's (where MuJoCo puts
+        # it), the pen's surface lying the fitted penetration inside the taxel shell; a pad
+        # the fit did not resolve keeps its pressure-weighted centroid
+        pen_surface = self.shell_radius - info[..., 1:2]
+        depth = 0.5 * (self.pad_radius + pen_surface)
+        pos_link = np.where(refined[..., None], self.pad_centre + depth * e, touch.pos_link)
+        pos = (link_rot @ pos_link[..., None])[..., 0] + touch.link_pos
+        force = total * (link_rot @ e[..., None])[..., 0]
+        inside = touch.in_contact[..., None]
+        return touch.in_contact, np.where(inside, pos, 0.0), np.where(inside, force, 0.0)
 
     @staticmethod
     def reject_spikes(measured_taxels: np.ndarray, tactile) -> np.ndarray:

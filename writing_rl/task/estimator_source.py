@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from writing_rl.sense.estimator import TactileEstimator
-from writing_rl.sense.kinematics import HandKinematics
+from writing_rl.sense.kinematics import HandKinematics, Touch
 from writing_rl.sim.simulator import HandSim
 from writing_rl.task.sources import PoseEstimate
 
@@ -36,7 +36,7 @@ class EstimatorSource(TactileEstimator):
         sim: HandSim,
         measured_taxels: np.ndarray,
         ids: np.ndarray,
-        contacts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        touch: Touch | None = None,
     ) -> PoseEstimate:
         idx = sim.index
         est = self.estimate_from(
@@ -46,7 +46,7 @@ class EstimatorSource(TactileEstimator):
             sim.wrist.air_load[ids] - sim.wrist_load()[ids],
             ids,
             sim.params,
-            contacts,
+            touch,
         )
         return PoseEstimate(
             pen_axis=est.axis.numpy(), tip_pos=est.tip.numpy(), tip_force=est.tip_force.numpy()

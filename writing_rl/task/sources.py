@@ -36,12 +36,12 @@ class PoseSource(Protocol):
     def reset(self, sim: HandSim, ids: np.ndarray) -> None: ...
 
     def estimate(
-        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, contacts=None
+        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, touch=None
     ) -> PoseEstimate:
         """The estimate for environments `ids` after a step or reset ([n, ...] arrays), from
         their measured taxel forces [n, 3, T] (N) and the simulator's proprioception (joint
-        angles, wrist height); `contacts`: the touch features the environment already computed
-        from them (`HandKinematics.contacts`). Only those environments' state advances."""
+        angles, wrist height); `touch`: the link-frame touch the environment already computed
+        from them (`HandKinematics.touch`). Only those environments' state advances."""
         ...
 
 
@@ -54,7 +54,7 @@ class PrivilegedSource:
         pass
 
     def estimate(
-        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, contacts=None
+        self, sim: HandSim, measured_taxels: np.ndarray, ids: np.ndarray, touch=None
     ) -> PoseEstimate:
         tip, axis = sim.pen_pose()
         return PoseEstimate(pen_axis=axis[ids], tip_pos=tip[ids], tip_force=sim.tip_force()[ids])

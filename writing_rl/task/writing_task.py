@@ -30,7 +30,7 @@ import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 
@@ -41,6 +41,9 @@ from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.simulator import HandSim
 from writing_rl.task.reward import TERMS, RewardConfig, reward_terms, weigh
 from writing_rl.task.sources import PoseSource, PrivilegedSource
+
+if TYPE_CHECKING:
+    from writing_rl.sense.kinematics import Touch
 from writing_rl.task.strokes import (
     DEFAULT_SPEED,
     SHAPES,
@@ -499,10 +502,11 @@ class WritingTask:
     ) -> StepResult:
         """Observation, truth, reward and done flags of environments `ids` ([n, ...])."""
         t0 = time.perf_counter()
-        measured, q, contacts = self._touch(ids)
+        measured, q, touch = self._touch(ids)
+        contacts = touch.world()
         t1 = time.perf_counter()
         self.timings["touch"] += t1 - t0
-        est = self.source.estimate(self.sim, measured, ids, contacts)
+        est = self.source.estimate(self.sim, measured, ids, touch)
         self.timings["estimator"] += time.perf_counter() - t1
         self.f_ext[ids] = np.asarray(est.tip_force, dtype=float)  # the wrist's next force input
         t, stroke = self.t[ids], self.stroke[ids]
@@ -530,15 +534,15 @@ class WritingTask:
         self.timings["observation"] += time.perf_counter() - t1
         return result
 
-    def _touch(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
+    def _touch(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, Touch]:
         """Measured taxel forces [n, 3, T] (the signal model's output), joint angles [n, 8]
-        and the touch features in the world frame (`HandKinematics.contacts`)."""
+        and the touch in the fingertips' link frames (`HandKinematics.touch`)."""
         sim = self.sim
         measured = sim.tactile.measure(sim.taxel_forces()[ids], ids)
         q = sim.finger_qpos()[ids]
         wrist_q = sim.qpos[ids][:, sim.index.wrist_qpos]
         self.last_measured = measured
-        return measured, q, self.kin.contacts(measured, q, wrist_q, self.params.tactile)
+        return measured, q, self.kin.touch(measured, q, wrist_q, self.params.tactile)
 
     def _observation(self, ids, contacts, q, est, target, action) -> np.ndarray:
         """The policy's input [n, OBS_DIM] from touch, the pose source's estimate `est`, the
