@@ -22,8 +22,9 @@ import numpy as np
 
 from estimation.lm import Status
 
-M = 15  # residuals per step: axis_normal 3, contact_line 3, unit_axis 1, motion 3 + 2, prior 3
-ROBUST = 6  # the first ROBUST rows (the measurement factors) take the robust loss
+M = 18  # residuals per step: axis_normal 3, contact_line 3, footprint_axis 3, unit_axis 1,
+# motion 3 + 2, prior 3
+ROBUST = 9  # the first ROBUST rows (the measurement factors) take the robust loss
 P = 5  # unknowns: axis u (3), tip x, y (2)
 LOSSES = {"squared": 0, "huber": 1, "cauchy": 2}
 _RUNNING, _CONVERGED, _MAX_ITER = int(Status.RUNNING), int(Status.CONVERGED), int(Status.MAX_ITER)
@@ -48,18 +49,20 @@ SIGMAS = (
     "int_force_consistency",
     "wrist_load_balance",
     "ext_force_consistency",
+    "footprint_axis",
 )
 
 
 def sigma_vector(sigmas) -> np.ndarray:
-    """The default formulation's sigmas [12] in `SIGMAS` order."""
+    """The default formulation's sigmas [13] in `SIGMAS` order."""
     return np.array([getattr(sigmas, name) for name in SIGMAS], dtype=np.float64)
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _residual(x, pred, a, nrm, g, h, first, up, s, r):
+def _residual(x, pred, a, nrm, bn, g, h, first, up, s, r):
     """geometry_residual for one environment: x [5]; pred [5] the motion model's prediction
-    x_t-1 + beta m (x_t-1 - x_t-2); a (the centroids), nrm [3, 3]; g [3]; r [15] out."""
+    x_t-1 + beta m (x_t-1 - x_t-2); a (the centroids), nrm, bn (the footprints' axis
+    binormals) [3, 3]; g [3]; r [18] out."""
     tip0, tip1, tip2 = x[3], x[4], h
     for i in range(3):
         r[i] = g[i] * (nrm[i, 0] * x[0] + nrm[i, 1] * x[1] + nrm[i, 2] * x[2]) / s[0]
@@ -69,39 +72,42 @@ def _residual(x, pred, a, nrm, g, h, first, up, s, r):
         w1 = x[2] * nrm[i, 0] - x[0] * nrm[i, 2]
         w2 = x[0] * nrm[i, 1] - x[1] * nrm[i, 0]
         r[3 + i] = g[i] * (v0 * w0 + v1 * w1 + v2 * w2) / s[1]
-    r[6] = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2] - 1.0) / s[2]
+    for i in range(3):
+        r[6 + i] = g[i] * (bn[i, 0] * x[0] + bn[i, 1] * x[1] + bn[i, 2] * x[2]) / s[12]
+    r[9] = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2] - 1.0) / s[2]
     linked = 1.0 - first
     for k in range(3):
-        r[7 + k] = linked * (x[k] - pred[k]) / s[3]
+        r[10 + k] = linked * (x[k] - pred[k]) / s[3]
     for k in range(2):
-        r[10 + k] = linked * (x[3 + k] - pred[3 + k]) / s[4]
+        r[13 + k] = linked * (x[3 + k] - pred[3 + k]) / s[4]
     for k in range(3):
-        r[12 + k] = first * (x[k] - up[k]) / s[5]
+        r[15 + k] = first * (x[k] - up[k]) / s[5]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _jacobian_constant(g, first, nrm, s, j):
-    """The rows of d r / d x that do not depend on x (axis_normal, the motion and prior
-    factors), and zeros: j [15, 5] out. `_jacobian` fills the rest."""
+def _jacobian_constant(g, first, nrm, bn, s, j):
+    """The rows of d r / d x that do not depend on x (axis_normal, footprint_axis, the motion
+    and prior factors), and zeros: j [18, 5] out. `_jacobian` fills the rest."""
     for m in range(M):
         for p in range(P):
             j[m, p] = 0.0
     for i in range(3):
         for k in range(3):
             j[i, k] = g[i] * nrm[i, k] / s[0]
+            j[6 + i, k] = g[i] * bn[i, k] / s[12]
     linked = 1.0 - first
     for k in range(3):
-        j[7 + k, k] = linked / s[3]
+        j[10 + k, k] = linked / s[3]
     for k in range(2):
-        j[10 + k, 3 + k] = linked / s[4]
+        j[13 + k, 3 + k] = linked / s[4]
     for k in range(3):
-        j[12 + k, k] = first / s[5]
+        j[15 + k, k] = first / s[5]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _jacobian(x, a, nrm, g, h, s, j):
     """geometry_jacobian's d r / d x rows that depend on x (contact_line, unit_axis), for one
-    environment, into j [15, 5] (after `_jacobian_constant`)."""
+    environment, into j [18, 5] (after `_jacobian_constant`)."""
     for i in range(3):
         v0, v1, v2 = a[i, 0] - x[3], a[i, 1] - x[4], a[i, 2] - h
         w = g[i] / s[1]
@@ -113,7 +119,7 @@ def _jacobian(x, a, nrm, g, h, s, j):
         j[3 + i, 3] = -w * (x[1] * nrm[i, 2] - x[2] * nrm[i, 1])
         j[3 + i, 4] = -w * (x[2] * nrm[i, 0] - x[0] * nrm[i, 2])
     for k in range(3):
-        j[6, k] = 2.0 * x[k] / s[2]
+        j[9, k] = 2.0 * x[k] / s[2]
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
@@ -188,10 +194,10 @@ def _solve5(a, b, out):
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def _lm(x0, pred, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up_f, down_f,
-        lam_max, max_rejects, x_out, r, r_new, j, hm, gv, dx, x_new):  # fmt: skip
+def _lm(x0, pred, a, nrm, bn, g, h, first, up, s, loss, scale, max_iter, tol, lam0, up_f,
+        down_f, lam_max, max_rejects, x_out, r, r_new, j, hm, gv, dx, x_new):  # fmt: skip
     """`estimation.lm.solve` for one environment; returns (cost, status, iterations, damping).
-    r, r_new [15], j [15, 5], hm [5, 5], gv, dx, x_new [5]: work buffers."""
+    r, r_new [18], j [18, 5], hm [5, 5], gv, dx, x_new [5]: work buffers."""
     status = _RUNNING
     x0_finite = True
     for p in range(P):
@@ -200,7 +206,7 @@ def _lm(x0, pred, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, 
         else:
             x_out[p] = 0.0
             x0_finite = False
-    _residual(x_out, pred, a, nrm, g, h, first, up, s, r)
+    _residual(x_out, pred, a, nrm, bn, g, h, first, up, s, r)
     finite = x0_finite
     for m in range(M):
         if not math.isfinite(r[m]):
@@ -213,7 +219,7 @@ def _lm(x0, pred, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, 
     lam = lam0
     iters = 0
     rejects = 0
-    _jacobian_constant(g, first, nrm, s, j)
+    _jacobian_constant(g, first, nrm, bn, s, j)
     for _it in range(max_iter):
         if status != _RUNNING:
             break
@@ -252,7 +258,7 @@ def _lm(x0, pred, a, nrm, g, h, first, up, s, loss, scale, max_iter, tol, lam0, 
             break
         for p in range(P):
             x_new[p] = x_out[p] + dx[p]
-        _residual(x_new, pred, a, nrm, g, h, first, up, s, r_new)
+        _residual(x_new, pred, a, nrm, bn, g, h, first, up, s, r_new)
         ok_new = True
         for m in range(M):
             if not math.isfinite(r_new[m]):
@@ -309,9 +315,9 @@ def default_step_parallel(chunks, *args):
 @numba.njit(cache=True, fastmath=_FAST)
 def _default_range(
     k_start, k_end,
-    ids, in_contact, position, force, direction, bad_in, f_meas, has_f_meas,
+    ids, in_contact, position, force, direction, binormal, bad_in, f_meas, has_f_meas,
     contact_pos, contact_force, tip_force, first_state, axis_prior, x_state, win_x,
-    win_a, win_n, win_g, win_first, axis_state, tip_state, x_state2, age_state,
+    win_a, win_n, win_b, win_g, win_first, axis_state, tip_state, x_state2, age_state,
     s, radius, offset, plane, pen_mass, gravity, beta,
     loss, scale, max_iter, tol, lam0, up_f, down_f, lam_max, max_rejects,
     out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
@@ -320,10 +326,11 @@ def _default_range(
     """`default_step` for the environments at positions k_start..k_end-1 of `ids`.
 
     Inputs per position k of `ids`: in_contact, bad_in [n, 3] bool, position, force, direction
-    [n, 3, 3] (m, N, unit; world), f_meas [n] (N; used when has_f_meas). State per environment
+    and the footprints' axis binormals [n, 3, 3] (m, N, unit, 1; world), f_meas [n] (N; used
+    when has_f_meas). State per environment
     e (read and written): contact_pos, contact_force [B, 3, 3], tip_force [B], first_state [B]
     bool, axis_prior [B, 3], x_state [B, 5] and win_x [B, 1, 5] (the solution: axis u, tip
-    x, y), win_a (the centroids), win_n [B, 1, 3, 3], win_g [B, 1, 3], win_first [B, 1],
+    x, y), win_a (the centroids), win_n, win_b [B, 1, 3, 3], win_g [B, 1, 3], win_first [B, 1],
     axis_state, tip_state [B, 3], x_state2 [B, 5] (the solution a step before x_state) and
     age_state [B] (steps since the episode's start). Constants: s the sigmas (`SIGMAS` order),
     pen radius and shell offset (m; unused by the default factors), plane height (m), pen mass
@@ -333,6 +340,7 @@ def _default_range(
     cost, damping and own status [n]."""
     a = np.empty((3, 3))
     nrm = np.empty((3, 3))
+    bn = np.empty((3, 3))
     g = np.empty(3)
     x0 = np.empty(P)
     pred = np.empty(P)
@@ -372,6 +380,8 @@ def _default_range(
                 out_fint[k, f, c] = fi
                 a[f, c] = pm if gate else 0.0
                 nrm[f, c] = dm
+                bv = binormal[k, f, c] if gate else 0.0
+                bn[f, c] = bv if math.isfinite(bv) else 0.0
         fm_k = 0.0
         if has_f_meas:
             fm_k = f_meas[k]
@@ -388,7 +398,7 @@ def _default_range(
             x0[p] = x_state[e, p]
             pred[p] = x0[p] + bm * (x0[p] - x_state2[e, p])
         cost, status, iters, lam = _lm(
-            x0, pred, a, nrm, g, plane, fv, axis_prior[e], s, loss, scale, max_iter, tol, lam0,
+            x0, pred, a, nrm, bn, g, plane, fv, axis_prior[e], s, loss, scale, max_iter, tol, lam0,
             up_f, down_f, lam_max, max_rejects, xs, r, r_new, j, hm, gv, dx, x_new,
         )  # fmt: skip
         held = g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0
@@ -406,6 +416,7 @@ def _default_range(
             for c in range(3):
                 win_a[e, 0, f, c] = a[f, c]
                 win_n[e, 0, f, c] = nrm[f, c]
+                win_b[e, 0, f, c] = bn[f, c]
         win_first[e, 0] = fv
         un = max(math.sqrt(xs[0] * xs[0] + xs[1] * xs[1] + xs[2] * xs[2]), 1e-12)
         for c in range(3):

@@ -18,6 +18,10 @@ Instead (all residuals whitened by the sigmas of `estimation.factors`):
     axis_normal   r_i = g_i (n_i . u) / s_n                    the contact normal is radial
     contact_line  l_i = g_i (p_i - x_tip) . (u x n_i) / s_l    the axis meets contact i's
                   normal line
+    footprint_axis  g_i (b_i . u) / s_b                        the axis lies along footprint
+                  i's elongation: b_i = w_i n_i x a_i, a_i the axis the footprint model
+                  fitted to pad i's pressure pattern, w_i in [0, 1] its confidence (zero
+                  where the pad had no fit: the factor is then off)
     unit_axis     (u . u - 1) / s_unit
     axis_motion   (u_t - u^_t) / s_um,  tip_motion (t_t - t^_t) / s_tm,
                   x^_t = x_t-1 + beta m_t (x_t-1 - x_t-2): a constant-velocity motion model
@@ -59,6 +63,15 @@ the outliers are in the taxels, not in the motion, so the estimate cannot fall b
 discard its measurements. A taxel spike is rejected before the features
 (`estimation.measurements.reject_spikes`: a taxel far above all its neighbours).
 
+The footprint axis (`footprint_axis`). A footprint on a cylinder is long along the pen and
+short around it, so the footprint model (`estimation.footprint`) returns, with each pad's
+normal, the axis a_i its elongation shows (0.3-0.6 deg from the true axis, median, along the
+shipped policy's trajectories; degrees for footprints under 10 taxels, hence the weight w_i =
+min(1, sigma_ref / sigma_a,i) from the fit's own standard deviation). Two normals only fix the
+axis when they are not parallel; when a pad loses contact the other two are often nearly
+opposite (median 145 deg apart on the policy's two-contact steps) and the axis turns freely
+about them: the footprints' axes fix it. Linear in u, like `axis_normal`.
+
 The normals fix the axis direction from contacts at any heights (three normals 120 deg apart,
 each perpendicular to u), the contact lines fix the line (three directions u x n_i span the
 plane perpendicular to the axis), and the plane fixes the tip: no lever-arm amplification, no
@@ -82,14 +95,16 @@ from estimation.factors import sigma
 from estimation.lm import LMConfig, LMResult, solve
 
 STATE = 5  # u (3), x_tip x, y (2)
-ROWS = 15  # residuals per step: axis_normal 3, contact_line 3, unit 1, motion 3 + 2, prior 3
-ROBUST_ROWS = 6  # the first rows (the measurement factors) take the robust loss
+ROWS = 18  # residuals per step: axis_normal 3, contact_line 3, footprint_axis 3, unit 1,
+# motion 3 + 2, prior 3
+ROBUST_ROWS = 9  # the first rows (the measurement factors) take the robust loss
 
 
 @dataclass(frozen=True, kw_only=True)
 class DefaultSigmas:
     axis_normal: float = sigma("axis_normal")
     contact_line: float = sigma("contact_line")
+    footprint_axis: float = sigma("footprint_axis")
     unit_axis: float = sigma("unit_axis")
     axis_motion: float = sigma("axis_motion")
     tip_motion: float = sigma("tip_motion")
@@ -107,8 +122,9 @@ class GeometryStep:
     """One step's inputs to the geometric factors: contact centroids p [B, 3, 3] (m), contact
     normals n [B, 3, 3] (unit), gates g [B, 3] (0 / 1), the plane height h (m), prior weight
     first [B] (1 on an episode's first step), the prior axis [B, 3], `moving` [B] (1 where the
-    two previous steps are this episode's estimates: the velocity is known) and the motion
-    model's velocity gain beta."""
+    two previous steps are this episode's estimates: the velocity is known), the motion
+    model's velocity gain beta, and the footprints' axis binormals b [B, 3, 3] (w_i n_i x a_i;
+    zeros, or None, where none)."""
 
     p: torch.Tensor
     n: torch.Tensor
@@ -118,6 +134,11 @@ class GeometryStep:
     u_prior: torch.Tensor
     moving: torch.Tensor
     beta: float = 1.0
+    b: torch.Tensor | None = None
+
+    def binormals(self) -> torch.Tensor:
+        """b [B, 3, 3], zeros where not given."""
+        return torch.zeros_like(self.n) if self.b is None else self.b
 
 
 def robust_mask(k: int = 1) -> torch.Tensor:
@@ -130,14 +151,15 @@ def robust_mask(k: int = 1) -> torch.Tensor:
 def geometry_residual(
     x: torch.Tensor, x_prev: torch.Tensor, x_prev2: torch.Tensor, m: GeometryStep, s: DefaultSigmas
 ) -> torch.Tensor:
-    """Whitened residuals [B, 15] of one step's geometric factors, in the order
-    axis_normal (3), contact_line (3), unit_axis (1), axis_motion (3), tip_motion (2),
-    axis_prior (3); x_prev, x_prev2 [B, 5] the two steps before."""
+    """Whitened residuals [B, 18] of one step's geometric factors, in the order
+    axis_normal (3), contact_line (3), footprint_axis (3), unit_axis (1), axis_motion (3),
+    tip_motion (2), axis_prior (3); x_prev, x_prev2 [B, 5] the two steps before."""
     u, t = x[:, :3], x[:, 3:5]
     tip = torch.cat([t, torch.full_like(t[:, :1], m.h)], dim=1)
     r_n = m.g * (m.n @ u[:, :, None])[..., 0] / s.axis_normal
     w = torch.linalg.cross(u[:, None, :].expand_as(m.n), m.n)  # [B, 3, 3]: u x n_i
     r_l = m.g * ((m.p - tip[:, None, :]) * w).sum(-1) / s.contact_line
+    r_b = m.g * (m.binormals() @ u[:, :, None])[..., 0] / s.footprint_axis
     r_unit = ((u * u).sum(-1, keepdim=True) - 1.0) / s.unit_axis
     linked = (1.0 - m.first)[:, None]  # an episode's first step has no previous step
     bm = (m.beta * m.moving)[:, None]
@@ -145,13 +167,13 @@ def geometry_residual(
     r_um = linked * (u - pred[:, :3]) / s.axis_motion
     r_tm = linked * (t - pred[:, 3:5]) / s.tip_motion
     r_p = m.first[:, None] * (u - m.u_prior) / s.axis_prior
-    return torch.cat([r_n, r_l, r_unit, r_um, r_tm, r_p], dim=1)
+    return torch.cat([r_n, r_l, r_b, r_unit, r_um, r_tm, r_p], dim=1)
 
 
 def geometry_jacobian(
     x: torch.Tensor, x_prev: torch.Tensor, x_prev2: torch.Tensor, m: GeometryStep, s: DefaultSigmas
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """d residual / d x, d x_prev and d x_prev2, [B, 15, 5] each (analytic)."""
+    """d residual / d x, d x_prev and d x_prev2, [B, 18, 5] each (analytic)."""
     b = x.shape[0]
     u, t = x[:, :3], x[:, 3:5]
     tip = torch.cat([t, torch.full_like(t[:, :1], m.h)], dim=1)
@@ -165,17 +187,18 @@ def geometry_jacobian(
     wl = (m.g / s.contact_line)[..., None]
     j[:, 3:6, 0:3] = wl * torch.linalg.cross(m.n, v)
     j[:, 3:6, 3:5] = -wl * torch.linalg.cross(u[:, None, :].expand_as(m.n), m.n)[..., 0:2]
-    j[:, 6, 0:3] = 2.0 * u / s.unit_axis
+    j[:, 6:9, 0:3] = m.g[..., None] * m.binormals() / s.footprint_axis
+    j[:, 9, 0:3] = 2.0 * u / s.unit_axis
     linked = (1.0 - m.first)[:, None, None]
     bm = (m.beta * m.moving)[:, None, None]
     eye2 = torch.eye(2, dtype=x.dtype, device=x.device)
-    j[:, 7:10, 0:3] = linked * eye3 / s.axis_motion
-    jp[:, 7:10, 0:3] = -linked * (1.0 + bm) * eye3 / s.axis_motion
-    jpp[:, 7:10, 0:3] = linked * bm * eye3 / s.axis_motion
-    j[:, 10:12, 3:5] = linked * eye2 / s.tip_motion
-    jp[:, 10:12, 3:5] = -linked * (1.0 + bm) * eye2 / s.tip_motion
-    jpp[:, 10:12, 3:5] = linked * bm * eye2 / s.tip_motion
-    j[:, 12:15, 0:3] = m.first[:, None, None] * eye3 / s.axis_prior
+    j[:, 10:13, 0:3] = linked * eye3 / s.axis_motion
+    jp[:, 10:13, 0:3] = -linked * (1.0 + bm) * eye3 / s.axis_motion
+    jpp[:, 10:13, 0:3] = linked * bm * eye3 / s.axis_motion
+    j[:, 13:15, 3:5] = linked * eye2 / s.tip_motion
+    jp[:, 13:15, 3:5] = -linked * (1.0 + bm) * eye2 / s.tip_motion
+    jpp[:, 13:15, 3:5] = linked * bm * eye2 / s.tip_motion
+    j[:, 15:18, 0:3] = m.first[:, None, None] * eye3 / s.axis_prior
     return j, jp, jpp
 
 

@@ -117,7 +117,7 @@ class Estimator:
         self.axis_prior = self.axis.clone()
         self.sign = torch.ones(b, dtype=dtype)  # paper: orientation of the contact triangle
         # default formulation's window: per step inputs and solutions, oldest first
-        self.win_a, self.win_n = z(b, k, 3, 3), z(b, k, 3, 3)
+        self.win_a, self.win_n, self.win_b = z(b, k, 3, 3), z(b, k, 3, 3), z(b, k, 3, 3)
         self.win_g, self.win_first, self.win_moving = z(b, k, 3), z(b, k), z(b, k)
         self.win_x = z(b, k, dflt.STATE)
         self.x_before = z(b, dflt.STATE)
@@ -133,8 +133,8 @@ class Estimator:
             raise EstimationError("backend = 'compiled' needs dtype float64")
         if self.compiled:  # numpy views of the state (shared memory, updated in place)
             names = ("contact_pos", "contact_force", "tip_force", "first", "axis_prior",
-                     "x_before", "win_x", "win_a", "win_n", "win_g", "win_first", "axis",
-                     "tip", "x_before2", "age")  # fmt: skip
+                     "x_before", "win_x", "win_a", "win_n", "win_b", "win_g", "win_first",
+                     "axis", "tip", "x_before2", "age")  # fmt: skip
             self._sigmas = compiled.sigma_vector(config.sigmas_default)
             lm = config.lm
             # the kernel's state and constant arguments, gathered once (the config is frozen;
@@ -259,6 +259,9 @@ class Estimator:
                     torch.where(keep, meas.position, zero),
                     torch.where(keep, meas.force, zero),
                     torch.where(keep, torch.nan_to_num(meas.direction), zero),
+                    None
+                    if meas.axis_binormal is None
+                    else torch.where(keep, torch.nan_to_num(meas.axis_binormal), zero),
                 )
             if ext_force_measured is not None:
                 ext_force_measured = ext_force_measured.to(self.dtype)
@@ -319,18 +322,22 @@ class Estimator:
                                       *outputs)  # fmt: skip
         else:
             compiled.measure(*arrays, c.taxel_threshold, c.contact_threshold, *outputs)
-        return self._run_compiled(self._ids(ids), in_contact, position, force, direction, bad,
-                                  f_meas)  # fmt: skip
+        binormal = np.zeros_like(direction)  # world-frame taxels: no footprint fit here
+        return self._run_compiled(self._ids(ids), in_contact, position, force, direction,
+                                  binormal, bad, f_meas)  # fmt: skip
 
     def _step_compiled(self, meas: ContactMeasurement, f_meas, ids, bad) -> Estimate:
         ids_np = self._ids(ids)
         n = len(ids_np)
         bad_np = np.zeros((n, 3), dtype=np.bool_) if bad is None else _as_bool(bad)
+        direction = _as_f64(meas.direction)
+        binormal = (np.zeros_like(direction) if meas.axis_binormal is None
+                    else _as_f64(meas.axis_binormal))  # fmt: skip
         return self._run_compiled(ids_np, _as_bool(meas.in_contact), _as_f64(meas.position),
-                                  _as_f64(meas.force), _as_f64(meas.direction), bad_np,
+                                  _as_f64(meas.force), direction, binormal, bad_np,
                                   f_meas)  # fmt: skip
 
-    def _run_compiled(self, ids, in_contact, position, force, direction, bad, f_meas):
+    def _run_compiled(self, ids, in_contact, position, force, direction, binormal, bad, f_meas):
         n = len(ids)
         has_f = f_meas is not None
         f_np = _as_f64(f_meas).reshape(n) if has_f else np.zeros(n)
@@ -341,7 +348,7 @@ class Estimator:
         out_held = np.empty(n, dtype=np.bool_)
         out_status, out_iters, out_lm_status = (np.empty(n, dtype=np.int64) for _ in range(3))
         args = (
-            ids, in_contact, position, force, direction, bad, f_np, has_f,
+            ids, in_contact, position, force, direction, binormal, bad, f_np, has_f,
             *self._kernel_state, *self._kernel_constants,
             out_axis, out_tip, out_force, out_pos, out_fint, out_gate, out_status, out_iters,
             out_held, out_x, out_cost, out_lam, out_lm_status,
@@ -385,6 +392,8 @@ class Estimator:
         shift = lambda t, new: torch.cat([t[:, 1:], new[:, None]], dim=1)  # noqa: E731
         win_a = shift(self.win_a[ids], p)
         win_n = shift(self.win_n[ids], meas.direction)
+        binormal = _binormal(meas)
+        win_b = shift(self.win_b[ids], torch.where(g[..., None], binormal, 0.0))
         win_g = shift(self.win_g[ids], gf)
         win_first = shift(self.win_first[ids], first.to(self.dtype))
         age = self.age[ids]
@@ -394,7 +403,7 @@ class Estimator:
         steps = [
             dflt.GeometryStep(
                 win_a[:, i], win_n[:, i], win_g[:, i], c.plane_height, win_first[:, i], u_prior,
-                win_moving[:, i], c.motion_beta,
+                win_moving[:, i], c.motion_beta, win_b[:, i],
             )
             for i in range(c.window)
         ]  # fmt: skip
@@ -403,6 +412,7 @@ class Estimator:
         x = result.x.reshape(-1, c.window, dflt.STATE)
         x = torch.where(held[:, None, None], win_x, x)  # nothing to estimate from: hold
         self.win_a[ids], self.win_n[ids], self.win_g[ids] = win_a, win_n, win_g
+        self.win_b[ids] = win_b
         self.win_first[ids], self.win_moving[ids], self.win_x[ids] = win_first, win_moving, x
         if c.window > 1:  # the state before this window: two before the next one
             self.x_before[ids] = x_before
@@ -474,6 +484,13 @@ class Estimator:
             iterations=result.iterations,
             held=held,
         )
+
+
+def _binormal(meas: ContactMeasurement) -> torch.Tensor:
+    """The measurement's footprint axis binormals [n, 3, 3], zeros where none (float64)."""
+    if meas.axis_binormal is None:
+        return torch.zeros_like(meas.direction, dtype=torch.float64)
+    return torch.nan_to_num(meas.axis_binormal.to(torch.float64))
 
 
 def _as_f64(t) -> np.ndarray:

@@ -62,6 +62,14 @@ FACTORS = (
         "m",
         "(p_i - x_tip) . (u x n_i): the axis meets the contact normal line through centroid p_i",
     ),
+    FactorSpec(
+        "footprint_axis",
+        "default",
+        0.015,
+        "1",
+        "b_i . u: the axis lies along footprint i's elongation a_i (b_i = w_i n_i x a_i, w_i the "
+        "footprint fit's confidence, 0 where there is none)",
+    ),
     FactorSpec("unit_axis", "default", 0.001, "1", "|u|^2 - 1"),
     FactorSpec(
         "axis_motion",

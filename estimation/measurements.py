@@ -15,12 +15,17 @@ import torch
 class ContactMeasurement:
     """Per fingertip: in contact [B, F] (bool), pressure-weighted contact position [B, F, 3]
     (m; zeros where not in contact), force on the pen [B, F, 3] (N, the vector sum of the
-    active taxels' normal forces), and its unit direction [B, F, 3] (zeros where none)."""
+    active taxels' normal forces), and its unit direction [B, F, 3] (zeros where none); and,
+    from the footprint model (`estimation.footprint`), `axis_binormal` [B, F, 3]: w_i n_i x
+    a_i, the direction perpendicular to both the contact normal and the pen axis the
+    footprint's elongation shows, scaled by the fit's confidence w_i in [0, 1] (zeros, or
+    None for all zeros, where there is no such measurement)."""
 
     in_contact: torch.Tensor
     position: torch.Tensor
     force: torch.Tensor
     direction: torch.Tensor
+    axis_binormal: torch.Tensor | None = None
 
 
 def contact_measurement(

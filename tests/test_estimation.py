@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -11,6 +12,7 @@ from estimation import default as dflt
 from estimation import paper, synthetic
 from estimation.estimator import PARALLEL_MIN_ENVS, Estimator, EstimatorConfig
 from estimation.lm import LMConfig, Status, jacobian_error, robust_weights, solve
+from estimation.measurements import contact_measurement
 
 D = torch.float64
 
@@ -79,6 +81,7 @@ def _geometry(b: int = 4, seed: int = 0):
         u_prior=torch.randn(b, 3, generator=g, dtype=D),
         moving=torch.tensor([0.0, 1.0, 1.0, 1.0][:b], dtype=D),
         beta=0.8,
+        b=0.7 * torch.randn(b, 3, 3, generator=g, dtype=D),  # the footprint axes' binormals
     )
     return x, x_prev, x_prev2, step
 
@@ -271,6 +274,44 @@ def test_the_compiled_backend_equals_the_torch_reference(loss, with_force):
             for name in ("in_contact", "status", "iterations", "held"):
                 assert torch.equal(getattr(out, name), getattr(ref, name)), name
     assert {Status.NON_FINITE, Status.HELD} <= statuses  # the edge cases happened
+
+
+def test_the_compiled_backend_equals_the_torch_reference_with_footprint_axes():
+    """`step_contacts` with the footprint model's axis binormals (the default formulation's
+    `footprint_axis` factor): both backends agree to 1e-9, NaN binormals read as none, and
+    the factor moves the estimate."""
+    b = PARALLEL_MIN_ENVS + 6
+    gen = torch.Generator().manual_seed(5)
+    lm = LMConfig(max_iter=4, loss="cauchy", loss_scale=3.0, tol=1e-8)
+    est = {}
+    for backend, threads in (("torch", 1), ("compiled", 1), ("compiled", 2), ("none", 1)):
+        cfg = EstimatorConfig(backend="torch" if backend == "none" else backend, threads=threads,
+                              lm=lm)  # fmt: skip
+        e = Estimator(cfg, b)
+        e.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]] * b, dtype=D), torch.zeros(b, 3))
+        est[(backend, threads)] = e
+    moved = 0.0
+    for k, (ids, force, pos, normal, f) in enumerate(_sequence(b, 16)):
+        meas = contact_measurement(force, pos, normal, 0.01, 0.05)
+        phase = torch.rand(len(ids), 1, generator=gen, dtype=D)
+        axis = torch.cat([0.05 * torch.cos(6.28 * phase), 0.05 * torch.sin(6.28 * phase),
+                          torch.ones_like(phase)], 1)  # fmt: skip
+        axis = axis / axis.norm(dim=-1, keepdim=True)
+        binormal = torch.linalg.cross(meas.direction, axis[:, None, :].expand_as(meas.direction))
+        binormal = binormal * torch.rand(len(ids), 3, 1, generator=gen, dtype=D)  # weights
+        if k == 3:
+            binormal[1, 0, 2] = math.nan
+        with_axes = dataclasses.replace(meas, axis_binormal=binormal)
+        outs = {key: e.step_contacts(meas if key[0] == "none" else with_axes, f, ids)
+                for key, e in est.items()}  # fmt: skip
+        ref = outs[("torch", 1)]
+        for key in (("compiled", 1), ("compiled", 2)):
+            for name in ("axis", "tip", "tip_force", "contact_pos", "contact_force"):
+                torch.testing.assert_close(getattr(outs[key], name), getattr(ref, name), rtol=0,
+                                           atol=1e-9, msg=name)  # fmt: skip
+            assert torch.equal(outs[key].status, ref.status)
+        moved = max(moved, float((outs[("none", 1)].axis - ref.axis).abs().max()))
+    assert moved > 1e-4  # the binormals are not ignored
 
 
 def test_the_compiled_backend_is_refused_where_it_does_not_apply():

@@ -99,7 +99,7 @@ def test_the_footprint_finds_mujocos_contact_normal(writing_frames):
     fit_err, mean_err, tilts = [], [], []
     for force, e_true, axis_l, axis in frames:
         start = _mean_normals(kin, params, force)
-        e, ok, info = _fit(kin, params, force, start, axis_l)
+        e, ok, info, _ = _fit(kin, params, force, start, axis_l)
         touching = (force > params.tactile.taxel_threshold).sum(-1) >= MIN_ACTIVE
         assert ok[touching].mean() > 0.9
         assert np.isfinite(info[ok]).all()
@@ -112,6 +112,17 @@ def test_the_footprint_finds_mujocos_contact_normal(writing_frames):
     assert np.median(fit_err) < 0.1, np.median(fit_err)
     assert np.percentile(fit_err, 90) < np.percentile(mean_err, 90)
 
+    # the pen axis from the footprint's elongation, starting from a hint ~3 deg off
+    rng = np.random.default_rng(0)
+    axis_err = []
+    for force, e_true, axis_l, _ in frames:
+        start = _mean_normals(kin, params, force)
+        hint = axis_l + 0.05 * rng.standard_normal(axis_l.shape)
+        _, ok, _, axis = _fit(kin, params, force, start, hint)
+        cos = np.abs((axis * axis_l).sum(-1))[ok]
+        axis_err.append(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))
+    assert np.median(np.concatenate(axis_err)) < 0.1  # measured 3e-6 deg (the hint: 3 deg)
+
     # the measured signal: the sensor model's noise, dead zone, quantization and dropout
     from writing_rl.sim.rng import EnvRandom
     from writing_rl.sim.tactile import TactileSignalModel
@@ -122,7 +133,7 @@ def test_the_footprint_finds_mujocos_contact_normal(writing_frames):
     for force, e_true, axis_l, _ in frames:
         measured = sensor.measure(force)
         start = _mean_normals(kin, params, measured)
-        e, _, _ = _fit(kin, params, measured, start, axis_l)
+        e, _, _, _ = _fit(kin, params, measured, start, axis_l)
         touching = (measured > params.tactile.taxel_threshold).sum(-1) >= 10
         fit_err.append(_angle_deg(e, e_true)[touching])
         mean_err.append(_angle_deg(start, e_true)[touching])
@@ -163,7 +174,7 @@ def test_a_footprint_cut_off_by_the_patch_edge_is_recovered():
     forces[0, 0] = force
     start = _mean_normals(kin, params, forces)
     hint = np.broadcast_to(a, (1, 3, 3)).copy()
-    fitted, ok, _ = _fit(kin, params, forces, start, hint)
+    fitted, ok, _, _ = _fit(kin, params, forces, start, hint)
     assert ok[0, 0]
     mean_err, fit_err = _angle_deg(start[0, 0], e), _angle_deg(fitted[0, 0], e)
     assert mean_err > 3.0, mean_err  # measured 5.8 deg
@@ -180,10 +191,10 @@ def test_too_few_taxels_keep_the_mean_normal():
     force[0, 0, [40, 41, 42, 43][: MIN_ACTIVE - 1]] = 0.2
     start = _mean_normals(kin, params, force)
     hint = np.tile(np.array([0.0, 0.0, 1.0]), (1, 3, 1))
-    fitted, ok, info = _fit(kin, params, force, start, hint)
+    fitted, ok, info, axis = _fit(kin, params, force, start, hint)
     assert not ok.any()
     assert np.array_equal(fitted, start)
-    assert np.isnan(info).all()
+    assert np.isnan(info).all() and not axis.any()
 
 
 def test_the_estimator_reads_the_footprint_and_the_policy_the_means(writing_frames):

@@ -94,14 +94,16 @@ class TactileEstimator:
                 pen_radius=self.estimator.config.pen_radius,
                 threads=self.estimator.config.threads,
             )
-        in_contact, pos, force = contacts
+        in_contact, pos, force = contacts[:3]
         norm = np.linalg.norm(force, axis=-1, keepdims=True)
         direction = np.where(norm > 0, force / np.maximum(norm, 1e-12), 0.0)
+        binormal = contacts[3] if len(contacts) > 3 else None
         meas = ContactMeasurement(
             *(
                 torch.from_numpy(np.ascontiguousarray(v))
                 for v in (in_contact, pos, force, direction)
-            )
+            ),
+            None if binormal is None else torch.from_numpy(np.ascontiguousarray(binormal)),
         )
         est = self.estimator.step_contacts(
             meas,

@@ -104,21 +104,22 @@ class HandKinematics:
         axis_hint: np.ndarray,
         pen_radius: float,
         threads: int = 1,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`touch`'s world features with each pad's contact normal refined by the footprint
         model (`estimation.footprint`): in contact [n, 3], contact points [n, 3, 3] (m, world:
         on the refined normal, midway between the pad's surface and the fitted pen surface;
-        zeros where none) and
-        forces [n, 3, 3] (N: the pad's total along the refined normal). `axis_hint` [n, 3]:
+        zeros where none), forces [n, 3, 3] (N: the pad's total along the refined normal) and
+        the footprints' axis binormals [n, 3, 3] (world: w n x a, the fitted axis a and its
+        weight `estimation.footprint.axis_weight`; zeros where no fit). `axis_hint` [n, 3]:
         the pen axis in the world (the estimator's previous estimate); `pen_radius` (m) the
         pen the estimator assumes. A pad the fit does not resolve keeps its mean normal."""
-        from estimation.footprint import footprint_directions
+        from estimation.footprint import axis_weight, footprint_directions
 
         link_rot = touch.link_rot
         total = np.linalg.norm(touch.force_link, axis=-1, keepdims=True)
         start = np.where(total > 0, touch.force_link / np.maximum(total, 1e-12), 0.0)
         hint = (np.swapaxes(link_rot, -1, -2) @ axis_hint[:, None, :, None])[..., 0]
-        e, refined, info = footprint_directions(
+        e, refined, info, axis_link = footprint_directions(
             touch.clean,
             self.layout_normal,
             self.alive,
@@ -139,8 +140,15 @@ class HandKinematics:
         pos_link = np.where(refined[..., None], self.pad_centre + depth * e, touch.pos_link)
         pos = (link_rot @ pos_link[..., None])[..., 0] + touch.link_pos
         force = total * (link_rot @ e[..., None])[..., 0]
+        binormal_link = axis_weight(info[..., 3])[..., None] * np.cross(e, axis_link)
+        binormal = (link_rot @ binormal_link[..., None])[..., 0]
         inside = touch.in_contact[..., None]
-        return touch.in_contact, np.where(inside, pos, 0.0), np.where(inside, force, 0.0)
+        return (
+            touch.in_contact,
+            np.where(inside, pos, 0.0),
+            np.where(inside, force, 0.0),
+            np.where(inside & refined[..., None], binormal, 0.0),
+        )
 
     @staticmethod
     def reject_spikes(measured_taxels: np.ndarray, tactile) -> np.ndarray:
