@@ -69,24 +69,26 @@ _FAST = {"reassoc", "contract", "arcp", "nsz"}
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr, build):
-    """Cost of one pad's fit at (e, a, D, s) and, when `build`, its Gauss-Newton normal
-    equations (jtj [5, 5], jtr [5]) in the unknowns (x, y, D, s, psi)."""
+def _cost_and_normal(f, m, use, n_use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr,
+                     build):  # fmt: skip
+    """Cost of one pad's fit at (e, a, D, s) over taxels use[:n_use] and, when `build`, its
+    Gauss-Newton normal equations (jtj [5, 5] upper triangle, jtr [5]) in the unknowns
+    (x, y, D, s, psi)."""
     cost = 0.0
     if build:
         for i in range(5):
             jtr[i] = 0.0
-            for k in range(5):
+            for k in range(i, 5):
                 jtj[i, k] = 0.0
-    for j in use:
+    for u in range(n_use):
+        j = use[u]
         me = m[j, 0] * e[0] + m[j, 1] * e[1] + m[j, 2] * e[2]
         ma = m[j, 0] * a[0] + m[j, 1] * a[1] + m[j, 2] * a[2]
         q = rho * rho * (1.0 - ma * ma) - 2.0 * rho * dist_d * me + dist_d * dist_d
         dist = math.sqrt(max(q, 1e-18))
         depth = radius - dist
         pred = s * depth if depth > 0.0 else 0.0
-        active = f[j] > thr
-        if active:
+        if f[j] > thr:
             r = f[j] - pred
         elif pred > zero:
             r = zero - pred
@@ -101,46 +103,61 @@ def _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj,
             j2 = g * (2.0 * dist_d - 2.0 * rho * me)
             j3 = -depth
             j4 = g * (-2.0 * rho * rho * ma * mb)
-            jr = (j0, j1, j2, j3, j4)
-            for i in range(5):
-                jtr[i] += jr[i] * r
-                for k in range(5):
-                    jtj[i, k] += jr[i] * jr[k]
+            jtr[0] += j0 * r
+            jtr[1] += j1 * r
+            jtr[2] += j2 * r
+            jtr[3] += j3 * r
+            jtr[4] += j4 * r
+            jtj[0, 0] += j0 * j0
+            jtj[0, 1] += j0 * j1
+            jtj[0, 2] += j0 * j2
+            jtj[0, 3] += j0 * j3
+            jtj[0, 4] += j0 * j4
+            jtj[1, 1] += j1 * j1
+            jtj[1, 2] += j1 * j2
+            jtj[1, 3] += j1 * j3
+            jtj[1, 4] += j1 * j4
+            jtj[2, 2] += j2 * j2
+            jtj[2, 3] += j2 * j3
+            jtj[2, 4] += j2 * j4
+            jtj[3, 3] += j3 * j3
+            jtj[3, 4] += j3 * j4
+            jtj[4, 4] += j4 * j4
     return cost
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
-def _solve5(jtj, jtr, lam, out):
-    """out = -(jtj + lam diag(jtj)) ^-1 jtr [5] by Gaussian elimination; False if singular."""
-    a = np.empty((5, 6))
+def _solve5(jtj, jtr, lam, out, aug):
+    """out = -(jtj + lam diag(jtj)) ^-1 jtr [5] by Gaussian elimination with partial pivoting
+    (jtj: its upper triangle; aug [5, 6] work); False if singular."""
     for i in range(5):
         for k in range(5):
-            a[i, k] = jtj[i, k]
-        a[i, i] += lam * max(jtj[i, i], 1e-30)
-        a[i, 5] = -jtr[i]
+            aug[i, k] = jtj[i, k] if k >= i else jtj[k, i]
+        aug[i, i] += lam * max(jtj[i, i], 1e-30)
+        aug[i, 5] = -jtr[i]
     for c in range(5):
         piv = c
         for r in range(c + 1, 5):
-            if abs(a[r, c]) > abs(a[piv, c]):
+            if abs(aug[r, c]) > abs(aug[piv, c]):
                 piv = r
-        if abs(a[piv, c]) < 1e-300:
+        if abs(aug[piv, c]) < 1e-300:
             return False
         if piv != c:
             for k in range(6):
-                a[c, k], a[piv, k] = a[piv, k], a[c, k]
+                aug[c, k], aug[piv, k] = aug[piv, k], aug[c, k]
         for r in range(c + 1, 5):
-            w = a[r, c] / a[c, c]
+            w = aug[r, c] / aug[c, c]
             for k in range(c, 6):
-                a[r, k] -= w * a[c, k]
+                aug[r, k] -= w * aug[c, k]
     for c in range(4, -1, -1):
-        v = a[c, 5]
+        v = aug[c, 5]
         for k in range(c + 1, 5):
-            v -= a[c, k] * out[k]
-        out[c] = v / a[c, c]
+            v -= aug[c, k] * out[k]
+        out[c] = v / aug[c, c]
     return True
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _basis(e, hint, a, b):
     """a: the hint made perpendicular to unit e (unit); b = e x a. False if hint || e."""
     d = hint[0] * e[0] + hint[1] * e[1] + hint[2] * e[2]
@@ -156,27 +173,29 @@ def _basis(e, hint, a, b):
 
 
 @numba.njit(cache=True, fastmath=_FAST)
-def fit_pad(f, m, alive, cols, start, hint, rho, radius, thr, zero, out, info, aout):
+def fit_pad(f, m, alive, cols, start, hint, rho, radius, thr, zero, out, info, aout, work):
     """One pad: taxel forces f [T] (N), taxel directions m [T, 3] (unit), alive [T], the mean
     normal `start` [3] (unit), the pen axis hint [3]; fills out [3] with the refined
     direction (or `start`) and aout [3] with the pen axis the footprint's elongation shows
     (unit, perpendicular to out; zeros when not refined), and returns True when refined; info
     [4]: the fit's RMS residual over its taxels (N), its penetration (m), scale s (N/m) and
-    the axis direction's standard deviation (rad)."""
+    the axis direction's standard deviation (rad). `work`: `_Work` buffers."""
+    use, near, v, jtj, jtj_t, vec5, aug = work
+    jtr, jtr_t, step = vec5[0], vec5[1], vec5[2]
+    e, a, b, trial, ta, tb, rotated = v[0], v[1], v[2], v[3], v[4], v[5], v[6]
     for i in range(3):
         out[i] = start[i]
-    info[0] = info[1] = info[2] = info[3] = np.nan
-    for i in range(3):
         aout[i] = 0.0
+    info[0] = info[1] = info[2] = info[3] = np.nan
     n_active = 0
     for j in range(f.shape[0]):
+        near[j] = False
         if alive[j] and f[j] > thr:
             n_active += 1
     if n_active < MIN_ACTIVE:
         return False
     # the taxels the fit reads: the active ones and their (alive) grid neighbours; a taxel
     # further out reads zero and the footprint's fit does not reach it
-    near = np.zeros(f.shape[0], dtype=np.bool_)
     rows = f.shape[0] // cols
     for j in range(f.shape[0]):
         if alive[j] and f[j] > thr:
@@ -184,15 +203,20 @@ def fit_pad(f, m, alive, cols, start, hint, rho, radius, thr, zero, out, info, a
             for r in range(max(r0 - 1, 0), min(r0 + 2, rows)):
                 for c in range(max(c0 - 1, 0), min(c0 + 2, cols)):
                     near[r * cols + c] = alive[r * cols + c]
-    use = np.nonzero(near)[0]
-    e = start.copy()
-    a, b = np.empty(3), np.empty(3)
+    n_use = 0
+    for j in range(f.shape[0]):
+        if near[j]:
+            use[n_use] = j
+            n_use += 1
+    for i in range(3):
+        e[i] = start[i]
     if not _basis(e, hint, a, b):
         return False
     dist_d = rho + radius - min(1e-3, 0.5 * radius)
     # s from the closed-form least squares over the active taxels at the start geometry
     num = den = 0.0
-    for j in use:
+    for u in range(n_use):
+        j = use[u]
         if f[j] > thr:
             me = m[j, 0] * e[0] + m[j, 1] * e[1] + m[j, 2] * e[2]
             ma = m[j, 0] * a[0] + m[j, 1] * a[1] + m[j, 2] * a[2]
@@ -204,55 +228,49 @@ def fit_pad(f, m, alive, cols, start, hint, rho, radius, thr, zero, out, info, a
     if den <= 0.0:
         return False
     s = num / den
-    jtj, jtr, step = np.empty((5, 5)), np.empty(5), np.empty(5)
-    cost = _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr,
-                            True)  # fmt: skip
+    cost = _cost_and_normal(f, m, use, n_use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj,
+                            jtr, True)  # fmt: skip
     cost0 = cost
     lam = 1e-4
-    trial = np.empty(3)
-    ta, tb = np.empty(3), np.empty(3)
     for _ in range(ITERATIONS):
-        if not _solve5(jtj, jtr, lam, step):
+        if not _solve5(jtj, jtr, lam, step, aug):
             break
         x, y = max(-0.2, min(0.2, step[0])), max(-0.2, min(0.2, step[1]))
+        psi = max(-0.3, min(0.3, step[4]))
         for i in range(3):
             trial[i] = e[i] + x * a[i] + y * b[i]
+            rotated[i] = a[i] + psi * b[i] - x * e[i]
         nt = math.sqrt(trial[0] ** 2 + trial[1] ** 2 + trial[2] ** 2)
         for i in range(3):
             trial[i] /= nt
         d_new, s_new = dist_d + step[2], s + step[3]
-        psi = max(-0.3, min(0.3, step[4]))
-        hint2 = np.empty(3)
-        for i in range(3):
-            hint2[i] = a[i] + psi * b[i] - x * e[i]
-        if not _basis(trial, hint2, ta, tb):
+        if not _basis(trial, rotated, ta, tb):
             break
-        c_new = _cost_and_normal(f, m, use, thr, zero, trial, ta, tb, rho, radius, d_new,
-                                 s_new, jtj, jtr, False)  # fmt: skip
+        # the trial's cost and its normal equations in one pass (kept if it is accepted)
+        c_new = _cost_and_normal(f, m, use, n_use, thr, zero, trial, ta, tb, rho, radius, d_new,
+                                 s_new, jtj_t, jtr_t, True)  # fmt: skip
         if c_new < cost:
             for i in range(3):
                 e[i], a[i], b[i] = trial[i], ta[i], tb[i]
+            for i in range(5):
+                jtr[i] = jtr_t[i]
+                for k in range(i, 5):
+                    jtj[i, k] = jtj_t[i, k]
             dist_d, s, cost = d_new, s_new, c_new
             lam = max(lam * 0.3, 1e-9)
-            _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr,
-                             True)  # fmt: skip
-            if abs(x) + abs(y) < 1e-7:
+            if abs(x) + abs(y) + abs(psi) < 1e-7:
                 break
         else:
             lam *= 10.0
-            _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr,
-                             True)  # fmt: skip
     penetration = rho + radius - dist_d
     info[0], info[1], info[2] = math.sqrt(cost / max(n_active, 1)), penetration, s
     # the axis direction's standard deviation (rad): the residual variance times (J^T J)^-1's
-    # psi element; the normal equations at the final point
-    _cost_and_normal(f, m, use, thr, zero, e, a, b, rho, radius, dist_d, s, jtj, jtr, True)
-    unit = np.zeros(5)
-    unit[4] = -1.0  # _solve5 returns -(J^T J)^-1 rhs
-    col = np.empty(5)
-    dof = max(len(use) - 5, 1)
-    if _solve5(jtj, unit, 0.0, col) and col[4] > 0.0:
-        info[3] = math.sqrt(cost / dof * col[4])
+    # psi element, at the final point (jtj is its normal equations)
+    for i in range(5):
+        vec5[3, i] = 0.0
+    vec5[3, 4] = -1.0  # _solve5 returns -(J^T J)^-1 rhs
+    if _solve5(jtj, vec5[3], 0.0, vec5[4], aug) and vec5[4, 4] > 0.0:
+        info[3] = math.sqrt(cost / max(n_use - 5, 1) * vec5[4, 4])
     shift = math.acos(max(-1.0, min(1.0, e[0] * start[0] + e[1] * start[1] + e[2] * start[2])))
     if not (cost < cost0 and 0.0 < penetration < radius and s > 0.0 and shift < MAX_SHIFT_RAD):
         return False
@@ -263,14 +281,25 @@ def fit_pad(f, m, alive, cols, start, hint, rho, radius, thr, zero, out, info, a
 
 
 @numba.njit(cache=True, fastmath=_FAST)
+def _work(taxels):
+    """One thread's buffers for `fit_pad`: taxel indices and flags [T], seven 3-vectors, two
+    5 x 5 normal matrices, five 5-vectors and the elimination's [5, 6]."""
+    return (np.empty(taxels, dtype=np.int64), np.empty(taxels, dtype=np.bool_),
+            np.empty((7, 3)), np.empty((5, 5)), np.empty((5, 5)), np.empty((5, 5)),
+            np.empty((5, 6)))  # fmt: skip
+
+
+@numba.njit(cache=True, fastmath=_FAST)
 def _fit_range(k0, k1, force, directions, alive, cols, start, hint, rho, radius, thr, zero, out, ok,
                info, aout):  # fmt: skip
     per_hand = directions.ndim == 4
+    work = _work(force.shape[2])
     for k in range(k0, k1):
         for p in range(force.shape[1]):
             m = directions[k, p] if per_hand else directions[p]
             ok[k, p] = fit_pad(force[k, p], m, alive, cols, start[k, p], hint[k, p], rho,
-                               radius, thr, zero, out[k, p], info[k, p], aout[k, p])  # fmt: skip
+                               radius, thr, zero, out[k, p], info[k, p], aout[k, p],
+                               work)  # fmt: skip
 
 
 @numba.njit(cache=True, fastmath=_FAST, parallel=True)
