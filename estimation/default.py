@@ -45,7 +45,7 @@ the centroid's distance from the axis. The normals n_i come best from the footpr
 pressure pattern fitted with the pen's penetration of the pad's shell): measured along the
 shipped policy's trajectories, the pressure-weighted mean normal is 1.2-1.4 deg (median) from
 the true contact normal at every tilt, 4.1-4.6 deg at p95, its part along the axis growing with
-the tilt as the patch cuts the long footprint off; the footprint's normal is 0.13-0.27 deg
+the tilt as the patch cuts the long footprint off; the footprint's normal is 0.12-0.20 deg
 (median) off. Where a pad's footprint is a few taxels wide both stay off by degrees: the robust
 loss is on these measurement factors.
 
