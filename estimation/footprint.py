@@ -298,7 +298,7 @@ def _fit_range(k0, k1, force, directions, alive, cols, start, hint, rho, radius,
         for p in range(force.shape[1]):
             m = directions[k, p] if per_hand else directions[p]
             ok[k, p] = fit_pad(force[k, p], m, alive, cols, start[k, p], hint[k, p], rho,
-                               radius, thr, zero, out[k, p], info[k, p], aout[k, p],
+                               radius[k], thr, zero, out[k, p], info[k, p], aout[k, p],
                                work)  # fmt: skip
 
 
@@ -327,7 +327,7 @@ def footprint_directions(
     axis_hint: np.ndarray,
     *,
     shell_radius: float,
-    pen_radius: float,
+    pen_radius: float | np.ndarray,
     taxel_threshold: float,
     zero_level: float,
     threads: int = 1,
@@ -342,21 +342,22 @@ def footprint_directions(
     taxel grid's columns (T = rows x cols, row-major); start [n, 3, 3] the mean normals
     (unit; any where a pad has no contact); axis_hint [n, 3, 3] the pen axis per pad in the
     same frame (the previous estimate); shell_radius (m) the taxel shell's radius about the
-    pad centre, pen_radius (m); taxel_threshold (N) the active level; zero_level (N) the level
-    below which the sensor reads zero."""
+    pad centre, pen_radius (m, one for all or [n], one per hand); taxel_threshold (N) the
+    active level; zero_level (N) the level below which the sensor reads zero."""
     force = np.ascontiguousarray(force, dtype=np.float64)
     directions = np.ascontiguousarray(directions, dtype=np.float64)
     start = np.ascontiguousarray(start, dtype=np.float64)
     axis_hint = np.ascontiguousarray(axis_hint, dtype=np.float64)
     alive = np.ascontiguousarray(alive, dtype=np.bool_)
     n = force.shape[0]
+    radius = np.ascontiguousarray(np.broadcast_to(np.asarray(pen_radius, dtype=np.float64), (n,)))
     out = np.empty((n, force.shape[1], 3))
     ok = np.zeros((n, force.shape[1]), dtype=np.bool_)
     info = np.empty((n, force.shape[1], 4))
     axis_out = np.zeros((n, force.shape[1], 3))
     args = (force, directions, alive, int(cols), start, axis_hint, float(shell_radius),
-            float(pen_radius), float(taxel_threshold), float(zero_level), out, ok,
-            info, axis_out)  # fmt: skip
+            radius, float(taxel_threshold), float(zero_level), out, ok, info,
+            axis_out)  # fmt: skip
     if threads > 1 and n >= 64:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         _fit_parallel(threads, *args)

@@ -115,7 +115,7 @@ def test_the_footprint_finds_mujocos_contact_normal(writing_frames):
     # the pen axis from the footprint's elongation, starting from a hint ~3 deg off
     rng = np.random.default_rng(0)
     axis_err = []
-    for force, e_true, axis_l, _ in frames:
+    for force, _, axis_l, _ in frames:
         start = _mean_normals(kin, params, force)
         hint = axis_l + 0.05 * rng.standard_normal(axis_l.shape)
         _, ok, _, axis = _fit(kin, params, force, start, hint)
@@ -211,7 +211,7 @@ def test_the_estimator_reads_the_footprint_and_the_policy_the_means(writing_fram
     touch = kin.touch(force, q, wrist_q, params.tactile)
     means = touch.world()
     refined = kin.footprint_contacts(touch, params.tactile, np.array([[0, 0, 1.0]]),
-                                     params.pen.radius)  # fmt: skip
+                                     params.pen.radius).contacts()  # fmt: skip
     assert np.array_equal(refined[0], means[0])
     # the same total force per pad, along a direction that moved
     np.testing.assert_allclose(np.linalg.norm(refined[2], axis=-1),
@@ -221,3 +221,39 @@ def test_the_estimator_reads_the_footprint_and_the_policy_the_means(writing_fram
     default.estimate_from(force, q, wrist_q, np.array([0.5]), np.arange(1), params, touch)
     for seen, mean in zip(default.last_contacts, means, strict=True):
         assert np.array_equal(seen, mean)
+
+
+def test_the_pen_radius_is_estimated_online():
+    """A 4.6 mm pen in the simulated hand, the estimator told the nominal 4 mm: its online
+    estimate (the solver's axis distance from each pad centre minus the fitted surface depth)
+    finds the pen's radius within 0.1 mm, and a reset returns it to the nominal."""
+    import dataclasses
+
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from writing_rl.learn.evaluate import SHIPPED, load_policy
+    from writing_rl.task.writing_task import WritingTask
+
+    nominal = SimParams()
+    big = dataclasses.replace(nominal, pen=dataclasses.replace(nominal.pen, radius=0.0046))
+    actor, config, _ = load_policy(SHIPPED)
+    strokes = ("circle_big", "heart")
+    cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    task = WritingTask(big, cfg, len(strokes), seed=0)
+    r = task.reset(np.arange(2), strokes=np.arange(2))
+    sim, ids = task.sim, np.arange(2)
+    est = TactileEstimator(nominal, 2, "default")
+    est.reset_to_grasp(ids, nominal.wrist.f_desired)
+    assert np.all(est.pen_radius == nominal.pen.radius)
+    for _ in range(80):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            obs = TensorDict({"observation": torch.from_numpy(r.observation)}, [2])
+            r = task.step(actor(obs)["action"].numpy())
+        load = sim.wrist.air_load - sim.wrist_load()
+        est.estimate_from(task.last_measured, sim.finger_qpos(), sim.qpos[:, sim.index.wrist_qpos],
+                          load, ids, nominal)  # fmt: skip
+    np.testing.assert_allclose(est.pen_radius, 0.0046, atol=1e-4)
+    est.reset_to_grasp(ids[:1], nominal.wrist.f_desired)
+    assert est.pen_radius[0] == nominal.pen.radius and abs(est.pen_radius[1] - 0.0046) < 1e-4

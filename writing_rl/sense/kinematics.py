@@ -46,6 +46,31 @@ class Touch:
         return self.in_contact, np.where(self.in_contact[..., None], pos, 0.0), force
 
 
+@dataclass(frozen=True)
+class Footprints:
+    """One step's touch with the footprint model's refinements, world frame: `in_contact`
+    [n, 3]; `position` [n, 3, 3] (m: on the refined normal, midway between the pad's surface
+    and the fitted pen surface, where MuJoCo puts the contact; zeros where none); `force`
+    [n, 3, 3] (N: the pad's total along the refined normal); `axis_binormal` [n, 3, 3] (w n x
+    a, the fitted axis a and its weight `estimation.footprint.axis_weight`; zeros where no
+    fit); `refined` [n, 3] (bool); `active_taxels` [n, 3]; `pad_centre` [n, 3, 3] (m) and
+    `surface_depth` [n, 3] (m: how far from the pad centre the fitted pen surface lies along
+    the normal; NaN where no fit)."""
+
+    in_contact: np.ndarray
+    position: np.ndarray
+    force: np.ndarray
+    axis_binormal: np.ndarray
+    refined: np.ndarray
+    active_taxels: np.ndarray
+    pad_centre: np.ndarray
+    surface_depth: np.ndarray
+
+    def contacts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(in_contact, position, force, axis_binormal), the estimator's measurement."""
+        return self.in_contact, self.position, self.force, self.axis_binormal
+
+
 class HandKinematics:
     """Fused FK of the simulator's hand, from its own MJCF, with its taxel layout."""
 
@@ -102,16 +127,12 @@ class HandKinematics:
         touch: Touch,
         tactile,
         axis_hint: np.ndarray,
-        pen_radius: float,
+        pen_radius: float | np.ndarray,
         threads: int = 1,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> Footprints:
         """`touch`'s world features with each pad's contact normal refined by the footprint
-        model (`estimation.footprint`): in contact [n, 3], contact points [n, 3, 3] (m, world:
-        on the refined normal, midway between the pad's surface and the fitted pen surface;
-        zeros where none), forces [n, 3, 3] (N: the pad's total along the refined normal) and
-        the footprints' axis binormals [n, 3, 3] (world: w n x a, the fitted axis a and its
-        weight `estimation.footprint.axis_weight`; zeros where no fit). `axis_hint` [n, 3]:
-        the pen axis in the world (the estimator's previous estimate); `pen_radius` (m) the
+        model (`estimation.footprint`), as `Footprints`. `axis_hint` [n, 3]: the pen axis in
+        the world (the estimator's previous estimate); `pen_radius` (m, or [n] per hand) the
         pen the estimator assumes. A pad the fit does not resolve keeps its mean normal."""
         from estimation.footprint import axis_weight, footprint_directions
 
@@ -135,19 +156,24 @@ class HandKinematics:
         # the contact point: midway between the pad's surface and the pen's (where MuJoCo puts
         # it), the pen's surface lying the fitted penetration inside the taxel shell; a pad
         # the fit did not resolve keeps its pressure-weighted centroid
-        pen_surface = self.shell_radius - info[..., 1:2]
-        depth = 0.5 * (self.pad_radius + pen_surface)
+        pen_surface = self.shell_radius - info[..., 1]
+        depth = 0.5 * (self.pad_radius + pen_surface[..., None])
         pos_link = np.where(refined[..., None], self.pad_centre + depth * e, touch.pos_link)
         pos = (link_rot @ pos_link[..., None])[..., 0] + touch.link_pos
         force = total * (link_rot @ e[..., None])[..., 0]
         binormal_link = axis_weight(info[..., 3])[..., None] * np.cross(e, axis_link)
         binormal = (link_rot @ binormal_link[..., None])[..., 0]
         inside = touch.in_contact[..., None]
-        return (
-            touch.in_contact,
-            np.where(inside, pos, 0.0),
-            np.where(inside, force, 0.0),
-            np.where(inside & refined[..., None], binormal, 0.0),
+        active = (touch.clean > tactile.taxel_threshold).sum(-1)
+        return Footprints(
+            in_contact=touch.in_contact,
+            position=np.where(inside, pos, 0.0),
+            force=np.where(inside, force, 0.0),
+            axis_binormal=np.where(inside & refined[..., None], binormal, 0.0),
+            refined=refined & touch.in_contact,
+            active_taxels=active,
+            pad_centre=(link_rot @ self.pad_centre[None, :, :, None])[..., 0] + touch.link_pos,
+            surface_depth=np.where(refined, pen_surface, np.nan),
         )
 
     @staticmethod
