@@ -74,3 +74,33 @@ def test_fused_fk_equals_pytorch_kinematics_generic_path():
         m = generic[tip].get_matrix()
         np.testing.assert_allclose(pos[:, f].numpy(), m[:, :3, 3].numpy(), atol=1e-12)
         np.testing.assert_allclose(rot[:, f].numpy(), m[:, :3, :3].numpy(), atol=1e-12)
+
+
+def test_the_hand_kinematics_place_a_randomized_variants_links_as_mujoco_does():
+    """A randomized pen moves the simulated palm's start height (the set-up follows the grasp);
+    `HandSim.wrist_stages` reports the stages from the nominal origin, so the nominal model's
+    kinematics put every variant's fingertip links where MuJoCo has them (they would be off by
+    the palm's offset, several mm, with the slides' positions alone)."""
+    import numpy as np
+
+    from writing_rl.sense.kinematics import HandKinematics
+    from writing_rl.sim.params import SimParams
+    from writing_rl.sim.pool import grasped_pool
+    from writing_rl.sim.simulator import HandSim
+
+    params = SimParams()
+    n = 6
+    pool = grasped_pool(params, n, 0, 1.0)
+    sim = HandSim(params, n, seed=0)
+    ids = np.arange(n)
+    sim.assign_models(ids, pool.models, pool.quiet_models, pool.params)
+    sim.restore(ids, pool.states, ids)
+    sim.policy_step()
+    kin = HandKinematics(params)
+    true_pos, true_rot = sim.distal_pose()
+    pos, rot = kin.links(sim.finger_qpos(), sim.wrist_stages())
+    # (1e-7 m: MuJoCo's body poses are from the step's last forward pass, the angles after it)
+    np.testing.assert_allclose(pos, true_pos, atol=1e-6)
+    np.testing.assert_allclose(rot, true_rot, atol=1e-6)
+    slides_only, _ = kin.links(sim.finger_qpos(), sim.qpos[:, sim.index.wrist_qpos])
+    assert np.abs(slides_only - true_pos).max() > 1e-3  # the offset is real

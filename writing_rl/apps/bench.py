@@ -449,9 +449,8 @@ def _bench_footprint(
     frames = []
     for _ in range(steps):
         r = task.step(rng.uniform(-0.1, 0.1, (n, 6)))
-        idx = task.sim.index
         frames.append((task.last_measured.copy(), task.sim.finger_qpos().copy(),
-                       task.sim.qpos[:, idx.wrist_qpos].copy()))  # fmt: skip
+                       task.sim.wrist_stages()))  # fmt: skip
         done = r.terminated | r.truncated
         if done.any():
             task.reset(done)
@@ -617,7 +616,7 @@ def bench_controller(
             (
                 task.last_measured[0].copy(),
                 task.sim.finger_qpos()[0].copy(),
-                task.sim.qpos[0, idx.wrist_qpos].copy(),
+                task.sim.wrist_stages()[0],
                 float(task.sim.qvel[0, idx.wrist_qvel[2]]),
                 task.targets()[0, :5],
             )

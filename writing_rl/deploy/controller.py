@@ -275,7 +275,7 @@ def replay(
         obs = ctrl.observe(
             task.last_measured[0],
             sim.finger_qpos()[0],
-            sim.qpos[0, idx.wrist_qpos],
+            sim.wrist_stages()[0],
             float(sim.qvel[0, idx.wrist_qvel[2]]),
             target,
         )

@@ -126,6 +126,7 @@ class HandSim:
         self.control_log: list[np.ndarray] | None = None
         """If a list, `policy_step` appends each control cycle's ctrl [N, nu] (benchmarks)."""
         self.variant_params: list[SimParams] = [params] * num_envs
+        self._stage_offset = np.zeros((num_envs, 3))  # variant's wrist stage origin - nominal
         self._models: list[mujoco.MjModel] = [self.model] * num_envs
         self._quiet: list[mujoco.MjModel] = [_without_sensors(self.model)] * num_envs
         self._open_q = np.tile(open_hand_q(params, 0.0), (num_envs, 1))  # + open angle
@@ -149,6 +150,8 @@ class HandSim:
         for i, m, q, v in zip(ids, models, quiet_models, variants, strict=True):
             self._models[i], self._quiet[i], self.variant_params[i] = m, q, v
             self._open_q[i] = open_hand_q(v, 0.0)
+            stage = "wrist_x_stage"
+            self._stage_offset[i] = m.body(stage).pos - self.model.body(stage).pos
         self.batch.set_models(self._models)
 
     # --- state -----------------------------------------------------------------------------
@@ -381,6 +384,15 @@ class HandSim:
         rows = self.ctrl[sel]
         rows[:, self.index.wrist_ctrl[:2]] = xy
         self.ctrl[sel] = rows
+
+    def wrist_stages(self) -> np.ndarray:
+        """The wrist's stage positions [N, 3] (m) from the nominal model's stage origin: the
+        slides' positions plus where this simulation's variant put the stage (the simulated
+        set-up starts the palm at a height that follows the pen's grasp, so a randomized pen
+        moves it by up to ~8 mm). What the arm's own kinematics measure, and what
+        `HandKinematics` (built on the nominal model) needs; equal to the slides' positions on
+        the nominal model."""
+        return self.qpos[:, self.index.wrist_qpos] + self._stage_offset
 
     def wrist_xy(self) -> np.ndarray:
         """The wrist stage's measured x and y [N, 2] (m, from the stage's start)."""

@@ -38,11 +38,10 @@ class EstimatorSource(TactileEstimator):
         ids: np.ndarray,
         touch: Touch | None = None,
     ) -> PoseEstimate:
-        idx = sim.index
         est = self.estimate_from(
             measured_taxels,
             sim.finger_qpos()[ids],
-            sim.qpos[ids][:, idx.wrist_qpos],
+            sim.wrist_stages()[ids],
             sim.wrist.air_load[ids] - sim.wrist_load()[ids],
             ids,
             sim.params,

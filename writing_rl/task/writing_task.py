@@ -540,7 +540,7 @@ class WritingTask:
         sim = self.sim
         measured = sim.tactile.measure(sim.taxel_forces()[ids], ids)
         q = sim.finger_qpos()[ids]
-        wrist_q = sim.qpos[ids][:, sim.index.wrist_qpos]
+        wrist_q = sim.wrist_stages()[ids]
         self.last_measured = measured
         return measured, q, self.kin.touch(measured, q, wrist_q, self.params.tactile)
 
