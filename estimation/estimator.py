@@ -487,10 +487,11 @@ class Estimator:
 
 
 def _binormal(meas: ContactMeasurement) -> torch.Tensor:
-    """The measurement's footprint axis binormals [n, 3, 3], zeros where none (float64)."""
+    """The measurement's footprint axis binormals [n, 3, 3], zeros where none (the
+    direction's dtype)."""
     if meas.axis_binormal is None:
-        return torch.zeros_like(meas.direction, dtype=torch.float64)
-    return torch.nan_to_num(meas.axis_binormal.to(torch.float64))
+        return torch.zeros_like(meas.direction)
+    return torch.nan_to_num(meas.axis_binormal.to(meas.direction.dtype))
 
 
 def _as_f64(t) -> np.ndarray:

@@ -61,11 +61,12 @@ import math
 import numba
 import numpy as np
 
-MIN_ACTIVE = 5  # taxels: below this the footprint's shape is not resolved (4 unknowns)
+from estimation.compiled import _FAST  # the kernels' floating-point freedoms, in one place
+
+MIN_ACTIVE = 5  # taxels: below this the footprint's shape is not resolved (5 unknowns)
 MAX_SHIFT_RAD = math.radians(15.0)  # a refined normal further than this from the mean is wrong
 AXIS_SIGMA_REF = math.radians(0.25)  # a footprint axis this certain or better counts fully
 ITERATIONS = 10
-_FAST = {"reassoc", "contract", "arcp", "nsz"}
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST)

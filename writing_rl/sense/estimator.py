@@ -105,9 +105,8 @@ class TactileEstimator:
         on, the estimator reads `HandKinematics.footprint_contacts` instead."""
         if touch is None:
             touch = self.kin.touch(measured_taxels, q, wrist_q, params.tactile)
-        contacts = touch.world()
-        self.last_contacts = contacts
-        footprints = None
+        self.last_contacts = touch.world()
+        footprints, binormal = None, None
         if self.footprint:
             ids_t = torch.from_numpy(np.asarray(ids))
             footprints = self.kin.footprint_contacts(
@@ -117,11 +116,11 @@ class TactileEstimator:
                 pen_radius=self.pen_radius[ids],
                 threads=self.estimator.config.threads,
             )
-            contacts = footprints.contacts()
-        in_contact, pos, force = contacts[:3]
+            in_contact, pos, force, binormal = footprints.contacts()
+        else:
+            in_contact, pos, force = self.last_contacts
         norm = np.linalg.norm(force, axis=-1, keepdims=True)
         direction = np.where(norm > 0, force / np.maximum(norm, 1e-12), 0.0)
-        binormal = contacts[3] if len(contacts) > 3 else None
         meas = ContactMeasurement(
             *(
                 torch.from_numpy(np.ascontiguousarray(v))

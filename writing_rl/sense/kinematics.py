@@ -114,14 +114,6 @@ class HandKinematics:
         link_pos, link_rot = self.links(q, wrist_q)
         return Touch(clean, in_contact, pos_link, force_link, link_pos, link_rot)
 
-    def contacts(
-        self, measured_taxels: np.ndarray, q: np.ndarray, wrist_q: np.ndarray, tactile
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Touch features in the world frame (`touch(...).world()`): in contact [n, 3],
-        pressure-weighted contact positions [n, 3, 3] (m, zeros where none) and forces
-        [n, 3, 3] (N)."""
-        return self.touch(measured_taxels, q, wrist_q, tactile).world()
-
     def footprint_contacts(
         self,
         touch: Touch,
