@@ -86,6 +86,23 @@ def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
     raise CalibrationError(f"unknown signal {signal!r}: expected one of {SIGNALS}")
 
 
+def joint_commands(
+    params: SimParams, signal: str, duration: float, amplitude: float, offset: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t [T] s, the open hand q_open [8] rad, commands q_cmd [T, 8] rad) of a joint-response
+    recording: `signal` (amplitude in rad) around the open hand at the control rate, each
+    joint 0.11 s later in the excitation than the one before (joints not in lockstep),
+    starting `offset` s into its period."""
+    rate = params.physics.control_hz
+    t = np.arange(int(round(duration * rate)) + 1) / rate
+    q_open = open_hand_q(params, 0.25)
+    phase = np.arange(8) * 0.11
+    q_cmd = q_open + amplitude * np.stack(
+        [excitation(signal, t + p + offset) for p in phase], axis=1
+    )
+    return t, q_open, q_cmd
+
+
 def record_joint_response(
     params: SimParams,
     signal: str = "step",
@@ -104,12 +121,7 @@ def record_joint_response(
     measurement noise coloured as AR(1) with coefficient `ar1` (0: white). The excitation
     starts `offset` s into its period (another trial of the same kind)."""
     rate = params.physics.control_hz
-    t = np.arange(int(round(duration * rate)) + 1) / rate
-    q_open = open_hand_q(params, 0.25)
-    phase = np.arange(8) * 0.11  # s: joints not in lockstep
-    q_cmd = q_open + amplitude * np.stack(
-        [excitation(signal, t + p + offset) for p in phase], axis=1
-    )
+    t, q_open, q_cmd = joint_commands(params, signal, duration, amplitude, offset)
     effects = effects or {}
     library = load_library()
     _check_effects(effects, "joints", library)

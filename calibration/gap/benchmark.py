@@ -14,7 +14,8 @@ Scenarios, for both subsystems: each library effect alone, strong and weak; pair
 the confusable ones (delay with servo lag, Coulomb with backlash, hysteresis with creep, gain
 spread with crosstalk); no-effect controls with white and with coloured (AR(1), rho = 0.9)
 noise; an effect outside the library (a command gain of 0.8; a taxel voltage drift of
-5 mV/s).
+5 mV/s), and two joint effects outside it simulated by another route (`OUTSIDE`: an
+asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`).
 
 Per scenario: `detection_rate` (the hidden effect is named, accepted or ambiguous),
 `false_positive_rate` (any other effect named), `param_rel_err_median`, `ci_coverage` (the
@@ -30,6 +31,7 @@ from tqdm import tqdm
 
 from calibration.effects import load_library, subsystem_of
 from calibration.errors import CalibrationError
+from calibration.gap.outside import record_outside
 from calibration.gap.workflow import run_gap
 from calibration.record_sim import record_joint_response, record_tactile_press
 from writing_rl.sim.params import SimParams
@@ -66,6 +68,10 @@ WEAK = {
     "taxel_saturation": 2.05,
     "taxel_dead_zone": 0.015,
 }
+OUTSIDE = {"asymmetric_kp": 0.15, "position_torque": 0.3}
+"""Effects outside the library, simulated by another route (`calibration.gap.outside`): Kp 15%
+stronger for positive errors (the issue's blind spot: once named `encoder_bias` as a clean
+fit), a position-dependent torque of 0.3 N m amplitude (~9 mrad at Kp 34)."""
 GAIN_PERTURBATION = 0.1
 """The truth's per-group Kp is the given one times U(1 - 0.1, 1 + 0.1); the workflow is told the
 gains are known to that (`run_gap`'s `gain_prior_sd`), as a user who measured them would be:
@@ -109,6 +115,9 @@ def scenarios() -> dict[str, dict]:
         out[f"{prefix}control_coloured"] = case({}, 0.9, sub)
     out["out_of_library"] = case({"command_gain": 0.8})
     out["taxel_out_of_library"] = case({"taxel_drift": 0.005})
+    for name, value in OUTSIDE.items():  # simulated by another route (`gap.outside`)
+        out[f"outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
+                                  "subsystem": "joints"}  # fmt: skip
     return out
 
 
@@ -118,10 +127,13 @@ def run_case(
     seed: int,
     subsystem: str = "joints",
     gain_prior_sd: float = GAIN_PERTURBATION,
+    outside: dict | None = None,
 ) -> dict:
     """The report for one seed of a scenario; `_truth` holds the values the effects took
     (the gain spread's: the drawn gains' own spread). `gain_prior_sd`: what the joint workflow
-    is told about the given gains (by default: the protocol's own perturbation)."""
+    is told about the given gains (by default: the protocol's own perturbation). `outside`
+    ({name: value}, joints): the recordings come from `calibration.gap.outside` instead, the
+    same protocol simulated by a stepped loop with an effect the library has no hook for."""
     if subsystem == "taxels":
         return run_taxel_case(effects, ar1, seed)
     rng = np.random.default_rng(seed)
@@ -134,14 +146,21 @@ def run_case(
     # chirp and a triangle; validate and test on a step and a sine (a held-out trial that cannot
     # show an effect cannot confirm it: a step shows a 40 ms servo lag at 1.8x the noise, a sine
     # at 9.9x; a sine shows gravity at 2.5x, a step at 4.2x)
-    recs = [
-        record_joint_response(
-            truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
-        )
-        for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
-    ]
+    if outside:
+        ((name, value),) = outside.items()
+        recs = [
+            record_outside(truth, name, value, s, d, o, seed=seed * 10 + i, ar1=ar1)
+            for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
+        ]
+    else:
+        recs = [
+            record_joint_response(
+                truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
+            )
+            for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
+        ]
     report = run_gap(recs, nominal, 2, progress=False, gain_prior_sd=gain_prior_sd)
-    report["_truth"] = dict(effects)
+    report["_truth"] = {**effects, **(outside or {})}
     return report
 
 
@@ -205,7 +224,9 @@ def _summary(rep: dict, seed: int) -> dict:
 
 def _one(args: tuple) -> tuple:
     name, case, seed = args
-    rep = run_case(case["effects"], case["ar1"], seed, case["subsystem"])
+    rep = run_case(
+        case["effects"], case["ar1"], seed, case["subsystem"], outside=case.get("outside")
+    )
     return name, _summary(rep, seed)
 
 

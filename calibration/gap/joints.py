@@ -65,6 +65,7 @@ from calibration.gap.joint_refit import (
     multistart,
     observed_frames,
 )
+from calibration.gap.noise_floor import EXCESS_LIMIT, hold_noise_floor
 from calibration.gap.selection import (
     BIC_GATE,
     backward_rejection,
@@ -76,7 +77,7 @@ from calibration.gap.selection import (
     split_trials,
     trial_counts,
 )
-from calibration.gap.structure import joint_features, residual_structure
+from calibration.gap.structure import ALPHA, joint_features, residual_structure
 from calibration.recordings import JointResponse
 from writing_rl.sim.params import SimParams
 
@@ -308,16 +309,17 @@ def _joint_report(
         [joint_features(r.q_cmd, s, sim.rate) for r, s in zip(all_recs, after_all, strict=True)],
     )
     before_test, after_test = before_all[-1], after_all[-1]
-    floor = float(np.sqrt(np.mean(np.square(structure["noise_rms"]))))
+    floor = _noise_floor(all_recs, after_all, structure, sim.rate)
     return {
         "effects": sel.accepted,
         "rejected": sel.rejected,
-        "gap": _test_gap(test[0], before_test, after_test, structure["noise_rms"]),
+        "gap": _test_gap(test[0], before_test, after_test, floor["per_joint_rad"]),
         "unexplained": {
-            "structure_remains": structure["structure_remains"],
+            "structure_remains": structure["structure_remains"] or floor["exceeded"],
             "residual_variance_share": structure["explained_share"],
             "rmse_rad": diag_after["rmse_rad"],
-            "noise_floor_rad": floor,
+            "noise_floor_rad": floor["noise_floor_rad"],
+            "noise_floor": floor,
             "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
             "structure_test": structure,
         },
@@ -340,11 +342,47 @@ def _joint_report(
     }
 
 
+def _noise_floor(
+    recs: list[JointResponse], sims: list[np.ndarray], structure: dict, rate_hz: float
+) -> dict:
+    """The noise floor the residual is judged against: from the recordings' hold segments
+    (`hold_noise_floor`: what no model error reaches), or, where they hold too little, the
+    structure regression's leftover (source `residual`: it absorbs model error, so it cannot
+    show one). `exceeded`: the residual on the observed frames is more than `EXCESS_LIMIT`
+    times the hold floor while the structure test is significant (p < ALPHA): a misfit the
+    motion features explain too little of to pass the share gate (an out-of-library effect
+    that a named one mimics) still leaves the residual above the noise."""
+    res = [s - r.q for r, s in zip(recs, sims, strict=True)]
+    seen = [observed_frames(r) for r in recs]
+    hold = hold_noise_floor(res, [r.q_cmd for r in recs], seen, rate_hz)
+    observed = np.concatenate([r[m] for r, m in zip(res, seen, strict=True)])
+    rmse = float(np.sqrt(np.mean(observed**2)))
+    regression = float(np.sqrt(np.mean(np.square(structure["noise_rms"]))))
+    if hold is None:
+        return {
+            "noise_floor_rad": regression,
+            "per_joint_rad": list(structure["noise_rms"]),
+            "source": "residual (the structure regression's leftover: it absorbs model error)",
+            "residual_rmse_rad": rmse,
+            "residual_over_floor": rmse / max(regression, 1e-300),
+            "exceeded": False,
+        }
+    ratio = rmse / max(hold["noise_floor_rad"], 1e-300)
+    return {
+        **hold,
+        "regression_floor_rad": regression,
+        "residual_rmse_rad": rmse,
+        "residual_over_floor": ratio,
+        "limit": EXCESS_LIMIT,
+        "exceeded": bool(ratio > EXCESS_LIMIT and structure["p_value"] < ALPHA),
+    }
+
+
 def _test_gap(
     test: JointResponse, before: np.ndarray, after: np.ndarray, noise_rms: list[float]
 ) -> dict:
     """Per joint, the test trial's RMSE (rad, observed frames) before and after, their ratio
-    and the structure test's noise floor."""
+    and the noise floor (`_noise_floor`'s per joint)."""
     seen = observed_frames(test)
     gap = {}
     for j, joint in enumerate(test.joint_names):

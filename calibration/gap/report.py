@@ -138,9 +138,18 @@ def _unexplained_lines(report: dict) -> list[str]:
             )
         else:
             st = u["structure_test"]
+            floor = u.get("noise_floor", {})
+            source = floor.get("source", "residual")
+            excess = (
+                f", the residual {floor['residual_over_floor']:.2f}x it"
+                + (f" (above {floor['limit']:.2f}x: a misfit)" if floor.get("exceeded") else "")
+                if "residual_over_floor" in floor
+                else ""
+            )
             test = (
-                f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit}; the motion and the "
-                f"command explain {100 * st['explained_share']:.1f}% of the residual, "
+                f"noise floor {1e3 * u[f'noise_floor_{si}']:.3f} {unit} from the {source}"
+                f"{excess}; the motion and the command explain "
+                f"{100 * st['explained_share']:.1f}% of the residual, "
                 f"p = {st['p_value']:.2g} on n_eff = {st['n_eff']:.0f}"
             )
         lines.append(

@@ -1,0 +1,223 @@
+"""The joints' measurement-noise floor from what a model cannot absorb: the recordings' hold
+segments.
+
+A floor estimated from the fit's own residual takes in every model error the fit leaves (a
+position-dependent torque left the residual 2.6x the true noise, and that was then called the
+floor), so the residual could never be judged against it. While a joint's command holds still
+and the servo has settled, the true angle is constant or drifts slowly (a friction offset, a
+stiction stop, a bias, a gravity sag: each a constant on the hold), so the measured angle's
+wiggle about a low-order trend there is the measurement noise alone. `hold_noise_floor` takes
+the final model's residual (simulated minus measured, rad) on those frames: per hold segment
+(the command constant on that joint, the first `SETTLE_S` skipped, split at the logger's
+dropouts), the residual detrended by a quadratic in time (what is left of a transient the model
+tracks imperfectly is smooth), and the noise's variance and its AR(1) coefficient from the
+deviations' sums of squares and lag-1 products by the method of moments:
+
+    E[d' d] = s^2 tr(P C(rho)),   E[d' A d] = s^2 tr(P A P C(rho)),
+
+P the projection off the quadratic, C(rho)_ij = rho^|i - j| and A the symmetric lag-1 matrix,
+summed over segments; rho solves the ratio (it rises monotonically with rho), then s^2 the
+first. Detrending a 60-frame segment of AR(1) noise with rho = 0.9 leaves ~70% of its variance;
+the moments correct for exactly that, so coloured noise is neither under- nor over-stated.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+SETTLE_S = 0.12
+"""Seconds of a hold skipped before its frames count (the servo's Kd / Kp is ~80 ms)."""
+MIN_SEGMENT = 12
+"""Frames a hold segment needs (after the settle, between dropouts) to count."""
+MIN_FRAMES = 120
+"""Hold frames a joint needs in all for its own floor (else the pooled one stands in)."""
+TREND_ORDER = 1
+"""The trend removed from each segment: a polynomial in time of this order."""
+EXCESS_LIMIT = 1.10
+"""The residual RMS over the hold floor above which (with a significant structure test) the
+model misses something: 10% above the noise is a misfit of 46% of the noise's own RMS. Measured
+(seeds 0-1): in-library effects fitted and the controls 0.95-1.05 (coloured noise the widest);
+an asymmetric servo gain that a gravity load mimicked 1.16-1.18, unfitted 1.33-1.35."""
+TAIL_S = 0.12
+"""The time constant (s) of the settling tail removed beside the trend: what is left of a
+transient the model tracks imperfectly decays at about the servo's rate (Kd / Kp ~80 ms) or
+slower (0.12 s: a position-dependent torque softens the servo)."""
+TAIL_RATE_HZ = 250.0
+"""The frame rate the tail's time constant is laid out at (the joint recordings' 250 Hz)."""
+RHO_MAX = 0.95
+"""The largest AR(1) coefficient the moments consider. Beyond it a 60-frame hold holds under
+three correlation times and cannot tell coloured noise from a smooth misfit left on the hold:
+with 0.98 a position-dependent torque's hold residual read as 1.6x the true noise, with 0.95
+1.2-1.3x, while AR(1) noise came back within 0.98-1.10x at rho = 0.9 and 0.87-1.07x at 0.95
+(2-4 mrad, five seeds of the protocol's recordings; white noise 0.98-1.00x)."""
+LAGS = (0, 1, 2)
+"""The deviations' lag sums the moments match: variance, lag 1, lag 2."""
+
+
+def hold_segments(q_cmd: np.ndarray, observed: np.ndarray, rate_hz: float) -> list[list[slice]]:
+    """Per joint, the frame ranges [start, stop) where its command has held for `SETTLE_S`
+    and still holds (row k of q follows commands 0 .. k-1: frame k is settled when commands
+    k - 1 - settle .. k - 1 are equal), cut at frames the fit does not see (`observed` [T]
+    False: the first frame, the logger's dropouts) and at least `MIN_SEGMENT` long."""
+    settle = max(1, int(round(SETTLE_S * rate_hz)))
+    t_len, joints = q_cmd.shape
+    same = np.zeros((t_len, joints), dtype=bool)
+    same[1:] = q_cmd[1:] == q_cmd[:-1]  # command k equals command k - 1
+    out: list[list[slice]] = []
+    for j in range(joints):
+        run = np.zeros(t_len, dtype=int)  # run[k]: commands k - run .. k all equal
+        for k in range(1, t_len):
+            run[k] = run[k - 1] + 1 if same[k, j] else 0
+        good = np.zeros(t_len, dtype=bool)
+        good[1:] = run[:-1] >= settle  # frame k follows command k - 1
+        good &= observed
+        out.append(_runs(good))
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[slice]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
+    pairs = zip(edges[::2], edges[1::2], strict=True)
+    return [slice(a, b) for a, b in pairs if b - a >= MIN_SEGMENT]
+
+
+@lru_cache(maxsize=512)
+def _segment_matrices(length: int) -> tuple[np.ndarray, ...]:
+    """(P, P A_1 P, P A_2 P) for a segment of `length` frames: P projects off the polynomial
+    trend, A_k is the symmetric lag-k matrix (d' A_k d = sum_t d_t d_{t+k})."""
+    s = np.linspace(-1.0, 1.0, length)
+    t = np.arange(length) / TAIL_RATE_HZ
+    x = np.column_stack([np.vander(s, TREND_ORDER + 1), np.exp(-t / TAIL_S)])
+    p = np.eye(length) - x @ np.linalg.pinv(x)
+    out = [p]
+    for lag in LAGS[1:]:
+        a = np.zeros((length, length))
+        idx = np.arange(length - lag)
+        a[idx, idx + lag] = a[idx + lag, idx] = 0.5
+        out.append(p @ a @ p)
+    return tuple(out)
+
+
+@lru_cache(maxsize=512)
+def _diagonal_sums(length: int) -> np.ndarray:
+    """[len(LAGS), length]: per lag-k matrix M_k of `_segment_matrices`, the sums of its
+    diagonals at offset d (both sides), so that tr(M_k C(rho)) = sum_d rho^d D[k, d]."""
+    out = np.zeros((len(LAGS), length))
+    for k, m in enumerate(_segment_matrices(length)):
+        out[k, 0] = np.trace(m)
+        for d in range(1, length):
+            out[k, d] = 2.0 * np.trace(m, offset=d)
+    return out
+
+
+def _expected(lengths: dict[int, int], rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per lag k in `LAGS`: the sum over segments (lengths -> count) of tr(P A_k P C(rho)),
+    the AR(1) part's expected lag-k sum per unit variance, and of tr(P A_k P), the white
+    part's."""
+    ar, white = np.zeros(len(LAGS)), np.zeros(len(LAGS))
+    for length, count in lengths.items():
+        d = _diagonal_sums(length)
+        ar += count * (d @ rho ** np.arange(length))
+        white += count * d[:, 0]
+    return ar, white
+
+
+def _moments(deviations: list[np.ndarray]) -> tuple[np.ndarray, dict[int, int]]:
+    """The deviations' lag-k sums (k in `LAGS`) and their segment lengths (-> count)."""
+    sums = np.array([sum(float(d[k:] @ d[: len(d) - k]) for d in deviations) for k in LAGS])
+    lengths: dict[int, int] = {}
+    for d in deviations:
+        lengths[len(d)] = lengths.get(len(d), 0) + 1
+    return sums, lengths
+
+
+def _variances(sums: np.ndarray, lengths: dict[int, int], rho: float) -> np.ndarray:
+    """(AR(1) variance, white variance) matching the lag-0 and lag-1 sums at `rho`, each >= 0."""
+    ar, white = _expected(lengths, rho)
+    m = np.array([[ar[0], white[0]], [ar[1], white[1]]])
+    v = np.linalg.lstsq(m, sums[:2], rcond=1e-9)[0]  # rho -> 0: the two parts coincide
+    if v.min() < 0:  # one part alone: the one that fits lag 0 and lag 1 best
+        cands = [np.array([sums[0] / ar[0], 0.0]), np.array([0.0, sums[0] / white[0]])]
+        v = min(cands, key=lambda c: float(np.sum((m @ c - sums[:2]) ** 2)))
+    return v
+
+
+def _solve(sums: np.ndarray, lengths: dict[int, int]) -> tuple[float, np.ndarray]:
+    """rho in [0.02, RHO_MAX] (grid, then golden refinement) whose variances also match the lag-2
+    sum; returns (rho, (AR(1) variance, white variance))."""
+
+    def miss(rho: float) -> float:
+        v = _variances(sums, lengths, rho)
+        ar, white = _expected(lengths, rho)
+        return abs(float(v @ [ar[2], white[2]]) - sums[2])
+
+    grid = np.linspace(0.02, RHO_MAX, 40)
+    best = int(np.argmin([miss(r) for r in grid]))
+    lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    for _ in range(30):
+        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+        lo, hi = (lo, b) if miss(a) < miss(b) else (a, hi)
+    rho = 0.5 * (lo + hi)
+    return rho, _variances(sums, lengths, rho)
+
+
+def _detrend(r: np.ndarray) -> np.ndarray:
+    return _segment_matrices(len(r))[0] @ r
+
+
+def hold_noise_floor(
+    residuals: list[np.ndarray], commands: list[np.ndarray], observed: list[np.ndarray],
+    rate_hz: float,
+) -> dict | None:  # fmt: skip
+    """The measurement noise's RMS (rad) from the hold segments, or None where the recordings
+    hold too little (fewer than `MIN_FRAMES` hold frames over every joint: a sine or a chirp
+    never holds).
+
+    residuals [T, J] (simulated minus measured, rad), commands [T, J] (rad) and observed [T]
+    (bool, `joint_refit.observed_frames`), one per recording. Returns `noise_floor_rad` (all
+    joints pooled), `per_joint_rad` [J] (a joint with fewer than `MIN_FRAMES` of its own gets
+    the pooled value), `ar1` (the noise's lag-1 coefficient, one for all joints), `frames`
+    and `segments` (counted) and `source`."""
+    joints = residuals[0].shape[1]
+    per_joint: list[list[np.ndarray]] = [[] for _ in range(joints)]
+    for r, cmd, obs in zip(residuals, commands, observed, strict=True):
+        for j, segs in enumerate(hold_segments(cmd, obs, rate_hz)):
+            per_joint[j] += [_detrend(r[s, j]) for s in segs]
+    pooled = [d for devs in per_joint for d in devs]
+    frames = sum(len(d) for d in pooled)
+    if frames < MIN_FRAMES:
+        return None
+    sums, lengths = _moments(pooled)
+    white_part = _expected(lengths, 0.0)[1]
+    # white unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
+    # correlation over these frames): with little colour the AR(1) part is unidentified and
+    # its rho wanders to the bound, where the detrending removes most of it and the moments
+    # then blow it up
+    if sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames):
+        rho, var_ar, var_white = 0.0, 0.0, sums[0] / white_part[0]
+    else:
+        rho, (var_ar, var_white) = _solve(sums, lengths)
+    floor = math.sqrt(var_ar + var_white)
+    joint_floor = []
+    for devs in per_joint:
+        if sum(len(d) for d in devs) < MIN_FRAMES:
+            joint_floor.append(floor)
+            continue
+        j_sums, j_lengths = _moments(devs)
+        if rho == 0.0:
+            joint_floor.append(math.sqrt(j_sums[0] / _expected(j_lengths, 0.0)[1][0]))
+        else:
+            joint_floor.append(math.sqrt(float(np.sum(_variances(j_sums, j_lengths, rho)))))
+    return {
+        "noise_floor_rad": floor,
+        "per_joint_rad": joint_floor,
+        "ar1": rho,
+        "coloured_share": var_ar / max(var_ar + var_white, 1e-300),
+        "frames": frames,
+        "segments": len(pooled),
+        "source": "hold segments",
+    }
