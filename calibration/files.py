@@ -31,7 +31,8 @@ from writing_rl.sim.params import (
 def standard_json(value):
     """`value` (dicts, lists, tuples, numbers) with every non-finite float as None, for
     `json.dumps(..., allow_nan=False)`: Python's NaN and Infinity literals are not JSON. The
-    gap report, `inhand estimate --json` and the sim-demo summary write through it."""
+    gap report, `inhand estimate --json`, the sim-demo summary and every JSON a command
+    prints write through it."""
     if isinstance(value, dict):
         return {k: standard_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

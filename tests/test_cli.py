@@ -106,3 +106,14 @@ def test_resume_refuses_settings_that_would_be_ignored(tmp_path, capsys):
     assert "not lr" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train", "--preset", "papr"])
+
+
+def test_what_a_command_prints_is_standard_json_with_null_for_what_is_not_a_number():
+    """`inhand write` printed NaN for the glyphs after a dropped pen (not JSON: a strict
+    reader refuses it); every command's printed JSON now goes through `_json`."""
+    from writing_rl.apps.cli import _json
+
+    text = _json({"12:n": {"x_err_mm": float("nan"), "d": [1.5, float("inf")]}}, indent=2)
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} is not JSON")) == {
+        "12:n": {"x_err_mm": None, "d": [1.5, None]}
+    }

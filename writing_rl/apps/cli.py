@@ -41,6 +41,14 @@ def _at_least(option: str, value, least: float) -> None:
             raise InhandError(f"{option} {v!r}: expected a finite number >= {least}")
 
 
+def _json(obj, indent: int | None = None) -> str:
+    """Standard JSON for what a command prints: a number that is not finite (a glyph not
+    written, an empty bin) is null, never NaN, so any JSON reader can take the output."""
+    from calibration.files import standard_json
+
+    return json.dumps(standard_json(obj), indent=indent, allow_nan=False)
+
+
 def _sim_demo(args: argparse.Namespace) -> int:
     from writing_rl.apps.demo import DemoConfig, run_demo, write_demo
     from writing_rl.sim.params import load_params, save_params
@@ -52,7 +60,7 @@ def _sim_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     save_params(params, out / "params.json")  # the resolved parameters, before any work
     summary = write_demo(run_demo(params, config, progress=not args.quiet), out)
-    print(json.dumps(summary, indent=2))
+    print(_json(summary, indent=2))
     print(f"wrote {out / 'summary.json'} and {out / 'sim_demo.png'}", file=sys.stderr)
     return 0
 
@@ -97,9 +105,9 @@ def _bench(args: argparse.Namespace) -> int:
     else:  # argparse restricts the choices
         raise AssertionError(args.target)
     if args.json:
-        print(json.dumps(result))
+        print(_json(result))
     elif "results" in result:
-        print(json.dumps(result, indent=2))
+        print(_json(result, indent=2))
     else:
         for key, value in result.items():
             print(f"{key:28s} {value:.6g}" if isinstance(value, float) else f"{key:28s} {value}")
@@ -193,11 +201,8 @@ def _train(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             init_from=Path(args.init_from) if args.init_from else None,
         )
-    print(
-        json.dumps(
-            {"run": str(trainer.run_dir), "frames": trainer.frames, "iterations": trainer.iteration}
-        )
-    )
+    print(_json({"run": str(trainer.run_dir), "frames": trainer.frames,
+                 "iterations": trainer.iteration}))  # fmt: skip
     return 0
 
 
@@ -233,7 +238,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     )
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
-    print(json.dumps(report["shapes"], indent=2))
+    print(_json(report["shapes"], indent=2))
     text_png = out.with_name(out.stem + "_text.png")
     print(
         f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}, {text_png}",
@@ -254,7 +259,7 @@ def _write(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_text(run, out)
-    print(json.dumps(glyph_metrics(run), indent=2))
+    print(_json(glyph_metrics(run), indent=2))
     if run["dropped_at"] is not None:
         k = run["dropped_at"]
         print(
@@ -290,7 +295,7 @@ def _record_sim(args: argparse.Namespace) -> int:
         pattern=args.pattern,
         sensor_seed=args.sensor_seed,
     )
-    print(json.dumps({"recording": path}))
+    print(_json({"recording": path}))
     return 0
 
 
@@ -314,7 +319,7 @@ def _calibrate(args: argparse.Namespace) -> int:
             threads=args.threads,
             popsize=args.popsize,
         )
-    print(json.dumps(result))
+    print(_json(result))
     return 0
 
 
@@ -344,7 +349,7 @@ def _gap(args: argparse.Namespace) -> int:
         raise InhandError(str(e)) from None
     write_report(report, args.out, params)
     report.pop("_traces", None)
-    print(json.dumps({k: report[k] for k in ("effects", "rejected", "gap", "unexplained")}))
+    print(_json({k: report[k] for k in ("effects", "rejected", "gap", "unexplained")}))
     return 0
 
 
@@ -376,7 +381,7 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(result))
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(_json(result) if args.json else _json(result, indent=2))
     return 0
 
 
@@ -385,7 +390,7 @@ def _export(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED
 
     manifest = export(Path(args.checkpoint) if args.checkpoint else SHIPPED, args.out)
-    print(json.dumps(manifest))
+    print(_json(manifest))
     return 0
 
 
@@ -393,7 +398,7 @@ def _replay(args: argparse.Namespace) -> int:
     from writing_rl.deploy.controller import replay
 
     _at_least("--seed", args.seed, 0)
-    print(json.dumps(replay(args.export_dir, args.stroke, args.backend, args.seed), indent=2))
+    print(_json(replay(args.export_dir, args.stroke, args.backend, args.seed), indent=2))
     return 0
 
 
@@ -461,7 +466,7 @@ def _grasp_probe(args: argparse.Namespace) -> int:
     from writing_rl.sim.params import load_params
 
     _at_least("--amplitude", args.amplitude, 0.05)  # mm
-    print(json.dumps(grasp_probe(load_params(args.params), args.amplitude / 1000), indent=2))
+    print(_json(grasp_probe(load_params(args.params), args.amplitude / 1000), indent=2))
     return 0
 
 
