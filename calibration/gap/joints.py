@@ -65,7 +65,7 @@ from calibration.gap.joint_refit import (
     multistart,
     observed_frames,
 )
-from calibration.gap.noise_floor import EXCESS_LIMIT, hold_noise_floor
+from calibration.gap.noise_floor import EXCESS_ALPHA, EXCESS_LIMIT, hold_noise_floor
 from calibration.gap.selection import (
     BIC_GATE,
     backward_rejection,
@@ -77,7 +77,7 @@ from calibration.gap.selection import (
     split_trials,
     trial_counts,
 )
-from calibration.gap.structure import ALPHA, joint_features, residual_structure
+from calibration.gap.structure import joint_features, residual_structure
 from calibration.recordings import JointResponse
 from writing_rl.sim.params import SimParams
 
@@ -349,7 +349,7 @@ def _noise_floor(
     (`hold_noise_floor`: what no model error reaches), or, where they hold too little, the
     structure regression's leftover (source `residual`: it absorbs model error, so it cannot
     show one). `exceeded`: the residual on the observed frames is more than `EXCESS_LIMIT`
-    times the hold floor while the structure test is significant (p < ALPHA): a misfit the
+    times the hold floor while the structure test is overwhelming (p < EXCESS_ALPHA): a misfit the
     motion features explain too little of to pass the share gate (an out-of-library effect
     that a named one mimics) still leaves the residual above the noise."""
     res = [s - r.q for r, s in zip(recs, sims, strict=True)]
@@ -374,7 +374,7 @@ def _noise_floor(
         "residual_rmse_rad": rmse,
         "residual_over_floor": ratio,
         "limit": EXCESS_LIMIT,
-        "exceeded": bool(ratio > EXCESS_LIMIT and structure["p_value"] < ALPHA),
+        "exceeded": bool(ratio > EXCESS_LIMIT and structure["p_value"] < EXCESS_ALPHA),
     }
 
 

@@ -53,6 +53,11 @@ three correlation times and cannot tell coloured noise from a smooth misfit left
 with 0.98 a position-dependent torque's hold residual read as 1.6x the true noise, with 0.95
 1.2-1.3x, while AR(1) noise came back within 0.98-1.10x at rho = 0.9 and 0.87-1.07x at 0.95
 (2-4 mrad, five seeds of the protocol's recordings; white noise 0.98-1.00x)."""
+EXCESS_ALPHA = 1e-6
+"""The structure test's p value the excess over the floor also needs. The floor is uncertain
+under coloured noise (0.86x the truth in one AR(1) 0.9 control seed, where the residual then
+stood 1.18x above it with p = 0.005 by chance), so the excess counts only with overwhelming
+evidence that the residual follows the motion: the mimicked asymmetric gain had p ~1e-33."""
 LAGS = (0, 1, 2)
 """The deviations' lag sums the moments match: variance, lag 1, lag 2."""
 
