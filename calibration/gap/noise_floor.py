@@ -9,16 +9,17 @@ stiction stop, a bias, a gravity sag: each a constant on the hold), so the measu
 wiggle about a low-order trend there is the measurement noise alone. `hold_noise_floor` takes
 the final model's residual (simulated minus measured, rad) on those frames: per hold segment
 (the command constant on that joint, the first `SETTLE_S` skipped, split at the logger's
-dropouts), the residual detrended by a quadratic in time (what is left of a transient the model
-tracks imperfectly is smooth), and the noise's variance and its AR(1) coefficient from the
-deviations' sums of squares and lag-1 products by the method of moments:
+dropouts), the residual detrended by a line and a settling tail (what is left of a transient
+the model tracks imperfectly is smooth), and the noise, white plus AR(1), from the deviations'
+lag-0, lag-1 and lag-2 sums by the method of moments:
 
-    E[d' d] = s^2 tr(P C(rho)),   E[d' A d] = s^2 tr(P A P C(rho)),
+    E[d' A_k d] = s_ar^2 tr(P A_k P C(rho)) + s_w^2 tr(P A_k P),   k = 0, 1, 2,
 
-P the projection off the quadratic, C(rho)_ij = rho^|i - j| and A the symmetric lag-1 matrix,
-summed over segments; rho solves the ratio (it rises monotonically with rho), then s^2 the
-first. Detrending a 60-frame segment of AR(1) noise with rho = 0.9 leaves ~70% of its variance;
-the moments correct for exactly that, so coloured noise is neither under- nor over-stated.
+P the projection off the trend and tail, C(rho)_ij = rho^|i - j|, A_k the symmetric lag-k
+matrix (A_0 = I), summed over segments: for each rho the lag-0 and lag-1 sums give the two
+variances, and rho is the one whose variances also match the lag-2 sum (white alone unless
+the lag-1 sum says otherwise). Detrending a 60-frame segment of AR(1) noise with rho = 0.9
+removes much of its variance; the moments correct for exactly that.
 """
 
 from __future__ import annotations
@@ -37,16 +38,15 @@ MIN_FRAMES = 120
 TREND_ORDER = 1
 """The trend removed from each segment: a polynomial in time of this order."""
 EXCESS_LIMIT = 1.10
-"""The residual RMS over the hold floor above which (with a significant structure test) the
-model misses something: 10% above the noise is a misfit of 46% of the noise's own RMS. Measured
+"""The residual RMS over the hold floor above which (with the structure test's p below
+`EXCESS_ALPHA`) the model misses something: 10% above the noise is a misfit of 46% of the
+noise's own RMS. Measured
 (seeds 0-1): in-library effects fitted and the controls 0.95-1.05 (coloured noise the widest);
 an asymmetric servo gain that a gravity load mimicked 1.16-1.18, unfitted 1.33-1.35."""
 TAIL_S = 0.12
 """The time constant (s) of the settling tail removed beside the trend: what is left of a
 transient the model tracks imperfectly decays at about the servo's rate (Kd / Kp ~80 ms) or
 slower (0.12 s: a position-dependent torque softens the servo)."""
-TAIL_RATE_HZ = 250.0
-"""The frame rate the tail's time constant is laid out at (the joint recordings' 250 Hz)."""
 RHO_MAX = 0.95
 """The largest AR(1) coefficient the moments consider. Beyond it a 60-frame hold holds under
 three correlation times and cannot tell coloured noise from a smooth misfit left on the hold:
@@ -90,12 +90,13 @@ def _runs(mask: np.ndarray) -> list[slice]:
 
 
 @lru_cache(maxsize=512)
-def _segment_matrices(length: int) -> tuple[np.ndarray, ...]:
+def _segment_matrices(length: int, rate_hz: float) -> tuple[np.ndarray, ...]:
     """(P, P A_1 P, P A_2 P) for a segment of `length` frames: P projects off the polynomial
-    trend, A_k is the symmetric lag-k matrix (d' A_k d = sum_t d_t d_{t+k})."""
+    trend and a settling tail exp(-t / TAIL_S) (t in s at `rate_hz`), A_k is the
+    symmetric lag-k matrix (d' A_k d = sum_t d_t d_{t+k})."""
     s = np.linspace(-1.0, 1.0, length)
-    t = np.arange(length) / TAIL_RATE_HZ
-    x = np.column_stack([np.vander(s, TREND_ORDER + 1), np.exp(-t / TAIL_S)])
+    tail = np.exp(-(np.arange(length) / rate_hz) / TAIL_S)
+    x = np.column_stack([np.vander(s, TREND_ORDER + 1), tail])
     p = np.eye(length) - x @ np.linalg.pinv(x)
     out = [p]
     for lag in LAGS[1:]:
@@ -107,24 +108,24 @@ def _segment_matrices(length: int) -> tuple[np.ndarray, ...]:
 
 
 @lru_cache(maxsize=512)
-def _diagonal_sums(length: int) -> np.ndarray:
+def _diagonal_sums(length: int, rate_hz: float) -> np.ndarray:
     """[len(LAGS), length]: per lag-k matrix M_k of `_segment_matrices`, the sums of its
     diagonals at offset d (both sides), so that tr(M_k C(rho)) = sum_d rho^d D[k, d]."""
     out = np.zeros((len(LAGS), length))
-    for k, m in enumerate(_segment_matrices(length)):
+    for k, m in enumerate(_segment_matrices(length, rate_hz)):
         out[k, 0] = np.trace(m)
         for d in range(1, length):
             out[k, d] = 2.0 * np.trace(m, offset=d)
     return out
 
 
-def _expected(lengths: dict[int, int], rho: float) -> tuple[np.ndarray, np.ndarray]:
+def _expected(lengths: dict[int, int], rho: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Per lag k in `LAGS`: the sum over segments (lengths -> count) of tr(P A_k P C(rho)),
     the AR(1) part's expected lag-k sum per unit variance, and of tr(P A_k P), the white
     part's."""
     ar, white = np.zeros(len(LAGS)), np.zeros(len(LAGS))
     for length, count in lengths.items():
-        d = _diagonal_sums(length)
+        d = _diagonal_sums(length, rate_hz)
         ar += count * (d @ rho ** np.arange(length))
         white += count * d[:, 0]
     return ar, white
@@ -139,9 +140,9 @@ def _moments(deviations: list[np.ndarray]) -> tuple[np.ndarray, dict[int, int]]:
     return sums, lengths
 
 
-def _variances(sums: np.ndarray, lengths: dict[int, int], rho: float) -> np.ndarray:
+def _variances(sums: np.ndarray, lengths: dict[int, int], rho: float, rate_hz: float) -> np.ndarray:
     """(AR(1) variance, white variance) matching the lag-0 and lag-1 sums at `rho`, each >= 0."""
-    ar, white = _expected(lengths, rho)
+    ar, white = _expected(lengths, rho, rate_hz)
     m = np.array([[ar[0], white[0]], [ar[1], white[1]]])
     v = np.linalg.lstsq(m, sums[:2], rcond=1e-9)[0]  # rho -> 0: the two parts coincide
     if v.min() < 0:  # one part alone: the one that fits lag 0 and lag 1 best
@@ -150,13 +151,13 @@ def _variances(sums: np.ndarray, lengths: dict[int, int], rho: float) -> np.ndar
     return v
 
 
-def _solve(sums: np.ndarray, lengths: dict[int, int]) -> tuple[float, np.ndarray]:
+def _solve(sums: np.ndarray, lengths: dict[int, int], rate_hz: float) -> tuple[float, np.ndarray]:
     """rho in [0.02, RHO_MAX] (grid, then golden refinement) whose variances also match the lag-2
     sum; returns (rho, (AR(1) variance, white variance))."""
 
     def miss(rho: float) -> float:
-        v = _variances(sums, lengths, rho)
-        ar, white = _expected(lengths, rho)
+        v = _variances(sums, lengths, rho, rate_hz)
+        ar, white = _expected(lengths, rho, rate_hz)
         return abs(float(v @ [ar[2], white[2]]) - sums[2])
 
     grid = np.linspace(0.02, RHO_MAX, 40)
@@ -167,11 +168,11 @@ def _solve(sums: np.ndarray, lengths: dict[int, int]) -> tuple[float, np.ndarray
         a, b = hi - g * (hi - lo), lo + g * (hi - lo)
         lo, hi = (lo, b) if miss(a) < miss(b) else (a, hi)
     rho = 0.5 * (lo + hi)
-    return rho, _variances(sums, lengths, rho)
+    return rho, _variances(sums, lengths, rho, rate_hz)
 
 
-def _detrend(r: np.ndarray) -> np.ndarray:
-    return _segment_matrices(len(r))[0] @ r
+def _detrend(r: np.ndarray, rate_hz: float) -> np.ndarray:
+    return _segment_matrices(len(r), rate_hz)[0] @ r
 
 
 def hold_noise_floor(
@@ -191,13 +192,13 @@ def hold_noise_floor(
     per_joint: list[list[np.ndarray]] = [[] for _ in range(joints)]
     for r, cmd, obs in zip(residuals, commands, observed, strict=True):
         for j, segs in enumerate(hold_segments(cmd, obs, rate_hz)):
-            per_joint[j] += [_detrend(r[s, j]) for s in segs]
+            per_joint[j] += [_detrend(r[s, j], rate_hz) for s in segs]
     pooled = [d for devs in per_joint for d in devs]
     frames = sum(len(d) for d in pooled)
     if frames < MIN_FRAMES:
         return None
     sums, lengths = _moments(pooled)
-    white_part = _expected(lengths, 0.0)[1]
+    white_part = _expected(lengths, 0.0, rate_hz)[1]
     # white unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
     # correlation over these frames): with little colour the AR(1) part is unidentified and
     # its rho wanders to the bound, where the detrending removes most of it and the moments
@@ -205,7 +206,7 @@ def hold_noise_floor(
     if sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames):
         rho, var_ar, var_white = 0.0, 0.0, sums[0] / white_part[0]
     else:
-        rho, (var_ar, var_white) = _solve(sums, lengths)
+        rho, (var_ar, var_white) = _solve(sums, lengths, rate_hz)
     floor = math.sqrt(var_ar + var_white)
     joint_floor = []
     for devs in per_joint:
@@ -214,9 +215,10 @@ def hold_noise_floor(
             continue
         j_sums, j_lengths = _moments(devs)
         if rho == 0.0:
-            joint_floor.append(math.sqrt(j_sums[0] / _expected(j_lengths, 0.0)[1][0]))
+            joint_floor.append(math.sqrt(j_sums[0] / _expected(j_lengths, 0.0, rate_hz)[1][0]))
         else:
-            joint_floor.append(math.sqrt(float(np.sum(_variances(j_sums, j_lengths, rho)))))
+            var = _variances(j_sums, j_lengths, rho, rate_hz)
+            joint_floor.append(math.sqrt(float(np.sum(var))))
     return {
         "noise_floor_rad": floor,
         "per_joint_rad": joint_floor,
