@@ -24,7 +24,8 @@ Instead (all residuals whitened by the sigmas of `estimation.factors`):
                   where the pad had no fit: the factor is then off)
     unit_axis     (u . u - 1) / s_unit
     axis_motion   (u_t - u^_t) / s_um,  tip_motion (t_t - t^_t) / s_tm,
-                  x^_t = x_t-1 + beta m_t (x_t-1 - x_t-2): a constant-velocity motion model
+                  x^_t = x_t-1 + beta m_t (x_t-1 - x_t-2): a damped-velocity motion model
+                  (beta 0.5)
     axis_prior    first step only: (u - u_prior) / s_prior, weak, and the motion factors
                   are off on that step (and the velocity on the second): the first estimate
                   comes from the contacts, and a prior that is off by the grasp's real tilt
@@ -53,12 +54,21 @@ The motion model (`axis_motion`, `tip_motion`). The zero-motion prior u_t - u_t-
 step back by the pen's motion, and the policy moves the pen ~0.6 deg and ~0.65 mm per step:
 the estimate then trails the truth by ~14 steps, and a robust loss over the prior and the
 measurements together rejects the measurements once it trails. Predicting x_t from the last
-two estimates instead (beta m_t, m_t = 0 on an episode's first two steps) is unbiased for
-motion at constant velocity; on the truth of the same trajectories its one-step prediction
-error is 0.12 deg / 0.14 mm (median; zero motion: 0.59 deg / 0.65 mm). The fingertip kinematics
-predict the motion worse on this simulator (the pen rolls and slips on the soft pads: carrying
-the contacts with the links' motion is off by 3 deg per step; the pad-centre triangle's rigid
-motion by 0.46 deg, barely better than zero motion). The motion factors take a squared loss:
+two estimates instead (beta m_t, m_t = 0 on an episode's first two steps) follows the motion
+without a lag. The velocity gain beta is 0.5, not 1 (constant velocity), for two reasons, both
+measured along the shipped policy's trajectories (the 16 Table I shapes and digits, 1,705
+pen-down steps): the policy's motion is jerky, so the velocity does not persist from one step
+to the next and half of it predicts the truth better (one-step prediction error on the true
+pose, median: 0.43 deg / 0.43 mm at beta 0.5, 0.48 / 0.47 at 1, 0.55 / 0.64 at 0); and the
+prediction is made from the estimates, whose own noise it carries with the gain (1 + beta)^2 +
+beta^2 in variance (5 at beta 1, 2.5 at 0.5). Replayed through the estimator on the recorded
+inputs of those episodes, beta 1 -> 0.5 took the 20-30 deg tilt bin from 0.79 deg / 1.10 mm
+(p95 2.81 / 3.21) to 0.61 / 0.83 (p95 1.79 / 2.15), and every other bin's p95 down too;
+tightening `axis_motion` instead made every bin worse (the prediction's noise then pulls the
+estimate). The fingertip kinematics predict the motion worse on this simulator (the pen rolls
+and slips on the soft pads: carrying the contacts with the links' motion is off by 3 deg per
+step; the pad-centre triangle's rigid motion by 0.46 deg, barely better than zero motion, on an
+earlier policy's trajectories). The motion factors take a squared loss:
 the outliers are in the taxels, not in the motion, so the estimate cannot fall behind and
 discard its measurements. A taxel spike is rejected before the features
 (`estimation.measurements.reject_spikes`: a taxel far above all its neighbours).
@@ -133,7 +143,7 @@ class GeometryStep:
     first: torch.Tensor
     u_prior: torch.Tensor
     moving: torch.Tensor
-    beta: float = 1.0
+    beta: float = 0.5
     b: torch.Tensor | None = None
 
     def binormals(self) -> torch.Tensor:

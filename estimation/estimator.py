@@ -42,9 +42,10 @@ class EstimatorConfig:
     taxel_threshold: float = 0.01  # N
     contact_threshold: float = 0.05  # N
     window: int = 1  # steps solved jointly (default formulation); the state before is held
-    motion_beta: float = 1.0
+    motion_beta: float = 0.5
     """The default formulation's motion model: x^_t = x_t-1 + beta (x_t-1 - x_t-2) (1:
-    constant velocity, 0: the zero-motion prior)."""
+    constant velocity, 0: the zero-motion prior; 0.5, damped, is what the policy's jerky
+    motion is best predicted by: see `estimation.default`)."""
     backend: str = "auto"
     """`torch` (the reference), `compiled` (`estimation.compiled`: the default formulation with
     a window of 1, float64, the same results to 1e-9, ~100x less overhead) or `auto` (compiled

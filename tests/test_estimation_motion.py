@@ -74,6 +74,16 @@ def test_fast_motion_is_tracked_without_lag():
     assert _lag(still["true"], still["est"]) >= 1
 
 
+def test_the_default_damped_motion_model_keeps_up_with_fast_motion():
+    beta = EstimatorConfig().motion_beta
+    assert 0.0 < beta < 1.0  # damped: between constant velocity and the zero-motion prior
+    slow, fast = _track(0.1, beta), _track(1.2, beta)
+    assert fast["axis"] < slow["axis"] + 0.3, (slow["axis"], fast["axis"])
+    assert fast["tip"] < slow["tip"] + 0.3, (slow["tip"], fast["tip"])
+    assert fast["axis"] < 1.0 and fast["tip"] < 1.0
+    assert _lag(fast["true"], fast["est"]) == 0
+
+
 def _footprint(rows: int = 8, cols: int = 16) -> torch.Tensor:
     """A smooth pad footprint [rows * cols] (N): a Gaussian bump of 0.2 N peak, 2 taxels wide
     across, 4 along, centred off the grid's middle."""
