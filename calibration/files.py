@@ -15,31 +15,15 @@ versa. Domain randomization centres on these values (its ranges are relative).
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
-import numpy as np
-
+from writing_rl.json_text import standard_json  # noqa: F401 (re-exported)
 from writing_rl.sim.params import (
     CALIBRATION_KIND,
     CALIBRATION_VERSION,
     params_from_dict,
 )
-
-
-def standard_json(value):
-    """`value` (dicts, lists, tuples, numbers) with every non-finite float as None, for
-    `json.dumps(..., allow_nan=False)`: Python's NaN and Infinity literals are not JSON. The
-    gap report, `inhand estimate --json`, the sim-demo summary and every JSON a command
-    prints write through it."""
-    if isinstance(value, dict):
-        return {k: standard_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [standard_json(v) for v in value]
-    if isinstance(value, float | np.floating) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _merge(a: dict, b: dict) -> dict:

@@ -3,6 +3,9 @@ glyph-by-glyph writer moves the hand along the line; training logs the writing p
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +13,7 @@ from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensordict.nn import TensorDictModule
 
+from writing_rl.json_text import dumps
 from writing_rl.learn.config import make_config
 from writing_rl.learn.evaluate import SHIPPED, load_policy
 from writing_rl.learn.train import Trainer
@@ -98,6 +102,11 @@ def test_after_a_dropped_pen_the_writer_stops_and_says_where(tmp_path):
     assert all(t.shape == (0, 2) for t in run["target"][1:])
     m = glyph_metrics(run)
     assert m["dropped_at_glyph"] == 0 and m["recognized_fraction"] == 0.0
+    # the glyphs never written have no figures: the evaluation's JSON holds null, not NaN
+    unwritten = m["glyphs"]["1:1"]
+    assert math.isnan(unwritten["x_err_mm"]), unwritten
+    strict = json.loads(dumps(m), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert strict["glyphs"]["1:1"]["x_err_mm"] is None
     plot_text(run, tmp_path / "w.png")  # the picture of a dropped pen still draws
     assert (tmp_path / "w.png").stat().st_size > 0
 

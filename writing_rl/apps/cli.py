@@ -44,9 +44,9 @@ def _at_least(option: str, value, least: float) -> None:
 def _json(obj, indent: int | None = None) -> str:
     """Standard JSON for what a command prints: a number that is not finite (a glyph not
     written, an empty bin) is null, never NaN, so any JSON reader can take the output."""
-    from calibration.files import standard_json
+    from writing_rl.json_text import dumps
 
-    return json.dumps(standard_json(obj), indent=indent, allow_nan=False)
+    return dumps(obj, indent=indent)
 
 
 def _sim_demo(args: argparse.Namespace) -> int:
@@ -128,7 +128,6 @@ def _strokes(args: argparse.Namespace) -> int:
 
 
 def _estimate(args: argparse.Namespace) -> int:
-    from calibration.files import standard_json
     from writing_rl.apps.estimate_eval import SCENARIOS, evaluate, plot
     from writing_rl.sim.params import load_params
 
@@ -142,7 +141,7 @@ def _estimate(args: argparse.Namespace) -> int:
         params, scenarios=scenarios, max_steps=args.steps, progress=not args.quiet
     )
     # standard JSON: an empty bin's statistics (NaN) are written as null
-    text = json.dumps(standard_json(report), indent=2, allow_nan=False)
+    text = _json(report, indent=2)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text)

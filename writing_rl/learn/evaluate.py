@@ -25,6 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from writing_rl.errors import InhandError
+from writing_rl.json_text import dumps
 from writing_rl.learn.networks import make_networks
 from writing_rl.learn.traces import new_trace, trace_step
 from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, write_text
@@ -312,7 +313,7 @@ def write_report(report: dict, runs: dict, prefix: str | Path) -> None:
     (shapes, digits, the text) and `prefix`_text.png (the text along its line)."""
     prefix = Path(prefix)
     prefix.parent.mkdir(parents=True, exist_ok=True)
-    prefix.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    prefix.with_suffix(".json").write_text(dumps(report, indent=2))
     prefix.with_suffix(".md").write_text(markdown(report))
     plot_runs(
         {k: v for k, v in runs.items() if k != "line"}, prefix.with_suffix(".png"), report=report
