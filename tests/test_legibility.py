@@ -53,6 +53,24 @@ def test_scale_and_offset_do_not_change_the_reading_but_noise_and_nothing_do():
     assert not legibility("3", dot, pts[:20], paths).recognized  # almost nothing drawn
 
 
+def test_in_a_line_a_glyph_must_also_stand_at_its_place_and_size():
+    pts, paths = _drawn("3")  # 15 mm tall
+    # its own place, with a tremor: recognized in a line as alone
+    rng = np.random.default_rng(1)
+    shaky = pts + rng.normal(0, 2e-4, pts.shape)
+    assert legibility("3", shaky, pts, paths, in_line=True).recognized
+    assert legibility("3", shaky, pts, paths, in_line=True).placed is True
+    # drawn over the neighbour's place (8 mm to the left) or half size: the shape is a "3",
+    # the line does not read it
+    for moved in (pts + [-0.008, 0.0], 0.4 * (pts - pts.mean(0)) + pts.mean(0)):
+        alone = legibility("3", moved, pts, paths)
+        assert alone.recognized and alone.placed is None
+        in_line = legibility("3", moved, pts, paths, in_line=True)
+        assert in_line.read_as == "3" and in_line.placed is False and not in_line.recognized
+    # 3 mm off (20% of the height) is still at its place
+    assert legibility("3", pts + [0.003, 0.0], pts, paths, in_line=True).recognized
+
+
 def test_rmse_share_is_the_rmse_over_the_glyph_height():
     pts, paths = _drawn("1")  # the "1" is 15 mm tall
     shifted = pts + [0.0003, 0.0004]  # 0.5 mm everywhere

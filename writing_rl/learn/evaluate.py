@@ -223,6 +223,13 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _recognized_cell(m: dict) -> str:
+    """yes / no, and why not where the shape was right but the glyph stood elsewhere."""
+    if m["recognized"]:
+        return "yes"
+    return "no (misplaced)" if m.get("placed") is False else "no"
+
+
 def legibility_markdown(report: dict) -> list[str]:
     """The digits' and the text's legibility: RMSE as a share of the glyph's height and the
     recognition check (read as, margin), per glyph."""
@@ -241,7 +248,7 @@ def legibility_markdown(report: dict) -> list[str]:
             continue
         lines.append(
             f"| {name} | {m['x_err_mm']:.2f} | {m['y_err_mm']:.2f} | {100 * m['rmse_share']:.1f}% "
-            f"| {'yes' if m['recognized'] else 'no'} | {m['read_as'] or '-'} | "
+            f"| {_recognized_cell(m)} | {m['read_as'] or '-'} | "
             f"{m['recognition_distance']:.3f} | {m['recognition_margin']:.2f} |"
         )
     digits = [m for m in report["digits"].values() if "rmse_share" in m]

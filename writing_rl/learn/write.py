@@ -158,7 +158,7 @@ def glyph_metrics(run: dict) -> dict:
         tip, tg = run["tip"][k][m], run["target"][k][m]
         errs.append(tip - tg)
         paths = [p + glyph.centre for p in glyph.stroke.paths]
-        leg = legibility(glyph.char, tip, tg, paths)
+        leg = legibility(glyph.char, tip, tg, paths, in_line=True)
         err = (tip - tg) * 1000
         per_glyph[f"{k}:{glyph.char}"] = {
             "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,
@@ -204,6 +204,8 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
         ax.plot(tip[:, 0], tip[:, 1], color="tab:blue", lw=1.5)
         g = metrics["glyphs"][f"{k}:{glyph.char}"]
         mark = "ok" if g["recognized"] else f"-> {g['read_as'] or '?'}"
+        if g.get("placed") is False and g["read_as"] == glyph.char:
+            mark = "misplaced"
         ax.annotate(
             f"{glyph.char} {mark}\n{100 * g['rmse_share']:.0f}%",
             ((glyph.centre[0]) * 1000, lo[1] + 0.2 * run["size_mm"]),

@@ -22,6 +22,12 @@ target paths (m, the same frame):
   invariance is what a reader allows: a "0" drawn half size is still a "0". An empty or
   nearly empty drawing (under 5% of the glyph's size across) is never recognized.
 
+In a line of text a reader also reads where a glyph stands: a well-formed "w" drawn over the
+"o" beside it is not read as the "w" of that word. So a glyph of text (`in_line`) is recognized
+only where it is also `placed`: the drawing's bounding-box centre within `MAX_OFFSET` (35% of
+the glyph's height) of its target's, and its size (the larger side) within `SIZE_RANGE` (0.5-2x)
+of the target's. A lone digit is judged by its shape alone, as above.
+
 This is a template matcher, not a person: it can be fooled by a drawing that is close to its
 own glyph in the chamfer sense and still looks odd, so the evaluation's PNG stays the judge.
 """
@@ -44,6 +50,11 @@ _RESAMPLE = 0.01  # candidate resampling step, as a share of its unit size
 _MIN_EXTENT = 0.05  # a drawing smaller than this share of the glyph's size is not a glyph
 MAX_DISTANCE = 0.08
 """The largest chamfer distance (share of the glyph's size) a recognized drawing may have."""
+MAX_OFFSET = 0.35
+"""In a line: the largest distance between the drawing's box centre and its target's (share of
+the glyph's height) for a recognized glyph of text."""
+SIZE_RANGE = (0.5, 2.0)
+"""In a line: the drawing's size over its target's, for a recognized glyph of text."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +68,7 @@ class Legibility:
     read_as: str  # the nearest candidate glyph
     margin: float  # nearest other candidate's distance / own distance (> 1: nearest)
     distance: float  # chamfer distance to its own glyph, share of the glyph's size
+    placed: bool | None = None  # in a line: at its place and size (None: not judged)
 
     def as_dict(self) -> dict:
         return {
@@ -66,6 +78,7 @@ class Legibility:
             "read_as": self.read_as,
             "recognition_margin": self.margin,
             "recognition_distance": self.distance,
+            "placed": self.placed,
         }
 
 
@@ -117,9 +130,11 @@ def legibility(
     target_now: np.ndarray,
     target_paths: list[np.ndarray],
     candidates: tuple[str, ...] | None = None,
+    in_line: bool = False,
 ) -> Legibility:
     """Legibility of one glyph: the drawn tip [K, 2] and the target of the same steps
-    [K, 2] (pen-down samples, m), and the glyph's target paths (m, same frame)."""
+    [K, 2] (pen-down samples, m), and the glyph's target paths (m, same frame). `in_line`: a
+    glyph of text, recognized only where it is also `placed` (the module docstring)."""
     if drawn.shape != target_now.shape:
         raise ParameterError(
             f"legibility of {glyph!r}: drawn {drawn.shape} and target {target_now.shape} differ"
@@ -141,12 +156,23 @@ def legibility(
     read_as, dist = read_glyph(drawn, candidates)
     own = dist[glyph]
     other = min(d for c, d in dist.items() if c != glyph)
+    placed = _placed(drawn, allpts, height) if in_line else None
     return Legibility(
         glyph,
         height * 1000,
         rmse / height,
-        read_as == glyph and own <= MAX_DISTANCE,
+        read_as == glyph and own <= MAX_DISTANCE and placed is not False,
         read_as if own <= MAX_DISTANCE or read_as != glyph else "",
         float(other / max(own, 1e-12)),
         own,
+        placed,
     )
+
+
+def _placed(drawn: np.ndarray, target: np.ndarray, height: float) -> bool:
+    """Is the drawing [K, 2] at its target's [L, 2] place and size (`MAX_OFFSET`,
+    `SIZE_RANGE`)? `height`: the glyph's height (m)."""
+    centre = lambda p: 0.5 * (p.min(axis=0) + p.max(axis=0))  # noqa: E731
+    offset = float(np.linalg.norm(centre(drawn) - centre(target)))
+    ratio = float(np.ptp(drawn, axis=0).max()) / max(float(np.ptp(target, axis=0).max()), 1e-12)
+    return offset <= MAX_OFFSET * height and SIZE_RANGE[0] <= ratio <= SIZE_RANGE[1]
