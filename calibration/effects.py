@@ -204,7 +204,8 @@ LIBRARY_DATA += [
         "detectors": ["hold_drift", "load_unload_map"],
         "confounds": ["taxel_hysteresis"],
         "experiment": "presses with long holds: creep drifts during a hold, hysteresis does not",
-        "description": "a share kappa of a load arrives with a 1 s first-order lag",
+        "description": "a share kappa of a load arrives with a first-order lag (its time constant "
+        "fitted with the share, `time_constant_s`)",
     },
     {
         "name": "taxel_gain_spread",

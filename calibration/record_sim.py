@@ -185,14 +185,20 @@ PATTERNS = ("even", "gap")
 
 
 def press_profile(
-    pattern: str, t: np.ndarray, max_force: float, presses: int, rows: int = 8, cols: int = 16
+    pattern: str,
+    t: np.ndarray,
+    max_force: float,
+    presses: int,
+    rows: int = 8,
+    cols: int = 16,
+    hold_s: float = 1.0,
 ) -> np.ndarray:
     """Platform forces [T, rows * cols] (N) at times t [T] (s).
 
     `even`: `presses` raised-cosine presses of every taxel to `max_force`. `gap` (the gap
     workflow's excitation): presses of rising amplitude (35% to 100% of `max_force`), each a
-    0.4 s ramp, a 1 s hold, a 0.4 s release and a 0.4 s rest; every other press loads a
-    2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones)."""
+    0.4 s ramp, a `hold_s` hold (1 s), a 0.4 s release and a 0.4 s rest; every other press
+    loads a 2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones)."""
     duration = max(float(t[-1]), 1e-9)
     k = rows * cols
     if pattern == "even":
@@ -202,11 +208,12 @@ def press_profile(
         raise CalibrationError(f"unknown press pattern {pattern!r}: expected one of {PATTERNS}")
     r, c = np.divmod(np.arange(k), cols)
     patch = ((r // 2 + c // 2) % 2 == 0).astype(float)
-    period = 2.2
+    released = hold_s + 0.8  # s into a press: ramp 0.4, hold, release 0.4
+    period = released + 0.4  # and a 0.4 s rest
     force = np.zeros((len(t), k))
     for i, amp in enumerate(np.linspace(0.35, 1.0, presses) * max_force):
         u = t - i * period
-        shape = np.clip(u / 0.4, 0, 1) * np.clip((1.8 - u) / 0.4, 0, 1)
+        shape = np.clip(u / 0.4, 0, 1) * np.clip((released - u) / 0.4, 0, 1)
         shape = np.where((u >= 0) & (u < period), shape, 0.0)
         force += amp * shape[:, None] * (patch if i % 2 else np.ones(k))
     return force
@@ -229,6 +236,8 @@ def record_tactile_press(
     ar1: float = 0.0,
     pattern: str = "even",
     sensor_seed: int = 0,
+    creep_time: float | None = None,
+    hold_s: float = 1.0,
 ) -> TactilePress:
     """Voltages [T, 128] of one fingertip under a known force profile (N per taxel,
     `press_profile`), through `calibration.taxel_model` with the curve in `params` (per-taxel
@@ -237,8 +246,9 @@ def record_tactile_press(
     plus voltage noise, white or AR(1)-coloured with coefficient `ar1`, and quantization;
     chosen taxels can be dead (always 0 V) or stuck (a constant voltage). The per-taxel curves
     and gains belong to the sensor (`sensor_seed`: the same in every recording of it); `seed`
-    draws the recording's noise."""
-    from calibration.taxel_model import TaxelModel, press_voltage
+    draws the recording's noise. `creep_time`: creep's time constant (s; default the
+    model's, `CREEP_TIME`); `hold_s`: the `gap` pattern's hold."""
+    from calibration.taxel_model import CREEP_TIME, TaxelModel, press_voltage
 
     rng = np.random.default_rng(seed)
     sensor = np.random.default_rng([sensor_seed, sum(map(ord, finger))])
@@ -249,14 +259,15 @@ def record_tactile_press(
     if finger not in FINGERS:
         raise CalibrationError(f"finger {finger!r}: expected one of {FINGERS}")
     t = np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
-    force = press_profile(pattern, t, max_force, presses, tp.rows, tp.cols)
+    force = press_profile(pattern, t, max_force, presses, tp.rows, tp.cols, hold_s)
     a = tp.curve_a * (1 + curve_spread * sensor.standard_normal(TAXELS))
     b = tp.curve_b * (1 + curve_spread * sensor.standard_normal(TAXELS))
     c = tp.curve_c * (1 + curve_spread * sensor.standard_normal(TAXELS))
     sigma = effects.pop("taxel_gain_spread", 0.0)
     gains = 1.0 + sigma * sensor.standard_normal(TAXELS) if sigma else None
     drift = effects.pop("taxel_drift", 0.0)
-    model = TaxelModel(a, b, c, effects, gains)
+    creep_time = CREEP_TIME if creep_time is None else float(creep_time)
+    model = TaxelModel(a, b, c, effects, gains, creep_time)
     clean = press_voltage(force, rate_hz, model, tp.rows, tp.cols, tp.v_max, drift)
     v = clean + noise_std * _noise(rng, clean.shape, ar1)
     v = np.where(clean > 0, np.clip(v, 0.0, tp.v_max), 0.0)
@@ -276,6 +287,7 @@ def record_tactile_press(
         "quantization": quantization,
         "ar1": ar1,
         "pattern": pattern,
+        **({"creep_time_s": creep_time} if "taxel_creep" in effects else {}),
         "effects": {
             **effects,
             **({"taxel_gain_spread": sigma} if sigma else {}),

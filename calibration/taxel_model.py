@@ -8,8 +8,9 @@ model applies a calibrated effect the same way):
 
     f  = g_k F                        per-taxel gains (taxel_gain_spread; 1 without it)
     f  = (1 - chi) f_k + chi mean_N(k) f    crosstalk between 4-neighbours (taxel_crosstalk)
-    f  = creep then play               taxel_creep (share kappa, time constant CREEP_TIME)
-                                       and taxel_hysteresis (half-width H, N)
+    f  = creep then play               taxel_creep (share kappa, time constant tau: the
+                                       model's `creep_time`, fitted with the share) and
+                                       taxel_hysteresis (half-width H, N)
     v  = curve_voltage(f; a, b, c)     the paper's curve, inverted
     v  = 0 where f <= c + delta        a wider dead zone (taxel_dead_zone)
     v  = min(v, v_sat)                 saturation (taxel_saturation; v_max without it)
@@ -22,21 +23,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from writing_rl.sim.tactile import CreepHysteresis, crosstalk_mix, curve_voltage, neighbour_matrix
+from writing_rl.sim.tactile import (
+    creep_play_series,
+    crosstalk_mix,
+    curve_voltage,
+    neighbour_matrix,
+)
 
-CREEP_TIME = 1.0  # s: creep's time constant (the library fits its share, not its time)
+CREEP_TIME = 1.0  # s: creep's time constant where none was fitted (the simulator's default)
 
 
 @dataclass
 class TaxelModel:
-    """A shared curve (a N, b 1/V, c N), named taxel effects (library name -> value), and the
-    per-taxel gains [K] that `taxel_gain_spread` fits (None: all 1)."""
+    """A shared curve (a N, b 1/V, c N), named taxel effects (library name -> value), the
+    per-taxel gains [K] that `taxel_gain_spread` fits (None: all 1) and creep's time constant
+    (s; acts only with `taxel_creep`)."""
 
     a: float
     b: float
     c: float
     effects: dict[str, float] = field(default_factory=dict)
     gains: np.ndarray | None = None
+    creep_time: float = CREEP_TIME
 
 
 def press_voltage(
@@ -54,11 +62,13 @@ def press_voltage(
     chi = e.get("taxel_crosstalk", 0.0)
     if chi:
         f = crosstalk_mix(f, chi, _neighbours(rows, cols))
-    dyn = CreepHysteresis(
-        e.get("taxel_creep", 0.0), CREEP_TIME, e.get("taxel_hysteresis", 0.0), 1.0 / rate_hz
+    f = creep_play_series(
+        f,
+        e.get("taxel_creep", 0.0),
+        model.creep_time,
+        e.get("taxel_hysteresis", 0.0),
+        1.0 / rate_hz,
     )
-    if dyn.active:
-        f = np.stack([dyn(f[k : k + 1], shape=(1, f.shape[1]))[0] for k in range(len(f))])
     v = curve_voltage(f, model.a, model.b, model.c)
     delta = e.get("taxel_dead_zone", 0.0)
     if delta:

@@ -307,6 +307,32 @@ def test_a_hidden_taxel_effect_is_named_and_the_simulator_loads_it(tmp_path):
     assert "| taxels | taxel_crosstalk | accepted |" in (tmp_path / "gap" / "report.md").read_text()
 
 
+def test_creep_is_named_with_its_own_time_constant_and_the_simulator_loads_it(tmp_path):
+    # a creep 3x slower than the simulator's default (1 s), seen through 5 s holds: before,
+    # the library fixed the time constant at 1 s and fitted the share alone
+    case = scenarios()["taxel_creep_time_3s"]
+    assert case["creep_time"] == 3.0 and case["hold_s"] == 5.0
+    report = run_case(case["effects"], 0.0, 0, "taxels", creep_time=3.0, hold_s=5.0)
+    assert [e["name"] for e in report["effects"]] == ["taxel_creep"]
+    (kappa,) = report["effects"][0]["params"].values()
+    assert kappa["value"] == pytest.approx(0.2, rel=0.05)
+    tau = report["effects"][0]["time_constant_s"]
+    assert tau["value"] == pytest.approx(3.0, rel=0.05)
+    assert tau["searched_s"] == [0.1, 15.0] and not tau["at_range_end"]  # 3 x the 5 s holds
+    assert tau["ci95"][0] < tau["value"] < tau["ci95"][1]
+    assert not report["unexplained"]["structure_remains"]
+    summary = _summary(report, 0)
+    assert summary["creep_time_s"]["value"] == tau["value"]
+    write_report(report, tmp_path / "gap", SimParams())
+    params = load_params(tmp_path / "gap" / "calibration.json")
+    assert params.tactile.creep == pytest.approx(0.2, rel=0.05)
+    assert params.tactile.creep_time == pytest.approx(3.0, rel=0.05)
+    assert (
+        "| taxels | taxel_creep | time constant | tau (s) |"
+        in (tmp_path / "gap" / "report.md").read_text()
+    )
+
+
 def test_a_taxel_control_names_nothing_and_a_drift_is_unexplained(tmp_path):
     control = _run_case({}, 0.9, seed=1, subsystem="taxels")  # coloured noise
     assert control["effects"] == []

@@ -9,8 +9,10 @@ from writing_rl.sim.params import TactileParams
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.simulator import HandSim
 from writing_rl.sim.tactile import (
+    CreepHysteresis,
     TactileSignalModel,
     contact_features,
+    creep_play_series,
     curve_force,
     curve_voltage,
     dead_taxel_mask,
@@ -169,3 +171,19 @@ def test_voltage_full_scale_must_be_below_the_pole(bad):
 
     with pytest.raises(ParameterError, match="v_max"):
         TactileParams(**bad)
+
+
+@pytest.mark.parametrize(
+    "creep, creep_time, hysteresis", [(0.2, 1.0, 0.04), (0.3, 8.0, 0.0), (0.0, 1.0, 0.05)]
+)
+def test_the_compiled_creep_and_play_equal_the_frame_by_frame_operator(
+    creep, creep_time, hysteresis
+):
+    # a random walk of loads on 7 taxels, with rests at zero: every branch of the play
+    rng = np.random.default_rng(3)
+    force = np.maximum(np.cumsum(rng.normal(0.0, 0.04, (400, 7)), axis=0), 0.0)
+    dyn = CreepHysteresis(creep, creep_time, hysteresis, 0.02)
+    frames = np.stack([dyn(force[k : k + 1], shape=(1, 7))[0] for k in range(len(force))])
+    series = creep_play_series(force, creep, creep_time, hysteresis, 0.02)
+    np.testing.assert_array_equal(series, frames)
+    assert np.abs(series - force).max() > 0.01  # the effects act: the test can tell

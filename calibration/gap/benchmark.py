@@ -91,6 +91,11 @@ then the validation trial (the held-out gate), then the untouched test trial (th
 a step then a sine, and a sine then a step."""
 TAXEL_RECORDINGS = 4
 """Press recordings per taxel seed: two fit, one validation, one test."""
+CREEP_TIMES = (1.0, 3.0, 8.0)
+"""s: the creep time-constant scenarios (`taxel_creep_time_<tau>s`: the strong share, 0.2)."""
+CREEP_HOLD_S = 5.0
+"""s: the holds of the creep time-constant scenarios' presses (the protocol's own: 1 s), long
+enough for the workflow to search time constants to 3 x 5 = 15 s."""
 PAIRS = {
     "delay_and_lag": {"command_delay": 0.03, "servo_lag": 0.04},
     "coulomb_and_backlash": {"coulomb_friction": 0.4, "backlash": 0.04},
@@ -113,6 +118,12 @@ def scenarios() -> dict[str, dict]:
     for sub, prefix in (("joints", ""), ("taxels", "taxel_")):
         out[f"{prefix}control_white"] = case({}, 0.0, sub)
         out[f"{prefix}control_coloured"] = case({}, 0.9, sub)
+    for tau in CREEP_TIMES:  # creep's time constant, fitted with its share
+        out[f"taxel_creep_time_{tau:g}s"] = {
+            **case({"taxel_creep": STRONG["taxel_creep"]}),
+            "creep_time": tau,
+            "hold_s": CREEP_HOLD_S,
+        }
     out["out_of_library"] = case({"command_gain": 0.8})
     out["taxel_out_of_library"] = case({"taxel_drift": 0.005})
     for name, value in OUTSIDE.items():  # simulated by another route (`gap.outside`)
@@ -128,14 +139,17 @@ def run_case(
     subsystem: str = "joints",
     gain_prior_sd: float = GAIN_PERTURBATION,
     outside: dict | None = None,
+    creep_time: float | None = None,
+    hold_s: float = 1.0,
 ) -> dict:
     """The report for one seed of a scenario; `_truth` holds the values the effects took
     (the gain spread's: the drawn gains' own spread). `gain_prior_sd`: what the joint workflow
     is told about the given gains (by default: the protocol's own perturbation). `outside`
     ({name: value}, joints): the recordings come from `calibration.gap.outside` instead, the
-    same protocol simulated by a stepped loop with an effect the library has no hook for."""
+    same protocol simulated by a stepped loop with an effect the library has no hook for.
+    `creep_time`, `hold_s` (taxels): creep's time constant and the presses' holds."""
     if subsystem == "taxels":
-        return run_taxel_case(effects, ar1, seed)
+        return run_taxel_case(effects, ar1, seed, creep_time, hold_s)
     rng = np.random.default_rng(seed)
     nominal = SimParams()
     scale = {g: 1 + rng.uniform(-GAIN_PERTURBATION, GAIN_PERTURBATION) for g in GROUP_NAMES}
@@ -164,10 +178,13 @@ def run_case(
     return report
 
 
-def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
+def run_taxel_case(
+    effects: dict, ar1: float, seed: int, creep_time: float | None = None, hold_s: float = 1.0
+) -> dict:
     """Taxels: the shared curve (a, b, c) perturbed by up to 10% (refitted by the workflow),
-    the scenario's effects on one sensor (sensor seed = seed), four 8.8 s press recordings at
-    50 Hz (four presses with holds, every other on a patch; 2 mV noise, 0.5 mV rounding)."""
+    the scenario's effects on one sensor (sensor seed = seed), four press recordings at 50 Hz
+    (four presses with `hold_s` holds, every other on a patch, 8.8 s with the protocol's 1 s
+    holds; 2 mV noise, 0.5 mV rounding); `creep_time`: creep's time constant (s)."""
     rng = np.random.default_rng(seed)
     nominal = SimParams()
     t = nominal.tactile
@@ -183,17 +200,21 @@ def run_taxel_case(effects: dict, ar1: float, seed: int) -> dict:
             seed=seed * 10 + i,
             pattern="gap",
             presses=4,
-            duration=8.8,
+            duration=4 * (hold_s + 1.2),
             rate_hz=50.0,
             curve_spread=0.0,
             effects=effects,
             ar1=ar1,
             sensor_seed=seed,
+            creep_time=creep_time,
+            hold_s=hold_s,
         )  # fmt: skip
         for i in range(TAXEL_RECORDINGS)
     ]
     report = run_gap(recs, nominal, max_effects=2, progress=False)
     report["_truth"] = dict(effects)
+    if creep_time is not None:
+        report["_truth"]["creep_time_s"] = creep_time
     if "taxel_gain_spread" in effects:
         report["_truth"]["taxel_gain_spread"] = float(np.std(recs[0].meta["gains"], ddof=1))
     return report
@@ -203,10 +224,13 @@ def _summary(rep: dict, seed: int) -> dict:
     """One seed's row of a scenario (small: it crosses process boundaries, and it is kept in
     the JSON so that runs over different seeds can be merged): the effects named with their
     first parameter (value, unit, 95% interval), the truth, the medians over channels of the
-    test trial's shrink and of its RMSE after over the noise floor, and the unexplained flag."""
+    test trial's shrink and of its RMSE after over the noise floor, and the unexplained flag
+    (with creep named: `creep_time_s`, its fitted time constant)."""
+    tau = [e["time_constant_s"] for e in rep["effects"] if "time_constant_s" in e]
     return {
         "seed": seed,
         "named": {e["name"]: next(iter(e["params"].values())) for e in rep["effects"]},
+        **({"creep_time_s": tau[0]} if tau else {}),
         "truth": rep["_truth"],
         "shrink_median": float(np.median([g["shrink"] for g in rep["gap"].values()])),
         "after_over_floor_median": float(
@@ -225,7 +249,13 @@ def _summary(rep: dict, seed: int) -> dict:
 def _one(args: tuple) -> tuple:
     name, case, seed = args
     rep = run_case(
-        case["effects"], case["ar1"], seed, case["subsystem"], outside=case.get("outside")
+        case["effects"],
+        case["ar1"],
+        seed,
+        case["subsystem"],
+        outside=case.get("outside"),
+        creep_time=case.get("creep_time"),
+        hold_s=case.get("hold_s", 1.0),
     )
     return name, _summary(rep, seed)
 
@@ -244,10 +274,15 @@ def wilson95(successes: int, n: int) -> list[float]:
 
 def scenario_row(case: dict, rows: list[dict]) -> dict:
     """A scenario's line of the table from its per-seed rows (`_summary`)."""
-    det, fp, errs, cover, unexplained = [], [], [], [], []
+    det, fp, errs, cover, unexplained, tau_errs, tau_cover = [], [], [], [], [], [], []
     for r in rows:
         named = r["named"]
         in_lib = {k: v for k, v in r["truth"].items() if k in STRONG}
+        if "creep_time_s" in r["truth"] and "creep_time_s" in r:
+            true_tau, tau = r["truth"]["creep_time_s"], r["creep_time_s"]
+            tau_errs.append(abs(tau["value"] - true_tau) / true_tau)
+            lo, hi = tau["ci95"]
+            tau_cover.append((lo is None or lo <= true_tau) and (hi is None or true_tau <= hi))
         if in_lib:
             det.append(all(k in named for k in in_lib))
         fp.append(any(k not in in_lib for k in named))
@@ -270,6 +305,15 @@ def scenario_row(case: dict, rows: list[dict]) -> dict:
         "param_rel_err_median": float(np.median(errs)) if errs else None,
         "param_rel_err_max": float(np.max(errs)) if errs else None,
         "ci_coverage": float(np.mean(cover)) if cover else None,
+        **(
+            {
+                "creep_time_rel_err_median": float(np.median(tau_errs)),
+                "creep_time_rel_err_max": float(np.max(tau_errs)),
+                "creep_time_ci_coverage": float(np.mean(tau_cover)),
+            }
+            if tau_errs
+            else {}
+        ),
         "shrink_median": float(np.median([r["shrink_median"] for r in rows])),
         "after_over_noise_floor_median": float(
             np.median([r["after_over_floor_median"] for r in rows])
@@ -365,6 +409,10 @@ def markdown(result: dict) -> str:
             if r["param_rel_err_median"] is None
             else (f"{num(r['param_rel_err_median'])}, {num(r['param_rel_err_max'])}")
         )
+        if "creep_time_rel_err_median" in r:  # creep's time constant beside its share
+            err += (
+                f"; tau {num(r['creep_time_rel_err_median'])}, {num(r['creep_time_rel_err_max'])}"
+            )
         lines.append(
             f"| {name} | {r['seeds']} | {rate(r, 'detection_rate')} "
             f"| {rate(r, 'false_positive_rate')} | {err} | {num(r['ci_coverage'])} "

@@ -81,6 +81,18 @@ def _effect_lines(report: dict) -> list[str]:
             f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
             f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
         )
+        if "time_constant_s" in e:  # creep's time constant, fitted with its share
+            tc = e["time_constant_s"]
+            ci = [f"{v:.3g}" if v is not None else "open" for v in tc["ci95"]]
+            lines.append(
+                f"| {e['subsystem']} | {e['name']} | time constant"
+                + (
+                    " (at the searched range's end: the holds cannot show more)"
+                    if tc["at_range_end"]
+                    else ""
+                )  # fmt: skip
+                + f" | tau (s) | {tc['value']:.3g} | [{ci[0]}, {ci[1]}] | - | - |"
+            )
     return lines
 
 
@@ -178,6 +190,8 @@ def calibration_update(fitted: dict, withheld: set[str] = frozenset()) -> tuple[
     if "taxels" in fitted:
         t = dict(fitted["taxels"])
         curve = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}
+        if "creep_time_s" in t:  # creep's fitted time constant, beside its share
+            curve["creep_time"] = t.pop("creep_time_s")
         update = _merge_update(update, {"tactile": curve})
         update = _merge_update(update, params_update(t, library))
         details["taxel_effects"] = t

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from calibration.recordings import TactilePress
-from calibration.taxel_model import TaxelModel, press_voltage
+from calibration.taxel_model import CREEP_TIME, TaxelModel, press_voltage
 from writing_rl.sim.params import SimParams
 
 GAIN_BOUNDS = (0.5, 2.0)
@@ -32,14 +32,21 @@ class PressData:
         self.recs = recs
         self.use = use
         self.loaded = [r.force[:, use] > 0 for r in recs]
+        # the rows' flat indices into each recording's [T, taxels] array, and their voltages
+        columns = np.flatnonzero(use)
+        self._flat = []
+        for r, m in zip(recs, self.loaded, strict=True):
+            t, k = np.nonzero(m)
+            self._flat.append(t * r.voltage.shape[1] + columns[k])
+        self._measured = np.concatenate(
+            [r.voltage.ravel()[i] for r, i in zip(recs, self._flat, strict=True)]
+        )
 
     def residual(self, voltages: list[np.ndarray]) -> np.ndarray:
-        return np.concatenate(
-            [
-                (v[:, self.use] - r.voltage[:, self.use])[m]
-                for r, v, m in zip(self.recs, voltages, self.loaded, strict=True)
-            ]  # fmt: skip
-        )
+        """Simulated minus measured voltage (V) on the loaded samples of the usable taxels, the
+        rows in `taxel_of_rows`' order (time-major per recording)."""
+        simulated = [np.ravel(v)[i] for v, i in zip(voltages, self._flat, strict=True)]
+        return np.concatenate(simulated) - self._measured
 
     def taxel_of_rows(self) -> np.ndarray:
         """The usable-taxel index (0..K-1) of every residual row."""
@@ -88,6 +95,7 @@ class TaxelFit:
             self.hi = np.concatenate([self.hi, np.full(self.k, lg[1])])
         self.v_max = t.v_max
         self.rows_taxel = data.taxel_of_rows()
+        self.creep_time = CREEP_TIME  # s: held in the LM; `fit_creep_time` profiles it
 
     def model(self, x: np.ndarray) -> TaxelModel:
         x = np.clip(x, self.lo, self.hi)
@@ -97,7 +105,9 @@ class TaxelFit:
         if self.gains:
             gains = np.ones(len(self.data.use))
             gains[self.data.use] = np.exp(x[3 + g :])
-        return TaxelModel(math.exp(x[0]), math.exp(x[1]), float(x[2]), effects, gains)
+        return TaxelModel(
+            math.exp(x[0]), math.exp(x[1]), float(x[2]), effects, gains, self.creep_time
+        )
 
     def simulate(self, x: np.ndarray, recs: list[TactilePress] | None = None) -> list[np.ndarray]:
         m, t = self.model(x), self.params.tactile

@@ -53,6 +53,7 @@ from calibration.gap.taxel_refit import (
     value_and_interval,
 )
 from calibration.recordings import TactilePress
+from calibration.taxel_model import CREEP_TIME
 from writing_rl.sim.params import SimParams
 
 
@@ -70,11 +71,15 @@ class TaxelTrials:
         self.extra = self.all[len(self.fit) :]
         self.params, self.library = params, library
         self.n = 0
+        self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`_fit_creep_time`)
 
     def fitter(self, free: list[str]) -> TaxelFit:
         """A fit of the curve with the effects `free` on the fit recordings (per-taxel gains
-        where the gain spread is among them)."""
-        return TaxelFit(self.fit_data, self.params, free, self.library, "taxel_gain_spread" in free)
+        where the gain spread is among them), creep at `creep_time` (the default until
+        `_fit_creep_time` fitted one)."""
+        f = TaxelFit(self.fit_data, self.params, free, self.library, "taxel_gain_spread" in free)
+        f.creep_time = self.creep_time
+        return f
 
     def simulate_all(self, f: TaxelFit, x: np.ndarray) -> list[np.ndarray]:
         """Voltages [T, taxels] for every recording (`all`), for parameters x of `f`."""
@@ -136,9 +141,118 @@ def run_tactile_gap(
     sel = Selection([], nominal, x_cur, info["sse"], 3, trials.held_rmse(nominal, x_cur))
     _forward_rounds(trials, sel, names, max_effects, progress)
     _backward_pass(trials, sel)
-    if len(sel.names) > 1:
+    creep_time = None
+    if "taxel_creep" in sel.names:  # its time constant again, with every effect accepted
+        creep_time, sel.x, sel.sse = profile_creep_time(trials, sel.fit, sel.x)
+    if len(sel.names) > 1 or creep_time is not None:
         sel.x = _refit_accepted(trials, sel)
+    if creep_time is not None:
+        entry = next(e for e in sel.accepted if e["name"] == "taxel_creep")
+        entry["time_constant_s"] = creep_time
     return _taxel_report(trials, sel, before_all, diag_before)
+
+
+CREEP_TIME_MIN = 0.1
+"""s: the shortest creep time constant tried (5 frames at 50 Hz)."""
+CREEP_TIME_HOLDS = 3.0
+"""The longest creep time constant tried is this many times the recordings' longest hold: a
+hold shows the lag's curvature up to about that; beyond it creep's share and time constant
+trade off (the drift over a hold is only their ratio), and the report says the time constant
+is at least the range's end."""
+CREEP_TIME_BANK = 9
+"""Time constants in the first, log-spaced pass over the range; a bounded search between the
+best one's neighbours refines it."""
+
+
+def longest_hold_s(recs: list[TactilePress]) -> float:
+    """The longest stretch (s) of any recording over which the platform force is constant on
+    every taxel and loads some."""
+    best = 0.0
+    for r in recs:
+        steady = np.all(np.abs(np.diff(r.force, axis=0)) < 1e-9, axis=1)
+        steady &= r.force[1:].max(axis=1) > 0
+        run = longest = 0
+        for s in steady:
+            run = run + 1 if s else 0
+            longest = max(longest, run)
+        best = max(best, longest / r.rate_hz)
+    return best
+
+
+def profile_creep_time(
+    trials: TaxelTrials, f: TaxelFit, x0: np.ndarray
+) -> tuple[dict, np.ndarray, float]:
+    """Creep's time constant for fit `f` (its effects include `taxel_creep`), profiled: the
+    model refitted (LM on every entry, from x0) at each of `CREEP_TIME_BANK` time constants
+    log-spaced from `CREEP_TIME_MIN` to `CREEP_TIME_HOLDS` x the fit recordings' longest hold,
+    then a bounded search between the best one's neighbours. `f` and `trials` keep the best
+    time constant; returns (the report entry, its parameters, their SSE). The 95% interval
+    is where the profile's SSE stays within chi2(1, 0.95) = 3.84 noise variances of its
+    minimum (the variance inflated by n / n_eff, as for the effects' own intervals); an end
+    the profile does not cross within the range is None."""
+    from scipy.optimize import minimize_scalar
+
+    hold = longest_hold_s(trials.fit)
+    top = max(CREEP_TIME_HOLDS * hold, 2.0 * CREEP_TIME_MIN)
+    profile: dict[float, tuple[float, np.ndarray]] = {}
+
+    def sse_at(tau: float) -> float:
+        if tau not in profile:
+            f.creep_time = tau
+            x, fi = f.fit(x0, iterations=10)
+            profile[tau] = (fi["sse"], x)
+        return profile[tau][0]
+
+    bank = np.geomspace(CREEP_TIME_MIN, top, CREEP_TIME_BANK)
+    sses = [sse_at(float(t)) for t in bank]
+    i = int(np.argmin(sses))
+    lo, hi = bank[max(i - 1, 0)], bank[min(i + 1, len(bank) - 1)]
+    minimize_scalar(lambda lt: sse_at(float(np.exp(lt))), bounds=(np.log(lo), np.log(hi)),
+                    method="bounded", options={"xatol": 0.01})  # fmt: skip
+    tau = min(profile, key=lambda t: profile[t][0])
+    sse, x = profile[tau]
+    f.creep_time = trials.creep_time = tau
+    n = max(trials.n, len(x) + 1)
+    limit = sse + 3.84 * sse / (n - len(x)) * (n / trials.model_n_eff(f, x))
+    taus = np.array(sorted(profile))
+    values = np.array([profile[t][0] for t in taus])
+    entry = {
+        "value": float(tau),
+        "ci95": _profile_interval(taus, values, tau, limit),
+        "unit": "s",
+        "searched_s": [float(bank[0]), float(bank[-1])],
+        "longest_hold_s": hold,
+        "at_range_end": bool(tau >= 0.99 * bank[-1] or tau <= 1.01 * bank[0]),
+    }
+    return entry, x, sse
+
+
+def _profile_interval(taus, values, tau, limit) -> list[float | None]:
+    """The 95% interval of the time constant from its profile (`values`, SSE at sorted
+    `taus`): a parabola in log time through the minimum and its two neighbours where the
+    minimum is inside (the bounded search puts them ~1% away: interpolating linearly to the
+    limit would understate the width), else the first crossings of `limit` either way."""
+    i = int(np.searchsorted(taus, tau))
+    if 0 < i < len(taus) - 1:
+        lt = np.log(taus[i - 1 : i + 2])
+        a = np.polyfit(lt - lt[1], values[i - 1 : i + 2], 2)[0]
+        if a > 0:
+            half = math.sqrt((limit - values[i]) / a)
+            return [float(tau * math.exp(-half)), float(tau * math.exp(half))]
+    return [_crossing(taus, values, tau, limit, -1), _crossing(taus, values, tau, limit, 1)]
+
+
+def _crossing(taus, values, tau, limit, side: int) -> float | None:
+    """Where the profile (`values` at sorted `taus`) first rises over `limit` going from `tau`
+    towards `side` (-1 shorter, +1 longer), interpolated in log time; None if it never does."""
+    order = np.nonzero(taus < tau)[0][::-1] if side < 0 else np.nonzero(taus > tau)[0]
+    prev_t, prev_v = tau, values[np.searchsorted(taus, tau)]
+    for j in order:
+        if values[j] > limit:
+            w = (limit - prev_v) / max(values[j] - prev_v, 1e-300)
+            return float(np.exp(np.log(prev_t) + w * (np.log(taus[j]) - np.log(prev_t))))
+        prev_t, prev_v = taus[j], values[j]
+    return None
 
 
 def _forward_rounds(
@@ -165,6 +279,7 @@ def _forward_rounds(
         sel.names = sel.names + [best["name"]]
         sel.fit, sel.x = best["fit"], best["x"]
         sel.sse, sel.k, sel.held = best["sse"], best["k"], best["held_rmse"]
+        trials.creep_time = sel.fit.creep_time  # creep's, where the accepted fit has it
     bar.close()
 
 
@@ -180,6 +295,10 @@ def _candidate(trials: TaxelTrials, sel: Selection, name: str) -> dict:
         for x0 in starts_for(f, sel.fit, sel.x, sel.names, name, library)
     ]
     x, fi = min(fits, key=lambda xf: xf[1]["sse"])
+    creep_time = None
+    if name == "taxel_creep":  # its time constant with its share, before it is judged
+        creep_time, x, _ = profile_creep_time(trials, f, x)
+        x, fi = f.fit(x, iterations=1)
     k = n_params(free)
     n_eff = trials.model_n_eff(f, x)
     d_bic = delta_bic(fi["sse"], k, sel.sse, sel.k, n_eff)
@@ -198,6 +317,7 @@ def _candidate(trials: TaxelTrials, sel: Selection, name: str) -> dict:
         "gates": candidate_gates(d_bic, value, half, null, h, sel.held, name in fi["at_bound"]),
         "k": k,
         "n_eff": n_eff,
+        "creep_time": creep_time,
     }
 
 
@@ -262,6 +382,8 @@ def _taxel_report(
     )
     model = sel.fit.model(sel.x)
     fitted = {"curve_a": model.a, "curve_b": model.b, "curve_c": model.c, **model.effects}
+    if "taxel_creep" in model.effects:
+        fitted["creep_time_s"] = model.creep_time
     if model.gains is not None:
         fitted["taxel_gain_spread"] = next(e["params"]["sigma"]["value"] for e in sel.accepted
                                            if e["name"] == "taxel_gain_spread")  # fmt: skip

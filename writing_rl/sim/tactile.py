@@ -26,6 +26,7 @@ active taxels' positions and its force the vector sum of their normal forces.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from writing_rl.sim.params import TactileParams
@@ -107,6 +108,41 @@ class CreepHysteresis:
         play = np.where(np.isnan(play), f, np.clip(play, f - self.hysteresis, f + self.hysteresis))
         self.play[ids] = play
         return play
+
+
+def creep_play_series(
+    force: np.ndarray, creep: float, creep_time: float, hysteresis: float, dt: float
+) -> np.ndarray:
+    """`CreepHysteresis` over a whole recording at once: forces [T, K] (N), one frame every
+    `dt` s, from a settled start; returns [T, K], equal to feeding the frames one by one to a
+    fresh `CreepHysteresis(creep, creep_time, hysteresis, dt)` (tested). Compiled: the gap
+    workflow simulates its press recordings with it thousands of times, and the frame-by-frame
+    operator costs ~30 us of Python per frame."""
+    f = np.ascontiguousarray(force, dtype=np.float64)
+    if f.ndim != 2:
+        raise ValueError(f"creep_play_series: force must be [T, K], got {f.shape}")
+    if not (creep > 0.0 or hysteresis > 0.0) or len(f) == 0:
+        return f.copy()
+    alpha = 1.0 - np.exp(-dt / creep_time)
+    return _creep_play(f, float(creep), float(alpha), float(hysteresis))
+
+
+@numba.njit(cache=True)
+def _creep_play(f: np.ndarray, creep: float, alpha: float, h: float) -> np.ndarray:
+    out = np.empty_like(f)
+    for k in range(f.shape[1]):
+        lagged, play = f[0, k], f[0, k]
+        for t in range(f.shape[0]):
+            x = f[t, k]
+            if t > 0:
+                lagged = lagged + alpha * (x - lagged)
+            y = (1.0 - creep) * x + creep * lagged
+            if t == 0:
+                play = y
+            else:
+                play = min(max(play, y - h), y + h)
+            out[t, k] = play
+    return out
 
 
 def dead_taxel_mask(params: TactileParams) -> np.ndarray:
