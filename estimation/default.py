@@ -65,13 +65,17 @@ beta^2 in variance (5 at beta 1, 2.5 at 0.5). Replayed through the estimator on 
 inputs of those episodes, beta 1 -> 0.5 took the 20-30 deg tilt bin from 0.79 deg / 1.10 mm
 (p95 2.81 / 3.21) to 0.61 / 0.83 (p95 1.79 / 2.15), and every other bin's p95 down too;
 tightening `axis_motion` instead made every bin worse (the prediction's noise then pulls the
-estimate). The fingertip kinematics predict the motion worse on this simulator (the pen rolls
-and slips on the soft pads: carrying the contacts with the links' motion is off by 3 deg per
-step; the pad-centre triangle's rigid motion by 0.46 deg, barely better than zero motion, on an
-earlier policy's trajectories). The motion factors take a squared loss:
-the outliers are in the taxels, not in the motion, so the estimate cannot fall behind and
-discard its measurements. A taxel spike is rejected before the features
-(`estimation.measurements.reject_spikes`: a taxel far above all its neighbours).
+estimate). With the damped model the normals carry more weight: `axis_normal`'s sigma is 0.015
+(was 0.03), which on the recorded inputs of the policy shipped next (a fine-tune that tilts
+more) took the 20-30 deg bin from 0.90 deg / 1.20 mm to 0.64 / 0.86 (p95 2.27 / 2.91 -> 2.13 /
+2.73) and on the first recording to 0.50 / 0.72; looser (0.02) was between the two. The
+fingertip kinematics predict the motion worse on this simulator (the pen rolls and slips on the
+soft pads: carrying the contacts with the links' motion is off by 3 deg per step; the pad-centre
+triangle's rigid motion by 0.46 deg, barely better than zero motion, on an earlier policy's
+trajectories). The motion factors take a squared loss: the outliers are in the taxels, not in
+the motion, so the estimate cannot fall behind and discard its measurements. A taxel spike is
+rejected before the features (`estimation.measurements.reject_spikes`: a taxel far above all
+its neighbours).
 
 The footprint axis (`footprint_axis`). A footprint on a cylinder is long along the pen and
 short around it, so the footprint model (`estimation.footprint`) returns, with each pad's

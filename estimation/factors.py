@@ -51,7 +51,7 @@ FACTORS = (
     FactorSpec(
         "axis_normal",
         "default",
-        0.03,
+        0.015,
         "1",
         "n_i . u: a fingertip's contact normal is perpendicular to the pen axis",
     ),

@@ -10,13 +10,20 @@ import pytest
 import torch
 
 from estimation import synthetic
+from estimation.default import DefaultSigmas
 from estimation.estimator import Estimator, EstimatorConfig
 from estimation.measurements import contact_measurement, reject_spikes
 
 D = torch.float64
 
 
-def _track(deg_per_step: float, beta: float, steps: int = 120, seed: int = 0) -> dict:
+def _track(
+    deg_per_step: float,
+    beta: float,
+    steps: int = 120,
+    seed: int = 0,
+    axis_motion: float | None = None,
+) -> dict:
     """The default estimator on a pen swinging along a known trajectory: the tilt follows
     25 deg * sin(phase), the phase advancing so that the tilt's peak rate is `deg_per_step`,
     the tip sliding with it (10 mm * sin). Contacts come from the pen's geometry
@@ -27,8 +34,9 @@ def _track(deg_per_step: float, beta: float, steps: int = 120, seed: int = 0) ->
     amp = math.radians(25.0)
     omega = math.radians(deg_per_step) / amp  # rad of phase per step
     b = 1
+    sigmas = DefaultSigmas() if axis_motion is None else DefaultSigmas(axis_motion=axis_motion)
     est = Estimator(EstimatorConfig(pen_radius=synthetic.RADIUS, contact_offset=0.0,
-                                    motion_beta=beta), b)  # fmt: skip
+                                    motion_beta=beta, sigmas_default=sigmas), b)  # fmt: skip
     est.reset(torch.arange(b), torch.tensor([[0.0, 0.0, 1.0]], dtype=D), torch.zeros(b, 3))
     err_axis, err_tip, tilt_true, tilt_est = [], [], [], []
     for k in range(steps):
@@ -69,8 +77,9 @@ def test_fast_motion_is_tracked_without_lag():
     assert fast["tip"] < slow["tip"] + 0.3, (slow["tip"], fast["tip"])
     assert fast["axis"] < 1.0 and fast["tip"] < 1.0
     assert _lag(fast["true"], fast["est"]) == 0
-    # the zero-motion prior (beta 0) on the same motion trails it: the test can tell
-    still = _track(1.2, 0.0)
+    # a zero-motion prior (beta 0) as tight as the smoothing the estimator had before the
+    # motion model (0.01) trails the same motion: the test can tell
+    still = _track(1.2, 0.0, axis_motion=0.01)
     assert _lag(still["true"], still["est"]) >= 1
 
 
