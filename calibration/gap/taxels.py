@@ -208,7 +208,7 @@ def profile_creep_time(
     i = int(np.argmin(sses))
     lo, hi = bank[max(i - 1, 0)], bank[min(i + 1, len(bank) - 1)]
     minimize_scalar(lambda lt: sse_at(float(np.exp(lt))), bounds=(np.log(lo), np.log(hi)),
-                    method="bounded", options={"xatol": 0.01})  # fmt: skip
+                    method="bounded", options={"xatol": 1e-4})  # fmt: skip
     tau = min(profile, key=lambda t: profile[t][0])
     sse, x = profile[tau]
     f.creep_time = trials.creep_time = tau
