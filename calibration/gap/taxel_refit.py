@@ -95,7 +95,7 @@ class TaxelFit:
             self.hi = np.concatenate([self.hi, np.full(self.k, lg[1])])
         self.v_max = t.v_max
         self.rows_taxel = data.taxel_of_rows()
-        self.creep_time = CREEP_TIME  # s: held in the LM; `fit_creep_time` profiles it
+        self.creep_time = CREEP_TIME  # s: held in the LM; `profile_creep_time` profiles it
 
     def model(self, x: np.ndarray) -> TaxelModel:
         x = np.clip(x, self.lo, self.hi)

@@ -71,12 +71,12 @@ class TaxelTrials:
         self.extra = self.all[len(self.fit) :]
         self.params, self.library = params, library
         self.n = 0
-        self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`_fit_creep_time`)
+        self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`profile_creep_time`)
 
     def fitter(self, free: list[str]) -> TaxelFit:
         """A fit of the curve with the effects `free` on the fit recordings (per-taxel gains
         where the gain spread is among them), creep at `creep_time` (the default until
-        `_fit_creep_time` fitted one)."""
+        `profile_creep_time` fitted one)."""
         f = TaxelFit(self.fit_data, self.params, free, self.library, "taxel_gain_spread" in free)
         f.creep_time = self.creep_time
         return f
@@ -230,7 +230,7 @@ def profile_creep_time(
 def _profile_interval(taus, values, tau, limit) -> list[float | None]:
     """The 95% interval of the time constant from its profile (`values`, SSE at sorted
     `taus`): a parabola in log time through the minimum and its two neighbours where the
-    minimum is inside (the bounded search puts them ~1% away: interpolating linearly to the
+    minimum is inside (the bounded search puts them close to it: interpolating linearly to the
     limit would understate the width), else the first crossings of `limit` either way."""
     i = int(np.searchsorted(taus, tau))
     if 0 < i < len(taus) - 1:
