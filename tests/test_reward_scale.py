@@ -54,3 +54,25 @@ def test_old_configs_keep_five_millimetres_and_bad_scales_are_refused():
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(ParameterError, match="reward_sigma_pos_mm"):
             make_config(reward_sigma_pos_mm=bad)
+
+
+def test_the_smoothness_weight_reaches_the_reward_and_old_configs_keep_theirs():
+    """`--reward-smooth`: the weighted r_smooth term is -weight x mean_j (a_j - a_prev_j)^2 of
+    the actions the task was given; configs from before the setting keep 0.05."""
+    cfg = make_config(strokes=("line",), randomize=0.0, pool_size=1, reward_smooth=0.5)
+    task = WritingTask(None, cfg.task(), 1, seed=0)
+    task.reset(strokes=np.zeros(1, np.int64))
+    rng = np.random.default_rng(0)
+    prev = np.zeros((1, 6))
+    for _ in range(5):
+        a = rng.uniform(-1, 1, (1, 6))
+        r = task.step(a)
+        want = -0.5 * np.mean((a - prev) ** 2)
+        assert float(r.terms["r_smooth"][0]) == pytest.approx(want, rel=1e-5)
+        prev = a
+    saved = {k: (list(v) if isinstance(v, tuple) else v) for k, v in make_config().__dict__.items()}
+    del saved["reward_smooth"]
+    assert config_from_dict(saved).task().reward.r_smooth == 0.05
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(ParameterError, match="reward_smooth"):
+            make_config(reward_smooth=bad)

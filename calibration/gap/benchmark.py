@@ -14,8 +14,18 @@ Scenarios, for both subsystems: each library effect alone, strong and weak; pair
 the confusable ones (delay with servo lag, Coulomb with backlash, hysteresis with creep, gain
 spread with crosstalk); no-effect controls with white and with coloured (AR(1), rho = 0.9)
 noise; an effect outside the library (a command gain of 0.8; a taxel voltage drift of
-5 mV/s), and two joint effects outside it simulated by another route (`OUTSIDE`: an
-asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`).
+5 mV/s), two joint effects outside it simulated by another route (`OUTSIDE`: an
+asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`) and two taxel
+effects outside it computed by another route (`OUTSIDE_TAXELS`: a rate term, a hysteresis
+with rounded corners; `calibration.gap.outside_taxels`).
+
+The blind protocol (`benchmark(blind=True)`, `inhand gap-benchmark --blind`) does not tell
+the workflow its recordings' make: per seed it draws the noise (`BLIND_NOISE`: 1-4 mrad at the
+joints, 1-4 mV at the taxels; white or AR(1) coloured, `BLIND_AR1`, but for the controls,
+which keep theirs) and the gains' perturbation (each group's Kp off by 5-20%, either way,
+`BLIND_GAIN_PERTURBATION`), and the workflow is given only what a user knows: the gains to a
+datasheet's tolerance (`USER_GAIN_PRIOR_SD`). The draws are in each seed's row
+(`measurement`).
 
 Per scenario: `detection_rate` (the hidden effect is named, accepted or ambiguous),
 `false_positive_rate` (any other effect named), `param_rel_err_median`, `ci_coverage` (the
@@ -32,6 +42,7 @@ from tqdm import tqdm
 from calibration.effects import load_library, subsystem_of
 from calibration.errors import CalibrationError
 from calibration.gap.outside import record_outside
+from calibration.gap.outside_taxels import record_outside_press
 from calibration.gap.workflow import run_gap
 from calibration.record_sim import record_joint_response, record_tactile_press
 from writing_rl.sim.params import SimParams
@@ -72,11 +83,26 @@ OUTSIDE = {"asymmetric_kp": 0.15, "position_torque": 0.3}
 """Effects outside the library, simulated by another route (`calibration.gap.outside`): Kp 15%
 stronger for positive errors (the issue's blind spot: once named `encoder_bias` as a clean
 fit), a position-dependent torque of 0.3 N m amplitude (~9 mrad at Kp 34)."""
+OUTSIDE_TAXELS = {"rate_term": 0.01, "smooth_hysteresis": 0.04}
+"""Taxel effects outside the library, computed by another route (`calibration.gap.outside_taxels`):
+a rate term of 10 mV per N/s (up to 15 mV on the presses' ramps, 7.5x the noise), and a
+hysteresis with rounded corners of the library's strong half-height (0.04 N), which the
+library's play operator mimics in part."""
 GAIN_PERTURBATION = 0.1
 """The truth's per-group Kp is the given one times U(1 - 0.1, 1 + 0.1); the workflow is told the
 gains are known to that (`run_gap`'s `gain_prior_sd`), as a user who measured them would be:
 with the default 25% a torque limit came back 9-12% off (median, 5 seeds), because in the
 overdamped servo only kd / kp and limit / kd are well identified and the prior sets the scale."""
+BLIND_NOISE = (0.001, 0.004)
+"""The blind protocol's noise sd, drawn uniformly per seed (rad at the joints, V at the taxels)."""
+BLIND_AR1 = (0.3, 0.8)
+"""Its noise colour: white for half the seeds, else AR(1) with a coefficient drawn in this range
+(the controls keep their own: white, and 0.9)."""
+BLIND_GAIN_PERTURBATION = (0.05, 0.2)
+"""Its per-group Kp error: a size drawn in this range and a sign, per group and seed."""
+USER_GAIN_PRIOR_SD = 0.2
+"""What the blind protocol tells the joint workflow about the given gains (`run_gap`'s
+`gain_prior_sd`): a datasheet's 20%, whatever the seed drew."""
 GROUP_NAMES = ("mcp", "pip", "spread")
 """The per-group gains' perturbation is drawn in this order (a seed's truth is fixed by it)."""
 JOINT_PROTOCOL = (
@@ -116,8 +142,8 @@ def scenarios() -> dict[str, dict]:
     out.update({f"{name}_weak": case({name: v}) for name, v in WEAK.items()})
     out.update({name: case(effects) for name, effects in PAIRS.items()})
     for sub, prefix in (("joints", ""), ("taxels", "taxel_")):
-        out[f"{prefix}control_white"] = case({}, 0.0, sub)
-        out[f"{prefix}control_coloured"] = case({}, 0.9, sub)
+        out[f"{prefix}control_white"] = {**case({}, 0.0, sub), "control": True}
+        out[f"{prefix}control_coloured"] = {**case({}, 0.9, sub), "control": True}
     for tau in CREEP_TIMES:  # creep's time constant, fitted with its share
         out[f"taxel_creep_time_{tau:g}s"] = {
             **case({"taxel_creep": STRONG["taxel_creep"]}),
@@ -129,6 +155,9 @@ def scenarios() -> dict[str, dict]:
     for name, value in OUTSIDE.items():  # simulated by another route (`gap.outside`)
         out[f"outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
                                   "subsystem": "joints"}  # fmt: skip
+    for name, value in OUTSIDE_TAXELS.items():  # computed by another route (`outside_taxels`)
+        out[f"taxel_outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
+                                        "subsystem": "taxels"}  # fmt: skip
     return out
 
 
@@ -141,18 +170,33 @@ def run_case(
     outside: dict | None = None,
     creep_time: float | None = None,
     hold_s: float = 1.0,
+    blind: bool = False,
+    control: bool = False,
 ) -> dict:
     """The report for one seed of a scenario; `_truth` holds the values the effects took
     (the gain spread's: the drawn gains' own spread). `gain_prior_sd`: what the joint workflow
     is told about the given gains (by default: the protocol's own perturbation). `outside`
     ({name: value}, joints): the recordings come from `calibration.gap.outside` instead, the
-    same protocol simulated by a stepped loop with an effect the library has no hook for.
-    `creep_time`, `hold_s` (taxels): creep's time constant and the presses' holds."""
+    same protocol simulated by a stepped loop with an effect the library has no hook for (taxels:
+    computed by `calibration.gap.outside_taxels`). `creep_time`, `hold_s` (taxels): creep's
+    time constant and the presses' holds. `blind`: the seed's noise and gain perturbation are
+    drawn (`blind_measurement`; `ar1` kept where `control`) and the workflow is told
+    `USER_GAIN_PRIOR_SD` instead of `gain_prior_sd`; `_measurement` holds the draws."""
+    drawn = blind_measurement(seed, ar1 if control else None) if blind else None
+    noise = drawn["noise"] if drawn else None
+    ar1 = drawn["ar1"] if drawn else ar1
     if subsystem == "taxels":
-        return run_taxel_case(effects, ar1, seed, creep_time, hold_s)
+        report = run_taxel_case(effects, ar1, seed, creep_time, hold_s, outside, noise)
+        if drawn:
+            report["_measurement"] = {k: drawn[k] for k in ("noise", "ar1")}
+        return report
     rng = np.random.default_rng(seed)
     nominal = SimParams()
-    scale = {g: 1 + rng.uniform(-GAIN_PERTURBATION, GAIN_PERTURBATION) for g in GROUP_NAMES}
+    if drawn:
+        scale, gain_prior_sd = drawn["gain_scale"], USER_GAIN_PRIOR_SD
+    else:
+        scale = {g: 1 + rng.uniform(-GAIN_PERTURBATION, GAIN_PERTURBATION) for g in GROUP_NAMES}
+    noise = 0.002 if noise is None else noise
     group = ["mcp", "pip", "spread", "mcp", "pip", "spread", "mcp", "pip"]
     kp = tuple(k * scale[g] for k, g in zip(nominal.hand.kp, group, strict=True))
     truth = nominal.replace(hand={"kp": kp})
@@ -163,28 +207,59 @@ def run_case(
     if outside:
         ((name, value),) = outside.items()
         recs = [
-            record_outside(truth, name, value, s, d, o, seed=seed * 10 + i, ar1=ar1)
+            record_outside(truth, name, value, s, d, o, seed * 10 + i, noise, ar1)
             for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
         ]
     else:
         recs = [
             record_joint_response(
-                truth, s, duration=d, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
-            )
+                truth, s, d, noise_std=noise, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
+            )  # fmt: skip
             for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
         ]
     report = run_gap(recs, nominal, 2, progress=False, gain_prior_sd=gain_prior_sd)
     report["_truth"] = {**effects, **(outside or {})}
+    if drawn:
+        report["_measurement"] = drawn
     return report
 
 
+def blind_measurement(seed: int, ar1: float | None = None) -> dict:
+    """The blind protocol's draws for a seed (their own random stream, so that the truth's other
+    draws stay those of the told protocol): `noise` (sd, rad or V), `ar1` (the given one if
+    not None), `gain_scale` (per group, Kp's factor) and `gain_error` (its size)."""
+    rng = np.random.default_rng([seed, 0xB1])
+    noise = float(rng.uniform(*BLIND_NOISE))
+    coloured = rng.random() < 0.5
+    drawn_ar1 = float(rng.uniform(*BLIND_AR1)) if coloured else 0.0
+    size = rng.uniform(*BLIND_GAIN_PERTURBATION, len(GROUP_NAMES))
+    sign = np.where(rng.random(len(GROUP_NAMES)) < 0.5, -1.0, 1.0)
+    return {
+        "noise": noise,
+        "ar1": drawn_ar1 if ar1 is None else float(ar1),
+        "gain_scale": {
+            g: float(1 + sg * sz) for g, sg, sz in zip(GROUP_NAMES, sign, size, strict=True)
+        },  # fmt: skip
+        "gain_error": float(np.max(size)),
+    }
+
+
 def run_taxel_case(
-    effects: dict, ar1: float, seed: int, creep_time: float | None = None, hold_s: float = 1.0
+    effects: dict,
+    ar1: float,
+    seed: int,
+    creep_time: float | None = None,
+    hold_s: float = 1.0,
+    outside: dict | None = None,
+    noise: float | None = None,
 ) -> dict:
     """Taxels: the shared curve (a, b, c) perturbed by up to 10% (refitted by the workflow),
     the scenario's effects on one sensor (sensor seed = seed), four press recordings at 50 Hz
     (four presses with `hold_s` holds, every other on a patch, 8.8 s with the protocol's 1 s
-    holds; 2 mV noise, 0.5 mV rounding); `creep_time`: creep's time constant (s)."""
+    holds; 2 mV noise, 0.5 mV rounding); `creep_time`: creep's time constant (s); `outside`
+    ({name: value}): the recordings come from `calibration.gap.outside_taxels` instead;
+    `noise`: the voltage noise's sd (V; None: the protocol's 2 mV)."""
+    noise = 0.002 if noise is None else noise
     rng = np.random.default_rng(seed)
     nominal = SimParams()
     t = nominal.tactile
@@ -194,6 +269,17 @@ def run_taxel_case(
             for k in ("curve_a", "curve_b", "curve_c")
         }  # fmt: skip
     )
+    if outside:
+        ((name, value),) = outside.items()
+        recs = [
+            record_outside_press(
+                truth, name, value, seed * 10 + i, hold_s=hold_s, noise_std=noise, ar1=ar1
+            )  # fmt: skip
+            for i in range(TAXEL_RECORDINGS)
+        ]
+        report = run_gap(recs, nominal, max_effects=2, progress=False)
+        report["_truth"] = dict(outside)
+        return report
     recs = [
         record_tactile_press(
             truth,
@@ -203,6 +289,7 @@ def run_taxel_case(
             duration=4 * (hold_s + 1.2),
             rate_hz=50.0,
             curve_spread=0.0,
+            noise_std=noise,
             effects=effects,
             ar1=ar1,
             sensor_seed=seed,
@@ -243,11 +330,12 @@ def _summary(rep: dict, seed: int) -> dict:
             )
         ),
         "unexplained": bool(rep["unexplained"]["structure_remains"]),
+        **({"measurement": rep["_measurement"]} if "_measurement" in rep else {}),
     }
 
 
 def _one(args: tuple) -> tuple:
-    name, case, seed = args
+    name, case, seed, blind = args
     rep = run_case(
         case["effects"],
         case["ar1"],
@@ -256,6 +344,8 @@ def _one(args: tuple) -> tuple:
         outside=case.get("outside"),
         creep_time=case.get("creep_time"),
         hold_s=case.get("hold_s", 1.0),
+        blind=blind,
+        control=case.get("control", False),
     )
     return name, _summary(rep, seed)
 
@@ -329,10 +419,12 @@ def benchmark(
     progress: bool = True,
     jobs: int = 1,
     first_seed: int = 0,
+    blind: bool = False,
 ) -> dict:
     """The protocol's table over `seeds` seeds (first_seed .. first_seed + seeds - 1) per
-    scenario, on `jobs` processes. Each scenario keeps its per-seed rows (`per_seed`), so
-    that runs over other seeds can be joined with `merge`."""
+    scenario, on `jobs` processes (`blind`: the blind protocol, see the module doc). Each
+    scenario keeps its per-seed rows (`per_seed`), so that runs over other seeds can be joined
+    with `merge`; `protocol` says which protocol made them."""
     cases = scenarios()
     names = names or list(cases)
     unknown = set(names) - set(cases)
@@ -341,7 +433,7 @@ def benchmark(
             f"unknown scenarios {sorted(unknown)}: expected some of {list(cases)}"
         )
     seed_list = list(range(first_seed, first_seed + seeds))
-    work = [(n, cases[n], seed) for n in names for seed in seed_list]
+    work = [(n, cases[n], seed, blind) for n in names for seed in seed_list]
     results: dict[str, list] = {n: [] for n in names}
     if jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -356,7 +448,7 @@ def benchmark(
             name, summary = _one(w)
             results[name].append(summary)
     table = {name: scenario_row(cases[name], results[name]) for name in names}
-    return {"scenarios": table, "seeds": seed_list}
+    return {"scenarios": table, "seeds": seed_list, "protocol": "blind" if blind else "told"}
 
 
 def merge(runs: list[dict]) -> dict:
@@ -365,6 +457,12 @@ def merge(runs: list[dict]) -> dict:
     is refused: it would count one recording set twice."""
     cases = scenarios()
     rows: dict[str, list] = {}
+    protocols = {run.get("protocol", "told") for run in runs}
+    if len(protocols) > 1:
+        raise CalibrationError(
+            "these runs mix the told and the blind protocol (`protocol`): their seeds' "
+            "recordings differ, so they do not join into one table"
+        )
     for i, run in enumerate(runs):
         for name, row in run.get("scenarios", {}).items():
             if name not in cases:
@@ -382,7 +480,7 @@ def merge(runs: list[dict]) -> dict:
             raise CalibrationError(f"scenario {name!r}: seeds {twice} are in more than one run")
     table = {name: scenario_row(cases[name], rs) for name, rs in rows.items()}
     all_seeds = sorted({r["seed"] for rs in rows.values() for r in rs})
-    return {"scenarios": table, "seeds": all_seeds}
+    return {"scenarios": table, "seeds": all_seeds, "protocol": protocols.pop() if runs else "told"}
 
 
 def markdown(result: dict) -> str:

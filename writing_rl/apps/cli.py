@@ -374,6 +374,7 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
                 progress=not args.quiet,
                 jobs=args.jobs,
                 first_seed=args.first_seed,
+                blind=args.blind,
             )
     except ValueError as e:
         raise InhandError(str(e)) from None
@@ -711,6 +712,12 @@ def _parser_gap_benchmark(sub) -> None:
     gapb.add_argument("--scenarios", nargs="+", default=None, help="(default: all)")
     gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
     gapb.add_argument("--quiet", action="store_true", help="no progress bar")
+    gapb.add_argument(
+        "--blind",
+        action="store_true",
+        help="draw each seed's noise (1-4 mrad or mV, white or coloured) and gain error "
+        "(5-20%%), and tell the workflow only a user's 20%% prior on the gains",
+    )
     gapb.add_argument("--json", action="store_true", help="one line of JSON")
     gapb.add_argument(
         "--merge",

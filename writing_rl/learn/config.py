@@ -60,6 +60,11 @@ class TrainConfig:
     """The tracking reward's scale (`RewardConfig.sigma_pos`, mm): r_pos = exp(-d / sigma),
     whose slope 1 / sigma is what pays for the last millimetres (5 mm: 0.23 per step between
     2 and 0.5 mm off; 2 mm: 0.41)."""
+    reward_smooth: float = 0.05
+    """The weight of the smoothness term (`RewardConfig.r_smooth`: -mean_j (a_j - a_prev_j)^2
+    per step). At 0.05 it costs the shipped writer about 0.01 per step against up to 1 for
+    tracking, and its actions change sign every other step (70% of steps on the digits, 42-45%
+    of their power above 5 Hz at the 50 Hz policy rate): the drawn lines' zig-zag."""
     lr: float = 3e-4
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -127,7 +132,9 @@ class TrainConfig:
             randomize=self.randomize,
             pool_size=self.pool_size,
             pose_source=self.pose_source,
-            reward=RewardConfig(sigma_pos=self.reward_sigma_pos_mm / 1000),
+            reward=RewardConfig(
+                sigma_pos=self.reward_sigma_pos_mm / 1000, r_smooth=self.reward_smooth
+            ),
         )
 
 
@@ -169,6 +176,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "picture_minutes",
             "critic_warmup_frames",
             "track_termination_mm",
+            "reward_smooth",
         )
     },
     "reward_sigma_pos_mm": ("> 0", _positive),

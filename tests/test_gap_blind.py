@@ -1,0 +1,67 @@
+"""The blind protocol of `inhand gap-benchmark --blind`: each seed draws its noise and gain
+error, the workflow is told only a user's prior, and it still finds the noise it was not told
+(the hold floor) and names the effect."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibration.errors import CalibrationError
+from calibration.gap.benchmark import (
+    BLIND_AR1,
+    BLIND_GAIN_PERTURBATION,
+    BLIND_NOISE,
+    STRONG,
+    USER_GAIN_PRIOR_SD,
+    blind_measurement,
+    merge,
+    run_case,
+)
+
+
+def test_each_seed_draws_its_noise_colour_and_gain_error_within_the_ranges():
+    draws = [blind_measurement(s) for s in range(40)]
+    assert draws[3] == blind_measurement(3)  # a seed's draws are fixed
+    noise = np.array([d["noise"] for d in draws])
+    assert np.all((BLIND_NOISE[0] <= noise) & (noise <= BLIND_NOISE[1])) and np.ptp(noise) > 0.002
+    ar1 = np.array([d["ar1"] for d in draws])
+    coloured = ar1 > 0
+    assert 10 <= coloured.sum() <= 30  # about half
+    assert np.all((BLIND_AR1[0] <= ar1[coloured]) & (ar1[coloured] <= BLIND_AR1[1]))
+    errors = np.array([[abs(v - 1) for v in d["gain_scale"].values()] for d in draws])
+    lo, hi = BLIND_GAIN_PERTURBATION
+    assert np.all((lo - 1e-12 <= errors) & (errors <= hi + 1e-12))
+    signs = np.sign([[v - 1 for v in d["gain_scale"].values()] for d in draws])
+    assert (signs > 0).any() and (signs < 0).any()
+    # a control keeps its own colour
+    assert blind_measurement(5, 0.9)["ar1"] == 0.9 and blind_measurement(5, 0.0)["ar1"] == 0.0
+
+
+def test_told_and_blind_runs_do_not_merge():
+    row = {"per_seed": [{"seed": 0, "named": {}, "truth": {}, "shrink_median": 1.0,
+                         "after_over_floor_median": 1.0, "unexplained": False}]}  # fmt: skip
+    told = {"scenarios": {"control_white": row}, "protocol": "told"}
+    blind = {"scenarios": {"control_white": row}, "protocol": "blind"}
+    with pytest.raises(CalibrationError, match="mix the told and the blind"):
+        merge([told, blind])
+
+
+def test_the_blind_workflow_finds_the_noise_it_was_not_told_and_names_the_effect():
+    seed = 2
+    drawn = blind_measurement(seed)
+    rep = run_case({"coulomb_friction": STRONG["coulomb_friction"]}, 0.0, seed, blind=True)
+    assert rep["_measurement"] == drawn
+    joints = rep["unexplained"]["subsystems"]["joints"]
+    assert rep["fitted"]["joints"]["gain_prior_sd"] == USER_GAIN_PRIOR_SD
+    floor = joints["noise_floor"]
+    if floor["source"] == "hold segments" and drawn["ar1"] == 0.0:
+        # white noise plus the 1 mrad rounding: what the hold segments show
+        want = math.sqrt(drawn["noise"] ** 2 + 0.001**2 / 12)
+        assert floor["noise_floor_rad"] == pytest.approx(want, rel=0.15)
+    named = {e["name"]: e for e in rep["effects"]}
+    assert "coulomb_friction" in named
+    value = next(iter(named["coulomb_friction"]["params"].values()))["value"]
+    assert value == pytest.approx(STRONG["coulomb_friction"], rel=0.1)
