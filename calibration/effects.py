@@ -245,7 +245,7 @@ LIBRARY_DATA += [
         "field": "tactile.deadband",
         "subsystem": "taxels",
         "hook": "force_deadband",
-        "param": {"name": "delta", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.2},
+        "param": {"name": "delta", "unit": "N", "null": 0.0, "lo": 0.0, "hi": 0.5},
         "detectors": ["low_force_residual"],
         "confounds": [],
         "experiment": "slow light presses near the threshold",

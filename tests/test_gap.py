@@ -448,6 +448,24 @@ def test_a_dead_zone_is_found_where_the_grid_start_below_it_scores_best():
     assert not report["unexplained"]["structure_remains"]
 
 
+def test_a_wide_dead_zone_is_not_absorbed_by_the_curve():
+    """The issue's case: a dead zone 0.26 N wider than the curve's own threshold (c = 0.02 N)
+    once came back as c refitted to 0.225 N and a dead zone of 0.056. With the curve held near
+    the given one (its prior) and each dead-zone value searched with the curve refitted, the
+    dead zone and the curve are both the truth's."""
+    report = _run_case({"taxel_dead_zone": 0.26}, 0.0, seed=0, subsystem="taxels")
+    assert [e["name"] for e in report["effects"]] == ["taxel_dead_zone"]
+    (delta,) = report["effects"][0]["params"].values()
+    assert delta["value"] == pytest.approx(0.26, rel=0.05)
+    rng = np.random.default_rng(0)  # the protocol's curve for seed 0 (`run_taxel_case`)
+    truth = {k: v * (1 + rng.uniform(-0.1, 0.1)) for k, v in (("curve_a", 0.5), ("curve_b",
+             0.25), ("curve_c", 0.02))}  # fmt: skip
+    fitted = report["fitted"]["taxels"]
+    for k, v in truth.items():
+        assert fitted[k] == pytest.approx(v, rel=0.1), k
+    assert not report["unexplained"]["structure_remains"]
+
+
 @pytest.mark.parametrize("name,seed", GOLDEN_CASES, ids=[f"{n}-{s}" for n, s in GOLDEN_CASES])
 def test_the_benchmark_report_is_byte_identical_to_the_golden_one(name, seed):
     # moving code must not change what it computes: per-seed row, report and traces, byte

@@ -22,6 +22,15 @@ from calibration.taxel_model import CREEP_TIME, TaxelModel, press_voltage
 from writing_rl.sim.params import SimParams
 
 GAIN_BOUNDS = (0.5, 2.0)
+CURVE_PRIOR_SD = 0.2
+"""The given curve (a, b, c) is trusted to about 20% (1 sd; log scale for a and b, relative
+for c): what a sensor's own calibration (`inhand calibrate tactile`) or its datasheet gives.
+Every fit carries it as pseudo-observations (`CurvePrior`) and stays within
+`CURVE_RANGE_SD` of it. Without it a dead zone 0.23 N wider than the curve's own (c = 0.05 N)
+was absorbed by the curve: c refitted to 0.225 N, a from 1.0 to 0.26, b 0.25 to 0.36, and a
+dead zone of 0.056 named."""
+CURVE_RANGE_SD = 3.0
+"""The refitted curve stays within 3 prior sd of the given one."""
 
 
 class PressData:
@@ -68,11 +77,40 @@ def usable_taxels(recs: list[TactilePress]) -> tuple[np.ndarray, list[str]]:
     return np.array([f == "ok" for f in flags]), flags
 
 
+class CurvePrior:
+    """The given curve as pseudo-observations of a fit's first three entries [log a, log b, c]:
+    rows w (log a - log a0) / sd, w (log b - log b0) / sd, w (c - c0) / (sd c0), w = the noise's
+    sd (V; the residual's units), so that they weigh as a Gaussian prior of sd `sd` would
+    against data of that noise."""
+
+    def __init__(self, x_given: np.ndarray, noise_v: float, sd: float = CURVE_PRIOR_SD):
+        self.x0 = np.asarray(x_given, dtype=float)
+        self.scale = np.array([sd, sd, sd * max(self.x0[2], 1e-6)])
+        self.w = float(noise_v) / self.scale  # [3], V per unit of each entry
+
+    def rows(self, x: np.ndarray) -> np.ndarray:
+        return self.w * (x[:3] - self.x0)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The entries' range: `CURVE_RANGE_SD` prior sd either side (c within [0, 1] N)."""
+        lo = self.x0 - CURVE_RANGE_SD * self.scale
+        hi = self.x0 + CURVE_RANGE_SD * self.scale
+        return np.array([lo[0], lo[1], max(lo[2], 0.0)]), np.array([hi[0], hi[1], min(hi[2], 1.0)])
+
+
 class TaxelFit:
     """Simulates press recordings for a parameter vector [log a, log b, c, effects..., (log
-    gains [K] when `gains`)] and fits it."""
+    gains [K] when `gains`)] and fits it (with the curve's `prior`, where given)."""
 
-    def __init__(self, data: PressData, params: SimParams, names: list[str], library, gains):
+    def __init__(
+        self,
+        data: PressData,
+        params: SimParams,
+        names: list[str],
+        library,
+        gains,
+        prior: CurvePrior | None = None,
+    ):
         self.data, self.params, self.names, self.library = data, params, names, library
         self.gains = gains
         self.k = int(data.use.sum())
@@ -93,6 +131,9 @@ class TaxelFit:
             lg = np.log(GAIN_BOUNDS)
             self.lo = np.concatenate([self.lo, np.full(self.k, lg[0])])
             self.hi = np.concatenate([self.hi, np.full(self.k, lg[1])])
+        self.prior = prior
+        if prior is not None:
+            self.lo[:3], self.hi[:3] = prior.bounds()
         self.v_max = t.v_max
         self.rows_taxel = data.taxel_of_rows()
         self.creep_time = CREEP_TIME  # s: held in the LM; `profile_creep_time` profiles it
@@ -116,11 +157,18 @@ class TaxelFit:
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         """The data residual (V); with per-taxel gains one more entry pins their mean log to 0
-        (the curve's a carries the common scale)."""
+        (the curve's a carries the common scale); with the curve's prior its three rows last."""
         r = self.data.residual(self.simulate(x))
         if self.gains:
             r = np.append(r, self._pin(len(r)) * np.mean(x[3 + len(self.names) :]))
+        if self.prior is not None:
+            r = np.append(r, self.prior.rows(np.clip(x, self.lo, self.hi)))
         return r
+
+    def data_sse(self, r: np.ndarray) -> float:
+        """The data rows' part of a `residual`'s sum of squares (V^2)."""
+        d = r[: len(self.rows_taxel)]
+        return float(d @ d)
 
     @staticmethod
     def _pin(n_rows: int) -> float:
@@ -162,6 +210,10 @@ class TaxelFit:
                 break
         jtj, _ = self._normal_equations(x, r)
         g = 3 + len(self.names)
+        objective = float(cost)
+        if self.prior is not None:  # the prior's rows leave the residual and its SSE
+            r = r[:-3]
+            cost = float(r @ r)
         at_bound = [
             n
             for i, n in enumerate(self.names)
@@ -169,7 +221,10 @@ class TaxelFit:
             and min(abs(x[3 + i] - self.lo[3 + i]), abs(x[3 + i] - self.hi[3 + i]))
             < 0.2 * self.steps[3 + i]
         ]
-        return x, {"residual": r, "jtj": jtj, "sse": float(cost), "at_bound": at_bound, "g": g}
+        # residual, sse: the data (and the gains' pin), not the curve's prior (the BIC and the
+        # intervals compare data); objective: what the fit minimized; jtj carries the prior
+        return x, {"residual": r, "jtj": jtj, "sse": float(cost), "objective": objective,
+                   "at_bound": at_bound, "g": g}  # fmt: skip
 
     def _normal_equations(
         self, x: np.ndarray, r: np.ndarray, only: list[int] | None = None
@@ -190,6 +245,10 @@ class TaxelFit:
         jtr = np.zeros(p)
         jtj[:g, :g] = jg.T @ jg
         jtr[:g] = jg.T @ rd
+        if self.prior is not None:  # the prior's rows, analytic: d row_i / d x_i = w_i
+            pr = r[len(r) - 3 :]
+            jtj[:3, :3] += np.diag(self.prior.w**2)
+            jtr[:3] += self.prior.w * pr
         if self.gains and (only is None or any(i >= g for i in only)):
             h = 1e-4
             xp = x.copy()
@@ -219,11 +278,21 @@ def fit_with_line_search(
         return x, fi
     lo, hi = f.lo[i], f.hi[i]
     width = width_share * (hi - lo)
+    # a dead zone trades off against the curve's c at a fixed threshold c + delta: what tells
+    # them apart is the voltage just above it (the jump delta leaves), so each value searched
+    # gets the curve refitted (a profile along the valley, not a step across it)
+    profiled = f.library[f.names[i - 3]].hook in STEP_HOOKS if i >= 3 else False
+    best = {"objective": math.inf, "x": x}
 
     def sse(v: float) -> float:
         xv = x.copy()
         xv[i] = v
-        return float(np.sum(f.residual(xv) ** 2))
+        if not profiled:
+            return float(np.sum(f.residual(xv) ** 2))
+        xv, fv = f.fit(xv, iterations=PROFILE_ITERATIONS, only=[0, 1, 2])
+        if fv["objective"] < best["objective"]:
+            best.update(objective=fv["objective"], x=xv)
+        return fv["objective"]
 
     res = minimize_scalar(
         sse,
@@ -231,11 +300,18 @@ def fit_with_line_search(
         method="bounded",
         options={"xatol": 1e-4 * (hi - lo)},
     )
-    if res.fun < fi["sse"]:
-        x = x.copy()
-        x[i] = res.x
+    if res.fun < fi["objective"]:
+        if profiled:
+            x = best["x"].copy()
+        else:
+            x = x.copy()
+            x[i] = res.x
         x, fi = f.fit(x)
     return x, fi
+
+
+PROFILE_ITERATIONS = 3
+"""LM iterations of the curve at each dead-zone value `fit_with_line_search` profiles."""
 
 
 THRESHOLD_STARTS = 3
@@ -264,14 +340,21 @@ def starts_for(
     # trade off against it: a dead zone against c, a saturation against a and b)
     threshold = library[name].hook in ("voltage_clip", "force_deadband")
     scored = []
-    for v in np.linspace(p.lo, p.hi, 13):
+    # a dead zone's grid is geometric (0.5% of its range up to all of it): a weak one (15 mN)
+    # and a wide one (0.26 N) each have a grid point within a fifth of their value
+    grid = (
+        np.geomspace(p.hi / 200, p.hi, 13)
+        if library[name].hook == "force_deadband"
+        else np.linspace(p.lo, p.hi, 13)
+    )
+    for v in grid:
         if abs(v - p.null) < 1e-12:
             continue
         x = x0.copy()
         x[g_cur] = v
         if threshold:
             x, fi = f.fit(x, iterations=2, only=[0, 1, 2])
-            sse = fi["sse"]
+            sse = fi["objective"]
         else:
             sse = float(np.sum(f.residual(x) ** 2))
         scored.append((sse, len(scored), x))
@@ -298,7 +381,8 @@ def value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
         gains = np.exp(x[g:])
         # the estimates' own variance about their mean (the common mode is the curve's a)
         c = cov[g:, g:]
-        centered = np.diag(c) - 2 * c.mean(axis=1) + c.mean()
+        with np.errstate(invalid="ignore"):  # inf - inf where the covariance is singular
+            centered = np.diag(c) - 2 * c.mean(axis=1) + c.mean()
         var_est = float(np.mean(np.clip(centered, 0, None) * gains**2))
         if not math.isfinite(var_est):  # a singular Jacobian: the gains' errors are unknown
             return math.sqrt(float(np.var(gains, ddof=1))), math.inf
@@ -308,7 +392,7 @@ def value_and_interval(f: TaxelFit, x, fi, name: str, n: int, n_eff: float):
         return sigma, half
     i = f.names.index(name)
     if f.library[name].hook in STEP_HOOKS:
-        return float(x[3 + i]), profile_half_width(f, x, 3 + i, fi["sse"], s2 * n / n_eff)
+        return float(x[3 + i]), profile_half_width(f, x, 3 + i, fi["objective"], s2 * n / n_eff)
     return float(x[3 + i]), 1.96 * math.sqrt(max(cov[3 + i, 3 + i], 0.0))
 
 
@@ -320,9 +404,10 @@ is meaningless; `profile_half_width` gives theirs."""
 
 def profile_half_width(f: TaxelFit, x: np.ndarray, i: int, sse0: float, s2_eff: float) -> float:
     """The 95% half-width of entry i from its profile, the others held: how far it can move
-    either way before the SSE rises by chi2(1, 0.95) = 3.84 noise variances (`s2_eff`: the
-    variance inflated by n / n_eff). Steps outward (growing) to the first value over the limit,
-    then bisects the crossing; the larger side is the half-width."""
+    either way before the objective (`sse0` at x: the SSE and the curve's prior rows) rises by
+    chi2(1, 0.95) = 3.84 noise variances (`s2_eff`: the variance inflated by n / n_eff).
+    Steps outward (growing) to the first value over the limit, then bisects the crossing; the
+    larger side is the half-width."""
     limit = sse0 + 3.84 * s2_eff
     span = f.hi[i] - f.lo[i]
 

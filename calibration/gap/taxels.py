@@ -45,6 +45,7 @@ from calibration.gap.selection import (
 )
 from calibration.gap.structure import COMMON_MODE_LIMIT, common_mode_ratio, independent_floor
 from calibration.gap.taxel_refit import (
+    CurvePrior,
     PressData,
     TaxelFit,
     fit_with_line_search,
@@ -72,12 +73,15 @@ class TaxelTrials:
         self.params, self.library = params, library
         self.n = 0
         self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`profile_creep_time`)
+        self.prior: CurvePrior | None = None
+        """The given curve's prior in every fit (set once the noise is known)."""
 
     def fitter(self, free: list[str]) -> TaxelFit:
         """A fit of the curve with the effects `free` on the fit recordings (per-taxel gains
         where the gain spread is among them), creep at `creep_time` (the default until
         `profile_creep_time` fitted one)."""
-        f = TaxelFit(self.fit_data, self.params, free, self.library, "taxel_gain_spread" in free)
+        f = TaxelFit(self.fit_data, self.params, free, self.library,
+                     "taxel_gain_spread" in free, self.prior)  # fmt: skip
         f.creep_time = self.creep_time
         return f
 
@@ -133,9 +137,12 @@ def run_tactile_gap(
     names = [n for n in library if library[n].subsystem == "taxels"]
     tp = params.tactile
     x_given = np.array([math.log(tp.curve_a), math.log(tp.curve_b), tp.curve_c])
-    nominal = trials.fitter([])
-    before_all = trials.simulate_all(nominal, x_given)
+    before_all = trials.simulate_all(trials.fitter([]), x_given)
     diag_before = taxel_diagnostics(PressData(trials.all, trials.use), before_all, params)
+    # every fit keeps the curve near the given one (`CURVE_PRIOR_SD`), weighed by the noise
+    # the taxels do not share (`independent_floor`): a wider dead zone cannot hide in c
+    trials.prior = CurvePrior(x_given, diag_before["noise_floor_V"])
+    nominal = trials.fitter([])
     x_cur, info = nominal.fit(x_given)
     trials.n = len(info["residual"])
     sel = Selection([], nominal, x_cur, info["sse"], 3, trials.held_rmse(nominal, x_cur))
