@@ -228,3 +228,23 @@ def hold_noise_floor(
         "segments": len(pooled),
         "source": "hold segments",
     }
+
+
+def taxel_hold_noise_floor(
+    residuals: list[np.ndarray], forces: list[np.ndarray], rate_hz: float
+) -> dict | None:
+    """The taxels' measurement noise (V) from the presses' holds, as `hold_noise_floor` finds
+    the joints': per taxel, the frames where its platform force has held for `SETTLE_S` and
+    loads it (an unloaded taxel reads 0 V and tells nothing of the noise), the residual
+    detrended on each hold (a curve or gain misfit is a constant there, a creep misfit a smooth
+    drift), white plus AR(1) by the moments. residuals and forces [T, K] per recording
+    (simulated minus measured, V; N). Returns `hold_noise_floor`'s keys with `noise_floor_V`
+    and `per_taxel_V` for the joints' `_rad` ones, or None where the presses hold too little."""
+    commands = [np.where(f > 0, f, np.nan) for f in forces]  # NaN never holds
+    observed = [np.arange(len(f)) > 0 for f in forces]
+    out = hold_noise_floor(residuals, commands, observed, rate_hz)
+    if out is None:
+        return None
+    out["noise_floor_V"] = out.pop("noise_floor_rad")
+    out["per_taxel_V"] = out.pop("per_joint_rad")
+    return out

@@ -144,10 +144,23 @@ def _unexplained_lines(report: dict) -> list[str]:
         si = "rad" if name == "joints" else "V"
         unit = "mrad" if si == "rad" else "mV"
         if "common_mode_ratio" in u:
+            floor = u.get("noise_floor", {})
             test = (
                 f"common-mode ratio {u['common_mode_ratio']:.2f}, "
                 f"{100 * u['residual_variance_share']:.0f}% of the residual variance unexplained"
             )
+            if "residual_over_floor" in floor:
+                test += (
+                    f"; noise floor {1e3 * u['noise_floor_V']:.3f} mV from the "
+                    f"{floor['source']}, the residual {floor['residual_over_floor']:.2f}x it"
+                    + (f" (above {floor['limit']:.2f}x: a misfit)" if floor.get("exceeded") else "")
+                )
+            if floor.get("shared_curve_fits") is False:
+                test += (
+                    f"; {100 * floor['taxels_above_share']:.0f}% of the taxels stand above "
+                    "1.5x it on their own: the shared curve does not fit them (per-taxel curves: "
+                    "`inhand calibrate tactile`)"
+                )
         else:
             st = u["structure_test"]
             floor = u.get("noise_floor", {})

@@ -32,6 +32,7 @@ import numpy as np
 
 from calibration.effects import Effect
 from calibration.gap.diagnostics import taxel_diagnostics
+from calibration.gap.noise_floor import taxel_hold_noise_floor
 from calibration.gap.selection import (
     BIC_GATE,
     backward_rejection,
@@ -43,7 +44,7 @@ from calibration.gap.selection import (
     split_trials,
     trial_counts,
 )
-from calibration.gap.structure import COMMON_MODE_LIMIT, common_mode_ratio, independent_floor
+from calibration.gap.structure import COMMON_MODE_LIMIT, common_mode_ratio
 from calibration.gap.taxel_refit import (
     CurvePrior,
     PressData,
@@ -140,8 +141,10 @@ def run_tactile_gap(
     before_all = trials.simulate_all(trials.fitter([]), x_given)
     diag_before = taxel_diagnostics(PressData(trials.all, trials.use), before_all, params)
     # every fit keeps the curve near the given one (`CURVE_PRIOR_SD`), weighed by the noise
-    # the taxels do not share (`independent_floor`): a wider dead zone cannot hide in c
-    trials.prior = CurvePrior(x_given, diag_before["noise_floor_V"])
+    # (the holds' floor under the given curve, `_noise_floor`): a wider dead zone cannot hide
+    # in c
+    noise = _noise_floor(trials, before_all, diag_before["noise_floor_V"])["noise_floor_V"]
+    trials.prior = CurvePrior(x_given, noise)
     nominal = trials.fitter([])
     x_cur, info = nominal.fit(x_given)
     trials.n = len(info["residual"])
@@ -387,6 +390,7 @@ def _taxel_report(
         [(v - r.voltage)[:, use] for r, v in zip(trials.all, after_all, strict=True)],
         all_data.loaded,
     )
+    floor = _noise_floor(trials, after_all, diag_after["noise_floor_V"])
     model = sel.fit.model(sel.x)
     fitted = {"curve_a": model.a, "curve_b": model.b, "curve_c": model.c, **model.effects}
     if "taxel_creep" in model.effects:
@@ -397,14 +401,18 @@ def _taxel_report(
     return {
         "effects": sel.accepted,
         "rejected": sel.rejected,
-        "gap": _test_gap(trials, before_test, after_test),
+        "gap": _test_gap(trials, before_test, after_test, floor["noise_floor_V"]),
         "unexplained": {
-            "structure_remains": bool(common > COMMON_MODE_LIMIT),
+            "structure_remains": bool(common > COMMON_MODE_LIMIT or floor["exceeded"]),
             "common_mode_ratio": common,
-            "test": "the taxels' mean residual against independent noise (1 = none in common)",
-            "residual_variance_share": max(0.0, 1.0 - 1.0 / max(common, 1e-12)),
+            "test": "the taxels' mean residual against independent noise (1 = none in common), "
+            "and the residual against the hold floor (per taxel too)",
+            "residual_variance_share": max(
+                0.0, 1.0 - 1.0 / max(common, 1e-12), 1.0 - 1.0 / floor["residual_over_floor"] ** 2
+            ),
             "rmse_V": diag_after["rmse_V"],
-            "noise_floor_V": diag_after["noise_floor_V"],
+            "noise_floor_V": floor["noise_floor_V"],
+            "noise_floor": floor,
             "lag1_autocorrelation": diag_after["lag1_autocorrelation"],
         },
         "diagnostics": {"before": diag_before, "after": diag_after},
@@ -420,15 +428,74 @@ def _taxel_report(
     }
 
 
-def _test_gap(trials: TaxelTrials, before: np.ndarray, after: np.ndarray) -> dict:
+TAXEL_EXCESS_LIMIT = 1.10
+"""The taxels' residual RMS over their hold floor above which the model misses something
+(`_noise_floor`). Measured on the protocol's presses (seed 0): the controls (white, AR(1) 0.9)
+and creep and the gain spread fitted 0.97-1.00; per-taxel curves 2-5% apart around the shared
+one 3.1-3.2, the residual-based floor then 1.00 (the issue's blind spot: 16 mV against 5 mV of
+noise called the floor)."""
+TAXEL_ABOVE_SHARE = 0.25
+"""The share of taxels whose own residual RMS exceeds `TAXEL_ABOVE_FACTOR` x the floor above
+which the report says the shared curve does not fit them (each taxel its own misfit: per-
+taxel curves, `inhand calibrate tactile`); with noise alone a taxel's RMS over ~100 loaded
+samples is within 1.15x of the floor."""
+TAXEL_ABOVE_FACTOR = 1.5
+
+
+def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: float) -> dict:
+    """The floor the taxels' residual is judged against: from the presses' holds
+    (`taxel_hold_noise_floor`: a curve or gain misfit is constant on a hold, so the wiggle
+    there is the noise alone), or, where they hold too little, the taxels' deviations from
+    their common mean (`independent_floor`, `independent_v`: it absorbs a misfit each taxel
+    has on its own). `exceeded`: the residual RMS over the hold floor above
+    `TAXEL_EXCESS_LIMIT`; `taxels_above_share`: the share of taxels whose own residual exceeds
+    `TAXEL_ABOVE_FACTOR` x the floor, and `shared_curve_fits` False where it passes
+    `TAXEL_ABOVE_SHARE`."""
+    use = trials.use
+    res = [(v - r.voltage)[:, use] for r, v in zip(trials.all, sims, strict=True)]
+    loaded = [r.force[:, use] > 0 for r in trials.all]
+    rmse = float(
+        np.sqrt(np.mean(np.concatenate([x[m] for x, m in zip(res, loaded, strict=True)]) ** 2))
+    )
+    hold = taxel_hold_noise_floor(res, [r.force[:, use] for r in trials.all], trials.all[0].rate_hz)
+    if hold is None:
+        return {
+            "noise_floor_V": independent_v,
+            "source": "the taxels' deviations from their common mean (absorbs a misfit each "
+            "taxel has on its own)",
+            "residual_rmse_V": rmse,
+            "residual_over_floor": rmse / max(independent_v, 1e-300),
+            "exceeded": False,
+        }
+    floor_v = hold["noise_floor_V"]
+    per = [
+        np.sqrt(
+            np.mean(np.concatenate([x[m[:, k], k] for x, m in zip(res, loaded, strict=True)]) ** 2)
+        )
+        for k in range(int(use.sum()))
+    ]
+    above = float(np.mean(np.array(per) > TAXEL_ABOVE_FACTOR * floor_v))
+    ratio = rmse / max(floor_v, 1e-300)
+    return {
+        **{k: v for k, v in hold.items() if k != "per_taxel_V"},
+        "independent_floor_V": independent_v,
+        "residual_rmse_V": rmse,
+        "residual_over_floor": ratio,
+        "limit": TAXEL_EXCESS_LIMIT,
+        "exceeded": bool(ratio > TAXEL_EXCESS_LIMIT),
+        "taxels_above_share": above,
+        "shared_curve_fits": bool(above <= TAXEL_ABOVE_SHARE),
+    }
+
+
+def _test_gap(trials: TaxelTrials, before: np.ndarray, after: np.ndarray, floor: float) -> dict:
     """The test trial's RMSE (V, loaded samples of the usable taxels) before and after, their
-    ratio and its noise floor (`independent_floor`), as one channel `<finger>:taxels`."""
+    ratio and the noise floor (`_noise_floor`'s), as one channel `<finger>:taxels`."""
     use, test = trials.use, trials.test[0]
     test_loaded = PressData(trials.test, use).loaded
     m = test_loaded[0]
     res_b = (before - test.voltage)[:, use][m]
     res_a = (after - test.voltage)[:, use][m]
-    floor = independent_floor([(after - test.voltage)[:, use]], test_loaded)
     rmse_b, rmse_a = float(np.sqrt(np.mean(res_b**2))), float(np.sqrt(np.mean(res_a**2)))
     return {
         f"{test.finger}:taxels": {
