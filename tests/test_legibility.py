@@ -152,3 +152,26 @@ def test_a_seven_without_its_bar_is_not_a_seven():
     diagonal = pts[pts[:, 1] < pts[:, 1].max() - 1e-4]
     check = legibility("7", diagonal, pts[: len(diagonal)], paths)
     assert check.distance > 0.08 and not check.recognized
+
+
+def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is_the_rollout():
+    """`inhand evaluate --episodes N`: episode 0 of the batch is the one-episode rollout (its
+    environments have the same seeds; in a larger batch the closed loop does not repeat bit
+    for bit: the 1's share 4.65% against 4.61%, so the figures agree to a few percent), the
+    other episodes differ (their own sensor noise), and the medians and counts are theirs."""
+    from writing_rl.learn.evaluate import digit_episodes, metrics, rollout
+
+    actor, config, params = load_policy(SHIPPED)
+    digits = ("1", "7")
+    report, run = digit_episodes(actor, params, config, episodes=3, digits=digits)
+    single = metrics(rollout(actor, params, config, digits))
+    for d in digits:
+        eps = report[d]["episodes"]
+        assert report[d]["rmse_share"] == eps["rmse_share"][0]
+        assert eps["rmse_share"][0] == pytest.approx(single[d]["rmse_share"], rel=0.05)
+        assert len(eps["rmse_share"]) == 3 and len(set(eps["rmse_share"])) == 3
+        assert report[d]["rmse_share_median"] == float(np.median(eps["rmse_share"]))
+        assert report[d]["recognized_episodes"] == sum(eps["recognized"])
+    assert run["strokes"] == digits and run["tip"].shape[0] == 2
+    with pytest.raises(Exception, match="episodes = 0"):
+        digit_episodes(actor, params, config, episodes=0, digits=digits)

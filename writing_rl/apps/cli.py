@@ -232,8 +232,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
     _at_least("--size", args.size, 0.1)  # mm
+    _at_least("--episodes", args.episodes, 1)
     report, runs = evaluate_checkpoint(
-        path, text=args.text, progress=not args.quiet, size_mm=args.size
+        path, text=args.text, progress=not args.quiet, size_mm=args.size, episodes=args.episodes
     )
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
@@ -575,6 +576,13 @@ def _parser_evaluate(sub) -> None:
         type=float,
         default=1000.0 * GLYPH_SIZE,
         help="the text's glyph (cap) height, mm (default: %(default)s)",
+    )
+    evaluate.add_argument(
+        "--episodes",
+        type=int,
+        default=1,
+        help="each digit this many times, each with its own sensor noise; the JSON and the "
+        "table add per-digit counts and medians (default: %(default)s)",
     )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)

@@ -163,6 +163,46 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
     return out
 
 
+def subset(run: dict, rows: list[int]) -> dict:
+    """The environments `rows` of a `rollout` result (its per-environment arrays and names)."""
+    out = dict(run)
+    n = len(run["strokes"])
+    for k, v in run.items():
+        if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
+            out[k] = v[rows]
+    out["strokes"] = tuple(run["strokes"][i] for i in rows)
+    return out
+
+
+def digit_episodes(
+    actor, params: SimParams, config, episodes: int = 1, digits=DIGITS, progress=False
+) -> tuple[dict, dict]:
+    """The digits written `episodes` times each, in one batch (episode k of digit i in
+    environment k * len(digits) + i: its own seed, so its own sensor noise; episode 0 has the
+    seeds of the single-episode `rollout`, and agrees with it to a few percent: in a larger
+    batch the closed loop does not repeat bit for bit). Returns (the report's `digits`:
+    episode 0's metrics, with more than one episode also `episodes` (per episode:
+    `rmse_share`, `recognized`, `read_as`), `rmse_share_median` and `recognized_episodes`;
+    the run of episode 0, for the pictures)."""
+    if episodes < 1:
+        raise InhandError(f"episodes = {episodes}: expected at least 1")
+    n = len(digits)
+    run = rollout(actor, params, config, tuple(digits) * episodes, progress=progress)
+    per = [metrics(subset(run, list(range(k * n, (k + 1) * n)))) for k in range(episodes)]
+    report = per[0]
+    if episodes > 1:
+        for d in digits:
+            eps = [p[d] for p in per]
+            report[d]["episodes"] = {
+                "rmse_share": [e["rmse_share"] for e in eps],
+                "recognized": [bool(e["recognized"]) for e in eps],
+                "read_as": [e["read_as"] for e in eps],
+            }
+            report[d]["rmse_share_median"] = float(np.median([e["rmse_share"] for e in eps]))
+            report[d]["recognized_episodes"] = int(sum(e["recognized"] for e in eps))
+    return report, subset(run, list(range(n)))
+
+
 def text_run(actor, params: SimParams, config, text: str, size_mm: float, progress=False):
     """`text` written glyph by glyph (`writing_rl.learn.write`), as one run in `rollout`'s
     form (traces [1, T, ...], the line's frame) for `metrics` and `plot_runs`, and its
@@ -181,19 +221,26 @@ def evaluate_checkpoint(
     text: str = "hello 42",
     progress: bool = True,
     size_mm: float = DEFAULT_SIZE_MM,
+    episodes: int = 1,
 ):
     """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`; the
-    text is written glyph by glyph at cap height `size_mm` (`inhand write`'s writer)."""
+    text is written glyph by glyph at cap height `size_mm` (`inhand write`'s writer); each
+    digit `episodes` times (`digit_episodes`: one episode says little, a checkpoint's digit
+    count moves by 2 between seeds)."""
+    if episodes < 1:
+        raise InhandError(f"episodes = {episodes}: expected at least 1")
     actor, config, params = load_policy(path)
     if not text.strip():
         raise InhandError(f"evaluate text {text!r} has nothing to write")
     flat, line = text_run(actor, params, config, text, size_mm, progress)
+    digits, digit_run = digit_episodes(actor, params, config, episodes, progress=progress)
     runs = {
         "shapes": rollout(actor, params, config, tuple(SHAPES), progress=progress),
-        "digits": rollout(actor, params, config, DIGITS, progress=progress),
+        "digits": digit_run,
         "text": flat,
     }
-    report = {k: metrics(v) for k, v in runs.items()}
+    report = {k: metrics(v) for k, v in runs.items() if k != "digits"}
+    report["digits"] = digits
     legible = glyph_metrics(line)
     report["text"][f"text:{text}"].update(
         {k: legible[k] for k in ("size_mm", "rmse_share_mean", "recognized_fraction", "glyphs")}
@@ -261,6 +308,18 @@ def legibility_markdown(report: dict) -> list[str]:
             f"Digits: {ok} of {len(digits)} recognized, {within} of {len(digits)} with RMSE "
             f"<= 5% of the height (median {100 * np.median(shares):.1f}%).",
         ]
+        if "episodes" in digits[0]:
+            count = len(digits[0]["episodes"]["rmse_share"])
+            shares = [m["rmse_share_median"] for m in digits]
+            per_digit = ", ".join(
+                f"{d} {m['recognized_episodes']}/{count}" for d, m in report["digits"].items()
+            )
+            lines.append(
+                f"Over {count} episodes each (the table: episode 0): recognized {per_digit}; "
+                f"{sum(m['recognized_episodes'] * 2 > count for m in digits)} of {len(digits)} "
+                f"recognized in most episodes, {sum(s <= 0.05 for s in shares)} with a median "
+                f"RMSE <= 5% of the height (median of medians {100 * np.median(shares):.1f}%)."
+            )
     for name, text in report["text"].items():
         if "recognized_fraction" in text:
             lines.append(
