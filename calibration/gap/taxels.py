@@ -437,8 +437,8 @@ noise called the floor)."""
 TAXEL_ABOVE_SHARE = 0.25
 """The share of taxels whose own residual RMS exceeds `TAXEL_ABOVE_FACTOR` x the floor above
 which the report says the shared curve does not fit them (each taxel its own misfit: per-
-taxel curves, `inhand calibrate tactile`); with noise alone a taxel's RMS over ~100 loaded
-samples is within 1.15x of the floor."""
+taxel curves, `inhand calibrate tactile`); measured with noise alone (the controls and
+in-library fits above) the largest taxel stood 1.06-1.12x the floor."""
 TAXEL_ABOVE_FACTOR = 1.5
 
 
@@ -468,13 +468,10 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
             "exceeded": False,
         }
     floor_v = hold["noise_floor_V"]
-    per = [
-        np.sqrt(
-            np.mean(np.concatenate([x[m[:, k], k] for x, m in zip(res, loaded, strict=True)]) ** 2)
-        )
-        for k in range(int(use.sum()))
-    ]
-    above = float(np.mean(np.array(per) > TAXEL_ABOVE_FACTOR * floor_v))
+    per = [np.concatenate([x[m[:, k], k] for x, m in zip(res, loaded, strict=True)])
+           for k in range(int(use.sum()))]  # fmt: skip
+    per = np.array([np.sqrt(np.mean(p**2)) for p in per if len(p)])  # taxels ever loaded
+    above = float(np.mean(per > TAXEL_ABOVE_FACTOR * floor_v)) if len(per) else 0.0
     ratio = rmse / max(floor_v, 1e-300)
     return {
         **{k: v for k, v in hold.items() if k != "per_taxel_V"},
