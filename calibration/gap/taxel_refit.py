@@ -165,11 +165,6 @@ class TaxelFit:
             r = np.append(r, self.prior.rows(np.clip(x, self.lo, self.hi)))
         return r
 
-    def data_sse(self, r: np.ndarray) -> float:
-        """The data rows' part of a `residual`'s sum of squares (V^2)."""
-        d = r[: len(self.rows_taxel)]
-        return float(d @ d)
-
     @staticmethod
     def _pin(n_rows: int) -> float:
         return math.sqrt(n_rows)  # V per unit mean log gain, over all rows
