@@ -32,6 +32,7 @@ HOOKS = (
     "force_limit",
     "measure_bias",
     "applied_torque",
+    "static_friction",
     "command_gain",
     # taxels (calibration.taxel_model)
     "taxel_gain",
@@ -44,6 +45,7 @@ HOOKS = (
 )
 DETECTORS = (
     "reversal_jump",
+    "breakaway",
     "sign_velocity_map",
     "xcorr_lag",
     "phase_slope",
@@ -98,9 +100,23 @@ LIBRARY_DATA = [
         "hook": "frictionloss",
         "param": {"name": "Fc", "unit": "N m", "null": 0.0, "lo": 0.0, "hi": 0.5},
         "detectors": ["reversal_jump", "sign_velocity_map"],
-        "confounds": ["backlash"],
+        "confounds": ["backlash", "stiction"],
         "experiment": "triangles at three speeds: friction is a force, backlash an angle",
         "description": "joint friction opposing motion, -Fc sign(qdot)",
+    },
+    {
+        "name": "stiction",
+        "subsystem": "joints",
+        "hook": "static_friction",
+        "param": {"name": "dFs", "unit": "N m", "null": 0.0, "lo": 0.0, "hi": 0.3},
+        "detectors": ["breakaway", "reversal_jump"],
+        "confounds": ["coulomb_friction", "backlash"],
+        "experiment": "slow triangles (`inhand record-sim joint --signal slow`): a stuck joint "
+        "waits for the breakaway torque at every reversal and start from rest, then jumps; "
+        "Coulomb friction lags by its level alone, backlash by an angle at any speed",
+        "description": "static friction above the kinetic level: a stuck joint breaks away at "
+        "Fc + dFs (Fc: coulomb_friction's, else 0), then slides at Fc "
+        "(`calibration.static_friction`; the simulator has no such effect yet)",
     },
     {
         "name": "viscous_friction",
@@ -144,7 +160,7 @@ LIBRARY_DATA = [
         "hook": "command_backlash",
         "param": {"name": "width", "unit": "rad", "null": 0.0, "lo": 0.0, "hi": 0.1},
         "detectors": ["reversal_jump", "sign_velocity_map"],
-        "confounds": ["coulomb_friction"],
+        "confounds": ["coulomb_friction", "stiction"],
         "experiment": "triangles at three speeds: friction is a force, backlash an angle",
         "description": "a dead band of the given width between command and joint",
     },
@@ -284,12 +300,21 @@ def _is_param_field(path: str) -> bool:
 
 
 def params_update(effects: dict[str, float], library: dict[str, Effect]) -> dict:
-    """{section: {field: value}} for named effects (a calibration file's `params`)."""
+    """{section: {field: value}} for named effects (a calibration file's `params`); an effect
+    the simulator has no field for (`Effect.field` empty) is left out (`not_in_simulator`)."""
     out: dict = {}
     for name, value in effects.items():
+        if not library[name].field:
+            continue
         section, _, field_name = library[name].field.partition(".")
         out.setdefault(section, {})[field_name] = float(value)
     return out
+
+
+def not_in_simulator(effects: dict[str, float], library: dict[str, Effect]) -> list[str]:
+    """The named effects the simulator cannot carry (no `SimParams` field): a calibration file
+    keeps their values in its details only."""
+    return sorted(n for n in effects if n in library and not library[n].field)
 
 
 def subsystem_of(name: str, library: dict[str, Effect]) -> str:
@@ -411,13 +436,16 @@ def effective_command(
     return backlash_command(q, hooks.get("command_backlash", 0.0))
 
 
+IN_SIMULATION = ("frictionloss", "damping", "force_limit", "applied_torque", "static_friction")
+"""The hooks that act inside the joint replay (`calibration.joint_sim.JointReplay`)."""
+
+
 def model_hooks(effects: dict[str, float], library: dict[str, Effect]) -> dict[str, float]:
     """The effects that act inside the simulation, by hook."""
     return {
         library[n].hook: v
         for n, v in effects.items()
-        if n in library
-        and library[n].hook in ("frictionloss", "damping", "force_limit", "applied_torque")
+        if n in library and library[n].hook in IN_SIMULATION
     }
 
 

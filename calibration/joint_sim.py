@@ -6,6 +6,8 @@ reach. `replay(q_cmd, q0, kp, kd)` runs every simulation through the same 250 Hz
 sequence in one `Batch.rollout` call and returns the joint angles: row k is the state after k
 control cycles, so q[0] = q0 and q[k] follows commands 0 .. k-1 (recordings use the same
 convention). Unstable simulations (MuJoCo's warning counters) are reported, not absorbed.
+With static friction (`hooks["static_friction"]`, `calibration.static_friction`) the replay
+steps the batch one physics step at a time instead, the breakaway torque computed between steps.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
+from calibration.static_friction import StaticFriction
 from writing_rl.sim.model import ModelIndex, make_model
 from writing_rl.sim.params import SimParams
 
@@ -67,7 +70,8 @@ class JointReplay:
     ):
         """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] (or one per simulation,
         [n, T, 8]) from q0 [8] (or [n, 8]), and [n] bool (True where the simulation went unstable).
-        `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint)."""
+        `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint) and
+        `static_friction` ([n] or a number: the static excess above `frictionloss`, N m)."""
         idx, n = self.index, self.num_sims
         hooks = hooks or {}
         self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)), hooks)
@@ -91,6 +95,11 @@ class JointReplay:
         self.batch.forward()
         warnings_before = self.batch.warning[:, :, 1].sum(axis=1).copy()
         steps = q_cmd.shape[1] - 1
+        excess = np.broadcast_to(np.asarray(hooks.get("static_friction", 0.0), float), (n,))
+        if (excess > 0).any():
+            q = self._stepped(q_cmd, q0, ctrl, rows, excess, hooks)
+            unstable = self.batch.warning[:, :, 1].sum(axis=1) > warnings_before
+            return q, unstable
         control = np.repeat(ctrl[:, None, :], steps * self.substeps, axis=1)
         control[:, :, idx.finger_ctrl] = np.repeat(q_cmd[:, :-1], self.substeps, axis=1)
         out = self.batch.rollout(
@@ -103,3 +112,34 @@ class JointReplay:
         q = np.concatenate([np.broadcast_to(q0, (n, 8))[:, None, :], qpos_t], axis=1)
         unstable = self.batch.warning[:, :, 1].sum(axis=1) > warnings_before
         return q, unstable
+
+    def _stepped(self, q_cmd, q0, ctrl, load_rows, excess, hooks) -> np.ndarray:
+        """`replay`'s loop with static friction: one physics step at a time, the friction torque
+        (`StaticFriction`, on the drive Kp (u - q) clipped as the actuator clips it, plus the
+        load) written into `qfrc_applied` before each; joint angles [n, T, 8]."""
+        idx, n = self.index, self.num_sims
+        kinetic = np.broadcast_to(np.asarray(hooks.get("frictionloss", 0.0), float), (n,))
+        friction = StaticFriction(excess, kinetic)
+        kp = self._gain[:, idx.finger_ctrl, 0]
+        lo, hi = self.model.actuator_ctrlrange[idx.finger_ctrl].T
+        f_lo = self._forcerange[:, idx.finger_ctrl, 0]
+        f_hi = self._forcerange[:, idx.finger_ctrl, 1]
+        applied = self.batch.bind("qfrc_applied")
+        load = load_rows[:, self._finger_dof]
+        steps = q_cmd.shape[1] - 1
+        q = np.empty((n, steps + 1, 8))
+        q[:, 0] = np.broadcast_to(q0, (n, 8))
+        rows = load_rows.copy()
+        for k in range(steps):
+            ctrl[:, idx.finger_ctrl] = q_cmd[:, k]
+            self.ctrl[:] = ctrl
+            target = np.clip(q_cmd[:, k], lo, hi)
+            for _ in range(self.substeps):
+                qj = self.qpos[:, idx.finger_qpos]
+                drive = np.clip(kp * (target - qj), f_lo, f_hi) + load
+                velocity = self.qvel[:, self._finger_dof]
+                rows[:, self._finger_dof] = load - friction.torque(drive, velocity)
+                applied[:] = rows
+                self.batch.step(nstep=1)
+            q[:, k + 1] = self.qpos[:, idx.finger_qpos]
+        return q

@@ -2,8 +2,8 @@
 measurement model, so every fit is tested against known answers.
 
 - `joint_response`: the eight finger joints follow a 250 Hz excitation around the open hand
-  (step, triangle, sine, chirp; each joint phase-shifted), measured with Gaussian noise, encoder
-  quantization and dropouts (a dropped sample repeats the last one).
+  (step, triangle, sine, chirp, staircase, mixed, slow; each joint phase-shifted), measured
+  with Gaussian noise, encoder quantization and dropouts (a dropped sample repeats the last one).
 - `tactile_press`: a calibration platform loads one fingertip with a known force profile
   (`even`: ramps up and down to `max_force`; `gap`: presses with holds, every other one on a
   patch); each taxel's voltage follows its own curve F = a b v / (1 - b v) + c (per-taxel
@@ -32,7 +32,11 @@ from writing_rl.errors import SimulationInstabilityError
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
 from writing_rl.sim.simulator import open_hand_q
 
-SIGNALS = ("step", "triangle", "sine", "chirp", "staircase", "mixed")
+SIGNALS = ("step", "triangle", "sine", "chirp", "staircase", "mixed", "slow")
+SLOW_SCALE, SLOW_PERIODS = 0.1, 4.0
+"""`slow`: a triangle of a tenth of the amplitude at four times the period (at the default
+0.15 rad and 1 s: 0.015 rad/s, where the servo's damping costs 0.04 N m and a joint with static
+friction sticks and slips: the experiment that tells stiction from Coulomb friction)."""
 STAIRCASE_LEVELS = (0.04, 0.12, 0.35, 1.0)
 """The staircase's amplitudes (share of `amplitude`), one per quarter period, signs alternating:
 steps of every size, so a torque limit shows as an amplitude dependence the gains cannot mimic."""
@@ -80,6 +84,8 @@ def excitation(signal: str, t: np.ndarray, period: float = 1.0) -> np.ndarray:
     if signal == "mixed":  # a step period, then a sine period, alternating
         step, sine = excitation("step", t, period), excitation("sine", t, period)
         return np.where((phase % 2.0) < 1.0, step, sine)
+    if signal == "slow":
+        return SLOW_SCALE * excitation("triangle", t, SLOW_PERIODS * period)
     if signal == "chirp":  # 0.5 Hz to 5 Hz over the recording
         f0, f1, dur = 0.5, 5.0, max(float(t[-1]), 1e-9)
         return np.sin(2 * math.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / dur))

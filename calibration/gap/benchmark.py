@@ -17,7 +17,11 @@ noise; an effect outside the library (a command gain of 0.8; a taxel voltage dri
 5 mV/s), two joint effects outside it simulated by another route (`OUTSIDE`: an
 asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`) and two taxel
 effects outside it computed by another route (`OUTSIDE_TAXELS`: a rate term, a hysteresis
-with rounded corners; `calibration.gap.outside_taxels`).
+with rounded corners; `calibration.gap.outside_taxels`). Stiction shows only where joints
+move slowly, so its scenarios (the library's `stiction`, strong and weak; static friction of
+0.15 N m over a kinetic 0.05 as a LuGre model, `outside_lugre_stiction`; and on the same
+recordings a control and Coulomb friction alone) use `JOINT_PROTOCOL_SLOW`, whose slow
+triangles are the experiment that tells stiction from Coulomb friction.
 
 The blind protocol (`benchmark(blind=True)`, `inhand gap-benchmark --blind`) does not tell
 the workflow its recordings' make: per seed it draws the noise (`BLIND_NOISE`: 1-4 mrad at the
@@ -41,7 +45,7 @@ from tqdm import tqdm
 
 from calibration.effects import load_library, subsystem_of
 from calibration.errors import CalibrationError
-from calibration.gap.outside import record_outside
+from calibration.gap.outside import library_truth, record_outside
 from calibration.gap.outside_taxels import record_outside_press
 from calibration.gap.workflow import run_gap
 from calibration.record_sim import record_joint_response, record_tactile_press
@@ -56,6 +60,7 @@ STRONG = {
     "torque_saturation": 0.3,
     "encoder_bias": 0.02,
     "gravity_load": 0.1,
+    "stiction": 0.1,
     "taxel_hysteresis": 0.04,
     "taxel_creep": 0.2,
     "taxel_gain_spread": 0.08,
@@ -72,6 +77,7 @@ WEAK = {
     "torque_saturation": 0.6,
     "encoder_bias": 0.005,
     "gravity_load": 0.03,
+    "stiction": 0.04,
     "taxel_hysteresis": 0.01,
     "taxel_creep": 0.05,
     "taxel_gain_spread": 0.02,
@@ -79,10 +85,12 @@ WEAK = {
     "taxel_saturation": 2.05,
     "taxel_dead_zone": 0.015,
 }
-OUTSIDE = {"asymmetric_kp": 0.15, "position_torque": 0.3}
-"""Effects outside the library, simulated by another route (`calibration.gap.outside`): Kp 15%
+OUTSIDE = {"asymmetric_kp": 0.15, "position_torque": 0.3, "lugre_stiction": 0.15}
+"""Effects simulated by another route (`calibration.gap.outside`): outside the library, Kp 15%
 stronger for positive errors (the issue's blind spot: once named `encoder_bias` as a clean
-fit), a position-dependent torque of 0.3 N m amplitude (~9 mrad at Kp 34)."""
+fit), a position-dependent torque of 0.3 N m amplitude (~9 mrad at Kp 34); and a LuGre friction
+of 0.15 N m static over 0.05 kinetic, which the library should name as Coulomb friction with
+stiction (`outside.library_truth`)."""
 OUTSIDE_TAXELS = {"rate_term": 0.01, "smooth_hysteresis": 0.04}
 """Taxel effects outside the library, computed by another route (`calibration.gap.outside_taxels`):
 a rate term of 10 mV per N/s (up to 15 mV on the presses' ramps, 7.5x the noise), and a
@@ -115,6 +123,21 @@ JOINT_PROTOCOL = (
 """The joint recordings of one seed (signal, duration in s, offset in s), in order: three fit,
 then the validation trial (the held-out gate), then the untouched test trial (the gap table):
 a step then a sine, and a sine then a step."""
+JOINT_PROTOCOL_SLOW = JOINT_PROTOCOL[:2] + (
+    ("slow", 2.0, 0.0),
+    ("slow", 2.0, 2.0),
+    ("slow", 2.0, 1.0),
+)
+"""The stiction scenarios' recordings: the staircase and the chirp (the gains), then slow
+triangles (`calibration.record_sim`'s `slow`: 0.015 rad/s, a reversal every 2 s) to fit,
+validate and test: on the protocol's own recordings 0.1 N m of static excess moves the joints
+by 0.3 mrad at most, under the noise."""
+SLOW_EFFECTS = ("stiction",)
+OPTIONAL_TRUTH = ("coulomb_friction",)
+"""In `outside_lugre_stiction`, the kinetic level (0.05 N m, half the protocol's weak Coulomb
+friction) may be named or not: stiction alone then models the whole breakaway level, and its
+value is judged against it (`_truth_as_named`)."""
+"""Library effects whose scenarios use `JOINT_PROTOCOL_SLOW`."""
 TAXEL_RECORDINGS = 4
 """Press recordings per taxel seed: two fit, one validation, one test."""
 CREEP_TIMES = (1.0, 3.0, 8.0)
@@ -140,6 +163,9 @@ def scenarios() -> dict[str, dict]:
 
     out = {f"{name}_strong": case({name: v}) for name, v in STRONG.items()}
     out.update({f"{name}_weak": case({name: v}) for name, v in WEAK.items()})
+    for name in SLOW_EFFECTS:
+        for size in ("strong", "weak"):
+            out[f"{name}_{size}"]["protocol"] = "slow"
     out.update({name: case(effects) for name, effects in PAIRS.items()})
     for sub, prefix in (("joints", ""), ("taxels", "taxel_")):
         out[f"{prefix}control_white"] = {**case({}, 0.0, sub), "control": True}
@@ -155,6 +181,10 @@ def scenarios() -> dict[str, dict]:
     for name, value in OUTSIDE.items():  # simulated by another route (`gap.outside`)
         out[f"outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
                                   "subsystem": "joints"}  # fmt: skip
+        if library_truth(name, value):  # a library effect by another route
+            out[f"outside_{name}"].update(protocol="slow", optional=list(OPTIONAL_TRUTH))
+    out["control_slow"] = {**case({}, 0.0, "joints"), "control": True, "protocol": "slow"}
+    out["coulomb_slow"] = {**case({"coulomb_friction": 0.05}), "protocol": "slow"}
     for name, value in OUTSIDE_TAXELS.items():  # computed by another route (`outside_taxels`)
         out[f"taxel_outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
                                         "subsystem": "taxels"}  # fmt: skip
@@ -172,6 +202,7 @@ def run_case(
     hold_s: float = 1.0,
     blind: bool = False,
     control: bool = False,
+    protocol: str = "default",
 ) -> dict:
     """The report for one seed of a scenario; `_truth` holds the values the effects took
     (the gain spread's: the drawn gains' own spread). `gain_prior_sd`: what the joint workflow
@@ -181,7 +212,8 @@ def run_case(
     computed by `calibration.gap.outside_taxels`). `creep_time`, `hold_s` (taxels): creep's
     time constant and the presses' holds. `blind`: the seed's noise and gain perturbation are
     drawn (`blind_measurement`; `ar1` kept where `control`) and the workflow is told
-    `USER_GAIN_PRIOR_SD` instead of `gain_prior_sd`; `_measurement` holds the draws."""
+    `USER_GAIN_PRIOR_SD` instead of `gain_prior_sd`; `_measurement` holds the draws.
+    `protocol` (joints): `default` (`JOINT_PROTOCOL`) or `slow` (`JOINT_PROTOCOL_SLOW`)."""
     drawn = blind_measurement(seed, ar1 if control else None) if blind else None
     noise = drawn["noise"] if drawn else None
     ar1 = drawn["ar1"] if drawn else ar1
@@ -204,21 +236,26 @@ def run_case(
     # chirp and a triangle; validate and test on a step and a sine (a held-out trial that cannot
     # show an effect cannot confirm it: a step shows a 40 ms servo lag at 1.8x the noise, a sine
     # at 9.9x; a sine shows gravity at 2.5x, a step at 4.2x)
+    trials = {"default": JOINT_PROTOCOL, "slow": JOINT_PROTOCOL_SLOW}.get(protocol)
+    if trials is None:
+        raise CalibrationError(f"unknown joint protocol {protocol!r}: expected default or slow")
     if outside:
         ((name, value),) = outside.items()
         recs = [
             record_outside(truth, name, value, s, d, o, seed * 10 + i, noise, ar1)
-            for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
+            for i, (s, d, o) in enumerate(trials)
         ]
     else:
         recs = [
             record_joint_response(
                 truth, s, d, noise_std=noise, seed=seed * 10 + i, effects=effects, ar1=ar1, offset=o
             )  # fmt: skip
-            for i, (s, d, o) in enumerate(JOINT_PROTOCOL)
+            for i, (s, d, o) in enumerate(trials)
         ]
     report = run_gap(recs, nominal, 2, progress=False, gain_prior_sd=gain_prior_sd)
     report["_truth"] = {**effects, **(outside or {})}
+    for name, value in (outside or {}).items():  # what the library should name it
+        report["_truth"].update(library_truth(name, value))
     if drawn:
         report["_measurement"] = drawn
     return report
@@ -346,6 +383,7 @@ def _one(args: tuple) -> tuple:
         hold_s=case.get("hold_s", 1.0),
         blind=blind,
         control=case.get("control", False),
+        protocol=case.get("protocol", "default"),
     )
     return name, _summary(rep, seed)
 
@@ -362,12 +400,29 @@ def wilson95(successes: int, n: int) -> list[float]:
     return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
 
 
+def _truth_as_named(truth: dict, named: dict, optional: set) -> dict:
+    """The truth a seed's named effects are judged against: an optional effect not named is
+    dropped, and stiction then carries Coulomb friction's kinetic level too (stiction alone is
+    friction that breaks away at its dFs and slides free: the whole level)."""
+    out = dict(truth)
+    for k in optional & set(truth):
+        if k not in named:
+            value = out.pop(k)
+            if k == "coulomb_friction" and "stiction" in out:
+                out["stiction"] += value
+    return out
+
+
 def scenario_row(case: dict, rows: list[dict]) -> dict:
-    """A scenario's line of the table from its per-seed rows (`_summary`)."""
+    """A scenario's line of the table from its per-seed rows (`_summary`): detected when every
+    effect of the truth is named (but `optional` ones, `OPTIONAL_TRUTH`), a false positive
+    when an effect outside the truth is."""
     det, fp, errs, cover, unexplained, tau_errs, tau_cover = [], [], [], [], [], [], []
+    optional = set(case.get("optional", ()))
     for r in rows:
         named = r["named"]
-        in_lib = {k: v for k, v in r["truth"].items() if k in STRONG}
+        full = {k: v for k, v in r["truth"].items() if k in STRONG}
+        in_lib = _truth_as_named(full, named, optional)
         if "creep_time_s" in r["truth"] and "creep_time_s" in r:
             true_tau, tau = r["truth"]["creep_time_s"], r["creep_time_s"]
             tau_errs.append(abs(tau["value"] - true_tau) / true_tau)
@@ -375,7 +430,7 @@ def scenario_row(case: dict, rows: list[dict]) -> dict:
             tau_cover.append((lo is None or lo <= true_tau) and (hi is None or true_tau <= hi))
         if in_lib:
             det.append(all(k in named for k in in_lib))
-        fp.append(any(k not in in_lib for k in named))
+        fp.append(any(k not in full for k in named))
         for k, v in in_lib.items():
             if k in named:
                 p = named[k]

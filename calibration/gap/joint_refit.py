@@ -18,7 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from calibration.effects import Effect, effective_command, measurement_bias, model_hooks
+from calibration.effects import (
+    IN_SIMULATION,
+    Effect,
+    effective_command,
+    measurement_bias,
+    model_hooks,
+)
 from calibration.errors import CalibrationError
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
@@ -99,7 +105,7 @@ class Simulator:
         kp = np.stack([m.gains()[0] for m in models])
         kd = np.stack([m.gains()[1] for m in models])
         hooks: dict[str, np.ndarray] = {}
-        for key in ("frictionloss", "damping", "force_limit", "applied_torque"):
+        for key in IN_SIMULATION:
             vals = [model_hooks(m.effects, self.library).get(key) for m in models]
             if any(v is not None for v in vals):
                 default = 2.0 if key == "force_limit" else 0.0

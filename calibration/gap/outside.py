@@ -12,6 +12,12 @@ the library has no hook for:
 - `position_torque`: a torque value x sin(40 (q - q_open)) N m on every finger joint, q in rad
   (a cogging or spring torque that depends on the joint's position).
 
+And one that the library has, by a model of its own: `lugre_stiction`, static friction of
+level value (N m) over a kinetic level of a third of it, as a LuGre bristle model (`LuGre`: an
+elastic pre-sliding deflection, a Stribeck curve; the library's `stiction` is Karnopp's
+stuck/sliding switch on top of MuJoCo's frictionloss). Its truth in the library's terms is
+`library_truth`.
+
 The measurement is drawn here too (Gaussian noise, optionally AR(1) coloured, 1 mrad rounding,
 1% dropouts as held frames), so neither the effect nor the noise comes from the code under test.
 """
@@ -32,7 +38,40 @@ from writing_rl.sim.params import FINGER_JOINTS, SimParams
 OUTSIDE_EFFECTS = {
     "asymmetric_kp": "Kp x (1 + value) for a positive position error (share)",
     "position_torque": "a torque value x sin(40 (q - q_open)) on every finger joint (N m)",
+    "lugre_stiction": "LuGre friction: static level value, kinetic value / 3 (N m)",
 }
+LUGRE_KINETIC_SHARE = 1.0 / 3.0
+"""`lugre_stiction`'s kinetic level over its static one (the issue's case: 0.05 against 0.15)."""
+LUGRE_STRIBECK_VELOCITY = 0.02
+"""rad/s: where `lugre_stiction`'s friction has fallen most of the way from static to kinetic."""
+LUGRE_STIFFNESS = 1000.0
+"""N m/rad: the bristles' stiffness (0.15 mrad of pre-sliding deflection at 0.15 N m)."""
+
+
+def library_truth(effect: str, value: float) -> dict[str, float]:
+    """An outside effect's value in the library's terms where the library has it (else {})."""
+    if effect == "lugre_stiction":
+        kinetic = LUGRE_KINETIC_SHARE * value
+        return {"coulomb_friction": kinetic, "stiction": value - kinetic}
+    return {}
+
+
+class LuGre:
+    """LuGre friction on [J] joints: a bristle deflection z (rad) with dz/dt = v - |v| z / z_ss
+    (z_ss = g(v) / sigma0, g the Stribeck curve Fk + (Fs - Fk) exp(-(v / vs)^2)), integrated
+    exactly over a step for the step's velocity; the friction is sigma0 z (N m)."""
+
+    def __init__(self, static: float, joints: int):
+        self.fs, self.fk = static, LUGRE_KINETIC_SHARE * static
+        self.z = np.zeros(joints)
+
+    def step(self, v: np.ndarray, dt: float) -> np.ndarray:
+        """The friction torque [J] (N m, opposing the deflection) after a step at velocity v."""
+        g = self.fk + (self.fs - self.fk) * np.exp(-((v / LUGRE_STRIBECK_VELOCITY) ** 2))
+        z_ss = np.sign(v) * g / LUGRE_STIFFNESS
+        decay = np.exp(-np.abs(v) * dt / np.maximum(np.abs(z_ss), 1e-12))
+        self.z = np.where(v != 0, z_ss + (self.z - z_ss) * decay, self.z)
+        return LUGRE_STIFFNESS * self.z
 
 
 def _servo_torque(effect: str, value: float, err, q, q_open, kp) -> np.ndarray:
@@ -40,6 +79,8 @@ def _servo_torque(effect: str, value: float, err, q, q_open, kp) -> np.ndarray:
         return np.where(err > 0, kp * (1.0 + value), kp) * err
     if effect == "position_torque":
         return kp * err + value * np.sin(40.0 * (q - q_open))
+    if effect == "lugre_stiction":  # the friction is added in the loop (`LuGre`)
+        return kp * err
     raise CalibrationError(f"unknown outside effect {effect!r}: expected one of "
                            f"{sorted(OUTSIDE_EFFECTS)}")  # fmt: skip
 
@@ -79,13 +120,17 @@ def record_outside(
     mujoco.mj_forward(model, data)
     q = np.empty((len(t), 8))
     q[0] = data.qpos[idx.finger_qpos]
+    lugre = LuGre(value, len(dof)) if effect == "lugre_stiction" else None
+    dt = model.opt.timestep
     for k in range(len(t) - 1):
         target = np.clip(q_cmd[k], ctrl_lo, ctrl_hi)
         for _ in range(substeps):
             qj = data.qpos[idx.finger_qpos]
-            tau = _servo_torque(effect, value, target - qj, qj, q_open, kp)
+            tau = np.clip(_servo_torque(effect, value, target - qj, qj, q_open, kp), -limit, limit)
+            if lugre is not None:
+                tau = tau - lugre.step(data.qvel[dof].copy(), dt)
             data.qfrc_applied[:] = 0.0
-            data.qfrc_applied[dof] = np.clip(tau, -limit, limit)
+            data.qfrc_applied[dof] = tau
             mujoco.mj_step(model, data)
         q[k + 1] = data.qpos[idx.finger_qpos]
     if not np.isfinite(q).all():

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from calibration.effects import load_library, params_update
+from calibration.effects import load_library, not_in_simulator, params_update
 from calibration.files import standard_json, write_calibration
 from calibration.gap.plots import plot_residuals
 from writing_rl.sim.params import SimParams, params_to_dict
@@ -129,6 +129,13 @@ def _calibration_lines(report: dict) -> list[str]:
         )
         if v["written"]:
             lines.append(f"calibration.json: the {name}' refit written ({rmse}).")
+            effects = report.get("fitted", {}).get(name, {}).get("effects", {})
+            missing = not_in_simulator(effects, load_library())
+            if missing:
+                lines.append(
+                    f"The simulator has no field for {', '.join(missing)}: calibration.json "
+                    "keeps its value in `details` only, and `--params` runs without it."
+                )
         else:
             lines.append(
                 f"calibration.json: the {name}' refit NOT written ({rmse}): it made the held-out "
@@ -200,6 +207,9 @@ def calibration_update(fitted: dict, withheld: set[str] = frozenset()) -> tuple[
         update = _merge_update(update, {"hand": {"kp": j["kp"], "kd": j["kd"]}})
         update = _merge_update(update, params_update(j["effects"], library))
         details["joint_effects"] = j["effects"]
+        missing = not_in_simulator(j["effects"], library)
+        if missing:  # named, but the simulator cannot carry them: here for the record only
+            details["not_in_simulator"] = missing
     if "taxels" in fitted:
         t = dict(fitted["taxels"])
         curve = {k: t.pop(k) for k in ("curve_a", "curve_b", "curve_c")}

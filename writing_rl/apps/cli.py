@@ -617,7 +617,7 @@ def _parser_record_sim(sub) -> None:
     rec.add_argument(  # calibration.record_sim.SIGNALS (not imported here: a fast --help)
         "--signal",
         default="step",
-        choices=["step", "triangle", "sine", "chirp", "staircase", "mixed"],
+        choices=["step", "triangle", "sine", "chirp", "staircase", "mixed", "slow"],
     )
     rec.add_argument("--params", default=None, help="the simulated hand's (true) parameters")
     rec.add_argument("--seed", type=int, default=0)

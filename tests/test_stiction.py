@@ -1,0 +1,166 @@
+"""Stiction (issue 22): the library's static friction (`calibration.static_friction`, Karnopp's
+switch on MuJoCo's frictionloss), checked against a LuGre model stepped by another route
+(`calibration.gap.outside`), its breakaway detector and the protocol's bookkeeping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibration.effects import load_library, not_in_simulator, params_update
+from calibration.gap.benchmark import (
+    JOINT_PROTOCOL_SLOW,
+    _truth_as_named,
+    run_case,
+    scenario_row,
+    scenarios,
+)
+from calibration.gap.diagnostics import joint_diagnostics
+from calibration.gap.outside import library_truth, record_outside
+from calibration.gap.report import calibration_update
+from calibration.joint_sim import JointReplay
+from calibration.record_sim import joint_commands
+from calibration.recordings import JointResponse
+from calibration.static_friction import StaticFriction
+from writing_rl.sim.params import FINGER_JOINTS, SimParams
+
+P = SimParams()
+KP, KD = np.asarray(P.hand.kp), np.asarray(P.hand.kd)
+
+
+def test_static_friction_holds_below_the_breakaway_and_shares_the_crossing_step():
+    f = StaticFriction(np.array([0.1]), np.array([0.05]), joints=2)
+    held = f.torque(np.array([[0.12, -0.149]]), np.zeros((1, 2)))
+    np.testing.assert_allclose(held, [[0.12, -0.149]])  # the friction takes the whole drive
+    assert f.stuck.all()
+    # joint 0 crosses the 0.15 level just after the step's start, joint 1 just before its end
+    crossed = f.torque(np.array([[0.1799, -0.1501]]), np.zeros((1, 2)))
+    assert not f.stuck.any()
+    # held for the share before the crossing, then the breakaway level less the kinetic part
+    # (MuJoCo's frictionloss gives that): joint 1 barely crossed, so it got nearly its drive
+    share0 = (0.1799 - 0.15) / (0.1799 - 0.12)
+    np.testing.assert_allclose(crossed[0, 0], 0.1799 - share0 * 0.0299 - 0.05, rtol=1e-9)
+    assert crossed[0, 1] == pytest.approx(-0.1501 + 0.05, abs=1e-3)
+    # sliding: dF exp(-|v| / vs) against the motion, falling with speed
+    slow = f.torque(np.array([[0.2, 0.2]]), np.array([[0.01, 0.2]]))
+    assert 0 < slow[0, 1] < slow[0, 0] < 0.1
+    with pytest.raises(ValueError, match=">= 0"):
+        StaticFriction(np.array([-0.1]), np.array([0.0]))
+
+
+def _hold(hooks: dict, offset: float = 0.004) -> np.ndarray:
+    """Joint 0's travel (rad) 0.8 s after its command steps by `offset` (drive 0.136 N m)."""
+    _, q_open, _ = joint_commands(P, "step", 0.1, 0.0, 0.0)
+    cmd = np.repeat(q_open[None], 200, 0)
+    cmd[1:, 0] += offset
+    n = len(next(iter(hooks.values())))
+    q, unstable = JointReplay(P, n).replay(cmd, q_open, KP, KD, hooks)
+    assert not unstable.any()
+    return q[:, -1, 0] - q_open[0]
+
+
+def test_a_stuck_joint_holds_where_mujocos_friction_creeps_and_breaks_away_above_its_level():
+    travel = _hold(
+        {"frictionloss": np.array([0.05, 0.15, 0.05]), "static_friction": np.array([0.1, 0, 0.05])}
+    )
+    assert abs(travel[0]) < 0.2e-3  # 0.136 N m under 0.05 + 0.1: held
+    assert travel[1] > 5 * abs(travel[0])  # MuJoCo's frictionloss alone at 0.15: it creeps
+    assert travel[2] > 2e-3  # under 0.05 + 0.05 it breaks away and slides most of the 4 mrad
+
+
+def test_the_motion_is_smooth_in_the_static_excess():
+    """A finite-difference Jacobian needs it: equal steps of dF move the joints by similar
+    amounts (a breakaway snapped to whole physics steps would jump)."""
+    t, q_open, q_cmd = joint_commands(P, "slow", 2.0, 0.15, 0.0)
+    ex = 0.1 + 0.0005 * np.arange(4)
+    q, _ = JointReplay(P, 4).replay(q_cmd, q_open, KP, KD, {"frictionloss": 0.05,
+                                                            "static_friction": ex})  # fmt: skip
+    steps = np.abs(np.diff(q, axis=0)).max(axis=(1, 2))
+    assert steps.min() > 0
+    assert steps.max() < 1.5 * steps.min()
+
+
+def test_lugre_by_another_route_is_nearer_the_librarys_stiction_than_any_coulomb_friction():
+    """Two models of one physics, written apart: LuGre bristles with a Gaussian Stribeck curve
+    stepped in `gap.outside` (0.15 N m static, 0.05 kinetic) and the library's switch (0.05
+    + 0.1 excess) agree on slow triangles better than Coulomb friction at either level."""
+    rec = record_outside(P, "lugre_stiction", 0.15, "slow", 2.0, 0.0, measured=False)
+    _, q_open, q_cmd = joint_commands(P, "slow", 2.0, 0.15, 0.0)
+    hooks = {"frictionloss": np.array([0.05, 0.05, 0.15]), "static_friction": np.array([0.1, 0, 0])}
+    q, _ = JointReplay(P, 3).replay(q_cmd, q_open, KP, KD, hooks)
+    rms = np.sqrt(((q - rec.q[None]) ** 2).mean(axis=(1, 2)))
+    assert rms[0] < 0.5 * min(rms[1], rms[2])
+    assert library_truth("lugre_stiction", 0.15) == pytest.approx(
+        {"coulomb_friction": 0.05, "stiction": 0.1}
+    )
+    assert library_truth("asymmetric_kp", 0.15) == {}
+
+
+def test_the_breakaway_detector_sees_a_joint_that_sets_off_late():
+    _, q_open, q_cmd = joint_commands(P, "slow", 2.0, 0.15, 0.0)
+    hooks = {"frictionloss": np.array([0.05, 0.05]), "static_friction": np.array([0.1, 0])}
+    q, _ = JointReplay(P, 2).replay(q_cmd, q_open, KP, KD, hooks)
+    t = np.arange(len(q_cmd)) / P.physics.control_hz
+    rec = JointResponse(t, q_cmd, q[0], FINGER_JOINTS, P.physics.control_hz, "slow", {})
+    late = joint_diagnostics([rec], [q[1]])["breakaway_residual_rad"]
+    noise = 1e-4 * np.random.default_rng(0).standard_normal(q[0].shape)
+    matched = joint_diagnostics([rec], [q[0] + noise])["breakaway_residual_rad"]
+    assert late > 0.5e-3  # the Coulomb model sets off before the stuck joint does
+    assert abs(matched) < 0.05e-3
+
+
+def test_stiction_is_in_the_library_but_not_carried_into_the_simulator():
+    lib = load_library()
+    st = lib["stiction"]
+    assert st.hook == "static_friction" and not st.field
+    assert set(st.confounds) == {"coulomb_friction", "backlash"}
+    assert "stiction" in lib["coulomb_friction"].confounds
+    assert "stiction" in lib["backlash"].confounds
+    effects = {"stiction": 0.1, "coulomb_friction": 0.05}
+    assert params_update(effects, lib) == {"hand": {"joint_friction": 0.05}}
+    assert not_in_simulator(effects, lib) == ["stiction"]
+    fitted = {"joints": {"kp": [30.0] * 8, "kd": [2.6] * 8, "effects": effects}}
+    update, details = calibration_update(fitted)
+    assert "stiction" not in str(update)
+    assert details["not_in_simulator"] == ["stiction"]
+
+
+def test_the_stiction_scenarios_use_slow_triangles_and_judge_the_kinetic_level_optional():
+    cases = scenarios()
+    for name in ("stiction_strong", "stiction_weak", "outside_lugre_stiction", "control_slow",
+                 "coulomb_slow"):  # fmt: skip
+        assert cases[name]["protocol"] == "slow"
+    assert [s for s, _, _ in JOINT_PROTOCOL_SLOW][2:] == ["slow"] * 3
+    truth = {"coulomb_friction": 0.05, "stiction": 0.1}
+    opt = {"coulomb_friction"}
+    assert _truth_as_named(truth, {"stiction": {}}, opt) == pytest.approx({"stiction": 0.15})
+    assert _truth_as_named(truth, {"stiction": {}, "coulomb_friction": {}}, opt) == truth
+
+    def seed_row(named: dict) -> dict:
+        p = {"value": 0.14, "unit": "N m", "ci95": [0.13, 0.15]}
+        return {"seed": 0, "named": {k: p for k in named}, "unexplained": False,
+                "truth": {"lugre_stiction": 0.15, **truth}, "shrink_median": 1.5,
+                "after_over_floor_median": 1.0}  # fmt: skip
+
+    case = cases["outside_lugre_stiction"]
+    alone = scenario_row(case, [seed_row(["stiction"])])
+    assert alone["detection_rate"] == 1.0 and alone["false_positive_rate"] == 0.0
+    assert alone["param_rel_err_median"] == pytest.approx(0.01 / 0.15)
+    coulomb_only = scenario_row(case, [seed_row(["coulomb_friction"])])
+    assert coulomb_only["detection_rate"] == 0.0
+    backlash = scenario_row(case, [seed_row(["stiction", "backlash"])])
+    assert backlash["false_positive_rate"] == 1.0
+    with pytest.raises(Exception, match="unknown joint protocol"):
+        run_case({}, 0.0, 0, protocol="fast")
+
+
+def test_the_report_says_what_the_simulator_cannot_carry():
+    from calibration.gap.report import _calibration_lines
+
+    report = {
+        "calibration": {"joints": {"written": True, "test_rmse_before_rad": 0.003,
+                                   "test_rmse_after_rad": 0.002}},
+        "fitted": {"joints": {"effects": {"stiction": 0.1}}},
+    }  # fmt: skip
+    lines = _calibration_lines(report)
+    assert any("no field for stiction" in line for line in lines)
