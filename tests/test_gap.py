@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from calibration.effects import LIBRARY_DATA, LibraryError, load_library
 from calibration.gap import run_gap, write_report
@@ -39,9 +40,20 @@ effect and with the Kd alias; the taxels with an accepted effect and with struct
 is a run that a test below makes anyway (`_run_case` keeps it), so they cost no extra time."""
 
 
+GOLDEN_THREADS = 1
+"""torch's intra-op threads for every case here: the fits' reductions (LM in torch) round
+differently on 1 and 2 threads, and earlier tests of a suite leave torch on 1 (`Trainer` sets
+it), so a golden written on the default 2 failed in the full suite in its last digits."""
+
+
 @functools.cache
 def _cached_case(effects: tuple, ar1: float, seed: int, subsystem: str, prior: float) -> dict:
-    return run_case(dict(effects), ar1, seed, subsystem, prior)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(GOLDEN_THREADS)
+    try:
+        return run_case(dict(effects), ar1, seed, subsystem, prior)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _run_case(
