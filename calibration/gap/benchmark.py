@@ -133,11 +133,11 @@ triangles (`calibration.record_sim`'s `slow`: 0.015 rad/s, a reversal every 2 s)
 validate and test: on the protocol's own recordings 0.1 N m of static excess moves the joints
 by 0.3 mrad at most, under the noise."""
 SLOW_EFFECTS = ("stiction",)
+"""Library effects whose scenarios use `JOINT_PROTOCOL_SLOW`."""
 OPTIONAL_TRUTH = ("coulomb_friction",)
 """In `outside_lugre_stiction`, the kinetic level (0.05 N m, half the protocol's weak Coulomb
 friction) may be named or not: stiction alone then models the whole breakaway level, and its
 value is judged against it (`_truth_as_named`)."""
-"""Library effects whose scenarios use `JOINT_PROTOCOL_SLOW`."""
 TAXEL_RECORDINGS = 4
 """Press recordings per taxel seed: two fit, one validation, one test."""
 CREEP_TIMES = (1.0, 3.0, 8.0)

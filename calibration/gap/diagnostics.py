@@ -4,7 +4,7 @@ point to an effect (each library entry's `detectors`), reported, never gated on.
 Joints (`joint_diagnostics`): bias, whiteness (lag-1 autocorrelation, Ljung-Box Q), the
 command-velocity -> residual cross-correlation (its peak lag), the residual conditioned on the
 sign of the joint velocity, on the posture and on the size of the tracking error (amplitude),
-its share of power below 5 Hz (spectrum), and its step across reversals and starts from rest,
+its share of power below 5 Hz (spectrum), and its step across reversals and first moves,
 signed by the new direction (a breakaway). Taxels (`taxel_diagnostics`): bias, lag-1
 autocorrelation, the residual while loading minus while unloading (hysteresis, creep), its
 trend during holds (creep), the spread of the per-taxel residual-vs-force slopes (gain
@@ -54,7 +54,7 @@ def joint_diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict
         "xcorr_peak": float(xc[int(np.argmax(np.abs(xc)))]),
         "sign_velocity_difference_rad": float(pos - neg),
         **_maps(recs, sims, r_all, flat),
-        "breakaway_residual_rad": _breakaway(recs, res),
+        "breakaway_residual_rad": _breakaway(recs, res, vel),
         # white noise only: first differences of coloured noise see a fraction of it
         "noise_floor_first_difference_rad": float(
             np.sqrt(np.mean(np.diff(r_all, axis=0) ** 2) / 2)
@@ -67,15 +67,15 @@ BREAKAWAY_WINDOW_S = 0.2
 compares."""
 
 
-def _breakaway(recs: list[JointResponse], res: list[np.ndarray]) -> float:
-    """The residual's step (rad) across each reversal of a joint's command and each start from
-    rest: its mean over the `BREAKAWAY_WINDOW_S` after, less its mean over the one before,
-    signed by the new direction (positive: the joint set off later than the model, as a stuck
-    joint waiting for its breakaway torque does); 0 with no events."""
+def _breakaway(recs: list[JointResponse], res: list[np.ndarray], vel: list[np.ndarray]) -> float:
+    """The residual's step (rad) across each reversal of a joint's command and its first move
+    (a move after a hold in the same direction is not counted): its mean over the
+    `BREAKAWAY_WINDOW_S` after, less its mean over the one before, signed by the new direction
+    (positive: the joint set off later than the model, as a stuck joint waiting for its
+    breakaway torque does); 0 with no events. `vel`: each recording's command velocity."""
     steps = []
-    for r, e in zip(recs, res, strict=True):
+    for r, e, v in zip(recs, res, vel, strict=True):
         w = max(int(BREAKAWAY_WINDOW_S * r.rate_hz), 1)
-        v = np.gradient(r.q_cmd, axis=0)[1:]
         sign = np.where(np.abs(v) > 1e-6, np.sign(v), 0.0)
         for j in range(sign.shape[1]):
             last = 0.0
