@@ -180,6 +180,8 @@ def test_a_control_names_nothing_and_an_unknown_effect_is_unexplained():
     control = _run_case({}, 0.0, seed=1)
     assert control["effects"] == []
     assert not control["unexplained"]["structure_remains"]
+    (untried,) = [r for r in control["rejected"] if r["name"] == "stiction"]
+    assert untried["reason"].startswith("not tried") and "slow triangles" in untried["reason"]
     unknown = _run_case({"command_gain": 0.8}, 0.0, seed=2)
     assert unknown["unexplained"]["structure_remains"]
     assert unknown["unexplained"]["residual_variance_share"] > 0.5

@@ -9,13 +9,15 @@ import pytest
 
 from calibration.effects import load_library, not_in_simulator, params_update
 from calibration.gap.benchmark import (
+    JOINT_PROTOCOL,
     JOINT_PROTOCOL_SLOW,
     _truth_as_named,
     run_case,
     scenario_row,
     scenarios,
 )
-from calibration.gap.diagnostics import joint_diagnostics
+from calibration.gap.diagnostics import joint_diagnostics, slow_motion_seconds
+from calibration.gap.joints import SLOW_MOTION_MIN_S
 from calibration.gap.outside import library_truth, record_outside
 from calibration.gap.report import calibration_update
 from calibration.joint_sim import JointReplay
@@ -107,6 +109,29 @@ def test_the_breakaway_detector_sees_a_joint_that_sets_off_late():
     matched = joint_diagnostics([rec], [q[0] + noise])["breakaway_residual_rad"]
     assert late > 0.5e-3  # the Coulomb model sets off before the stuck joint does
     assert abs(matched) < 0.05e-3
+
+
+def _ramp(speed: float, seconds: float) -> JointResponse:
+    """One second held, then joint 3 ramping at `speed` rad/s for `seconds`, then held."""
+    rate = P.physics.control_hz
+    t = np.arange(int(rate * (seconds + 2)) + 1) / rate
+    q_cmd = np.zeros((len(t), 8))
+    q_cmd[:, 3] = speed * np.clip(t - 1.0, 0.0, seconds)
+    return JointResponse(t, q_cmd, q_cmd.copy(), FINGER_JOINTS, rate, "ramp", {})
+
+
+def test_stiction_is_tried_only_where_a_recording_moves_slowly():
+    def longest(signal: str, duration: float, offset: float) -> float:
+        _, q_open, q_cmd = joint_commands(P, signal, duration, 0.15, offset)
+        t = np.arange(len(q_cmd)) / P.physics.control_hz
+        rec = JointResponse(t, q_cmd, q_cmd, FINGER_JOINTS, P.physics.control_hz, signal, {})
+        return slow_motion_seconds([rec])
+
+    assert all(longest(*trial) < 0.05 for trial in JOINT_PROTOCOL)  # turning points only
+    assert min(longest(*trial) for trial in JOINT_PROTOCOL_SLOW[2:]) > 4 * SLOW_MOTION_MIN_S
+    assert slow_motion_seconds([_ramp(0.02, 1.2)]) == pytest.approx(1.2, abs=0.02)
+    assert slow_motion_seconds([_ramp(0.05, 1.2)]) < 0.01  # too fast to stick (its two ends)
+    assert slow_motion_seconds([_ramp(0.0, 1.2)]) == 0.0  # a hold is not slow motion
 
 
 def test_stiction_is_in_the_library_but_not_carried_into_the_simulator():

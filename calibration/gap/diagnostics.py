@@ -62,6 +62,28 @@ def joint_diagnostics(recs: list[JointResponse], sims: list[np.ndarray]) -> dict
     }
 
 
+SLOW_COMMAND_RAD_S = 0.03
+"""rad/s: a command moving slower than this (and faster than 1e-3 rad/s: not holding) is slow
+motion, where a joint with static friction sticks and slips (`slow_motion_seconds`)."""
+
+
+def slow_motion_seconds(recs: list[JointResponse]) -> float:
+    """s: the longest stretch, over the recordings and their joints, in which one joint's command
+    moves at a speed in (1e-3, `SLOW_COMMAND_RAD_S`] rad/s; 0 with none. The protocol's fast
+    recordings give 0.01 s or less (a sine's or chirp's turning points), `record-sim`'s `slow`
+    triangle its whole half period (2 s)."""
+    best = 0.0
+    for r in recs:
+        speed = np.abs(np.gradient(r.q_cmd, axis=0)) * r.rate_hz
+        slow = (speed > 1e-3) & (speed <= SLOW_COMMAND_RAD_S)
+        for j in range(slow.shape[1]):
+            edges = np.diff(np.concatenate([[0], slow[:, j].astype(np.int8), [0]]))
+            runs = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+            if len(runs):
+                best = max(best, float(runs.max()) / r.rate_hz)
+    return best
+
+
 BREAKAWAY_WINDOW_S = 0.2
 """s: the windows before and after a command reversal or a start from rest that `_breakaway`
 compares."""

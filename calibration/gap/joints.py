@@ -17,7 +17,9 @@
    autocorrelation in time of the candidate's own residual), a 95% interval from the
    Gauss-Newton covariance inflated by n / n_eff, and the RMSE on the validation recording.
    Per round the candidates are ranked cheaply first (the best start's SSE, forward
-   simulations only) and the best `RANKED_FITS` fitted.
+   simulations only) and the best `RANKED_FITS` fitted. Stiction is tried only when a fit
+   recording moves a joint slowly (`SLOW_HOOKS`), else reported as not tried, with its
+   experiment.
 4. Accept greedily, one effect per round, while the best candidate passes every gate
    (`calibration.gap.selection`): dBIC <= -10, its interval excludes the null value, held-out
    RMSE improves by >= 10%, not at a bound. A confounded runner-up within dBIC 6 makes the
@@ -51,7 +53,7 @@ import numpy as np
 
 from calibration.effects import Effect, load_library
 from calibration.errors import CalibrationError
-from calibration.gap.diagnostics import joint_diagnostics
+from calibration.gap.diagnostics import SLOW_COMMAND_RAD_S, joint_diagnostics, slow_motion_seconds
 from calibration.gap.joint_refit import (
     GAIN_PRIOR_LOG_SD,
     GROUPS,
@@ -88,6 +90,14 @@ NOMINAL_ITERATIONS = 25
 judged against its best."""
 RANKED_FITS = 4
 """Candidates fitted per round, the best by their cheap rank (the rest are `ranked out`)."""
+SLOW_HOOKS = ("static_friction",)
+"""Hooks of effects that only slow motion shows (stiction: on the protocol's fast recordings
+0.1 N m of static excess moves a joint 0.3 mrad at most, under the noise): tried only when a fit
+recording moves a joint slowly for `SLOW_MOTION_MIN_S` (`slow_motion_seconds`), else reported
+as not tried, with the experiment that would show them. Their replays step the simulation one
+physics step at a time, 2-3x the cost of the others."""
+SLOW_MOTION_MIN_S = 0.5
+"""s of slow command motion a fit recording needs before `SLOW_HOOKS` effects are tried."""
 
 
 @dataclass
@@ -147,6 +157,9 @@ def run_joint_gap(
     library = load_library() if library is None else library
     fit_recs, held, test = split_trials(recs, "joint")
     names = [n for n in library if library[n].subsystem == "joints"]
+    slow_s = slow_motion_seconds(fit_recs)
+    untried = [n for n in names if library[n].hook in SLOW_HOOKS and slow_s < SLOW_MOTION_MIN_S]
+    names = [n for n in names if n not in untried]
     trials = JointTrials(Simulator(params, library, gain_prior_sd), library, fit_recs, held, test)
     sim = trials.sim
     given = Model(
@@ -163,6 +176,7 @@ def run_joint_gap(
     trials.n = len(info["residual"])
     trials.frames = [int(observed_frames(r).sum()) for r in fit_recs]
     sel = Selection(current, info["sse"], 6, trials.held_rmse(current), trials.n_eff_of(info))
+    sel.rejected += [_not_tried(library[n], slow_s) for n in untried]
     _forward_rounds(trials, sel, names, given, max_effects, progress)
     _backward_pass(trials, sel)
     _final_refit(trials, sel, names)
@@ -221,6 +235,20 @@ def _ranked_out(name: str, round_no: int, ratio: float) -> dict:
         "round": round_no,
         "reason": f"ranked out: its best start's SSE is {ratio:.2f}x the best candidate's "
         f"(only the best {RANKED_FITS} are fitted)",
+        "delta_bic": None,
+    }
+
+
+def _not_tried(effect: Effect, slow_s: float) -> dict:
+    """The rejected entry of a `SLOW_HOOKS` effect that the fit recordings cannot show
+    (`slow_s`: their longest slow stretch, s)."""
+    return {
+        "name": effect.name,
+        "subsystem": "joints",
+        "round": "not tried",
+        "reason": f"not tried: no fit recording moves a joint slower than {SLOW_COMMAND_RAD_S} "
+        f"rad/s for {SLOW_MOTION_MIN_S} s (the longest: {slow_s:.2f} s), where it would show; "
+        f"the experiment: {effect.experiment}",
         "delta_bic": None,
     }
 
