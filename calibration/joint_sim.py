@@ -16,7 +16,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from calibration.static_friction import StaticFriction
+from calibration.static_friction import STRIBECK_VELOCITY, StaticFriction
 from writing_rl.sim.model import ModelIndex, make_model
 from writing_rl.sim.params import SimParams
 
@@ -71,7 +71,9 @@ class JointReplay:
         """Joint angles [n, T, 8] (rad) for commands q_cmd [T, 8] (or one per simulation,
         [n, T, 8]) from q0 [8] (or [n, 8]), and [n] bool (True where the simulation went unstable).
         `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint) and
-        `static_friction` ([n] or a number: the static excess above `frictionloss`, N m)."""
+        `static_friction` ([n] or a number: the static excess above `frictionloss`, N m) with
+        `stribeck_velocity` (a number, rad/s: its curve's velocity scale; default
+        `calibration.static_friction.STRIBECK_VELOCITY`)."""
         idx, n = self.index, self.num_sims
         hooks = hooks or {}
         self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)), hooks)
@@ -119,7 +121,8 @@ class JointReplay:
         load) written into `qfrc_applied` before each; joint angles [n, T, 8]."""
         idx, n = self.index, self.num_sims
         kinetic = np.broadcast_to(np.asarray(hooks.get("frictionloss", 0.0), float), (n,))
-        friction = StaticFriction(excess, kinetic)
+        vs = float(hooks.get("stribeck_velocity", STRIBECK_VELOCITY))
+        friction = StaticFriction(excess, kinetic, stribeck_velocity=vs)
         kp = self._gain[:, idx.finger_ctrl, 0]
         lo, hi = self.model.actuator_ctrlrange[idx.finger_ctrl].T
         f_lo = self._forcerange[:, idx.finger_ctrl, 0]

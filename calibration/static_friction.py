@@ -13,7 +13,8 @@ drive) while |tau| <= Fc + dF, the breakaway level (dF >= 0 the static excess, N
 physics step where the drive crosses it, the joint holds for the share of the step before the
 crossing (interpolated from the previous step's drive). A sliding
 joint gets dF exp(-|v| / vs) against its motion here (Fc from MuJoCo): the friction falls from
-the breakaway level towards the kinetic one as the joint speeds up (vs = `STRIBECK_VELOCITY`),
+the breakaway level towards the kinetic one as the joint speeds up (vs, `STRIBECK_VELOCITY` by
+default),
 so breaking away is continuous in dF (the friction just after it equals the drive just
 before it, and the crossing's step is shared) and a finite-difference Jacobian sees dF. A
 sliding joint sticks again once its velocity falls below `V_STICK` or turns against its
@@ -30,23 +31,34 @@ V_STICK = 1e-3
 """rad/s: a sliding joint slower than this sticks (the servo is overdamped: kd 2.63 N m s/rad
 turns it into 2.6 mN m of drive)."""
 STRIBECK_VELOCITY = 0.05
-"""rad/s: the Stribeck curve's velocity scale (fixed: the library fits the level, not the
-curve's width). The friction's fall, dF / vs, stays under the servo's damping (2.63 N m s/rad)
-up to dF = 0.13 N m; above it a joint that breaks away slips (it jumps, as real stick-slip
-does)."""
+"""rad/s: the Stribeck curve's default velocity scale vs (the gap workflow profiles it where it
+names stiction: `calibration.gap.joints.STRIBECK_BANK`). At 0.05 the friction's fall, dF / vs,
+stays under the servo's damping (2.63 N m s/rad) up to dF = 0.13 N m; above it a joint that
+breaks away slips (it jumps, as real stick-slip does)."""
 
 
 class StaticFriction:
     """The stuck/sliding state of n simulations' joints [n, J] and the friction torque they get.
 
     `excess` [n] (N m, dF >= 0) and `kinetic` [n] (N m, Fc >= 0): per simulation, shared by its
-    joints. Every joint starts stuck."""
+    joints; `stribeck_velocity` (rad/s, > 0): the curve's velocity scale vs, shared by all.
+    Every joint starts stuck."""
 
-    def __init__(self, excess: np.ndarray, kinetic: np.ndarray, joints: int = 8):
+    def __init__(
+        self,
+        excess: np.ndarray,
+        kinetic: np.ndarray,
+        joints: int = 8,
+        stribeck_velocity: float = STRIBECK_VELOCITY,
+    ):
         excess = np.asarray(excess, dtype=float)
         kinetic = np.broadcast_to(np.asarray(kinetic, dtype=float), excess.shape)
         if (excess < 0).any() or (kinetic < 0).any():
             raise ValueError("static friction: the excess and the kinetic level must be >= 0 N m")
+        if not stribeck_velocity > 0:
+            raise ValueError(f"static friction: the Stribeck velocity must be > 0 rad/s, got "
+                             f"{stribeck_velocity!r}")  # fmt: skip
+        self.stribeck_velocity = float(stribeck_velocity)
         ones = np.ones((1, joints))
         self.excess = excess[:, None] * ones
         self.breakaway = (excess + kinetic)[:, None] * ones
@@ -66,7 +78,7 @@ class StaticFriction:
         self.stuck = below & (self.stuck | slow)
         # sliding: against the motion (against the drive while it barely moves)
         direction = np.where(np.abs(velocity) < V_STICK, np.sign(drive), np.sign(velocity))
-        sliding = direction * self.excess * np.exp(-np.abs(velocity) / STRIBECK_VELOCITY)
+        sliding = direction * self.excess * np.exp(-np.abs(velocity) / self.stribeck_velocity)
         # the step of the breakaway: held until the drive crossed the level, then sliding at
         # the breakaway level (v ~ 0); `share` is the part of the step after the crossing
         rise = np.abs(drive) - np.abs(before)

@@ -48,6 +48,13 @@ def test_static_friction_holds_below_the_breakaway_and_shares_the_crossing_step(
     assert 0 < slow[0, 1] < slow[0, 0] < 0.1
     with pytest.raises(ValueError, match=">= 0"):
         StaticFriction(np.array([-0.1]), np.array([0.0]))
+    # the curve's velocity scale: at |v| = vs a sliding joint keeps 1/e of the excess
+    for vs in (0.01, 0.2):
+        g = StaticFriction(np.array([0.1]), np.array([0.0]), joints=1, stribeck_velocity=vs)
+        g.torque(np.array([[0.2]]), np.zeros((1, 1)))  # breaks away
+        assert g.torque(np.array([[0.2]]), np.array([[vs]]))[0, 0] == pytest.approx(0.1 / np.e)
+    with pytest.raises(ValueError, match="Stribeck velocity"):
+        StaticFriction(np.array([0.1]), np.array([0.0]), stribeck_velocity=0.0)
 
 
 def _hold(hooks: dict, offset: float = 0.004) -> np.ndarray:
@@ -96,6 +103,20 @@ def test_lugre_by_another_route_is_nearer_the_librarys_stiction_than_any_coulomb
         {"coulomb_friction": 0.05, "stiction": 0.1}
     )
     assert library_truth("asymmetric_kp", 0.15) == {}
+
+
+def test_the_stribeck_velocity_is_seen_in_lugre_friction_stepped_by_another_route():
+    """The gap workflow profiles stiction's curve (`joints.STRIBECK_BANK`): on slow triangles
+    of the LuGre model (0.15 / 0.05 N m) the library's switch at the same levels matches
+    several times better at a wide curve than at a narrow one, so the recordings show it."""
+    rec = record_outside(P, "lugre_stiction", 0.15, "slow", 2.0, 0.0, measured=False)
+    _, q_open, q_cmd = joint_commands(P, "slow", 2.0, 0.15, 0.0)
+    rms = {}
+    for vs in (0.01, 0.2):
+        hooks = {"frictionloss": 0.05, "static_friction": np.array([0.1]), "stribeck_velocity": vs}
+        q, _ = JointReplay(P, 1).replay(q_cmd, q_open, KP, KD, hooks)
+        rms[vs] = float(np.sqrt(((q[0] - rec.q) ** 2).mean()))
+    assert rms[0.2] < 0.5 * rms[0.01]
 
 
 def test_the_breakaway_detector_sees_a_joint_that_sets_off_late():
@@ -177,6 +198,22 @@ def test_the_stiction_scenarios_use_slow_triangles_and_judge_the_kinetic_level_o
     assert backlash["false_positive_rate"] == 1.0
     with pytest.raises(Exception, match="unknown joint protocol"):
         run_case({}, 0.0, 0, protocol="fast")
+
+
+def test_the_report_shows_the_profiled_stribeck_velocity():
+    from calibration.gap.report import _effect_lines
+
+    entry = {
+        "name": "stiction", "subsystem": "joints", "status": "accepted",
+        "params": {"dFs": {"value": 0.1, "unit": "N m", "ci95": [0.09, 0.11]}},
+        "evidence": {"delta_bic": -50.0, "held_out_rmse_before_rad": 0.004,
+                     "held_out_rmse_after_rad": 0.002},
+        "stribeck_velocity_rad_s": {"value": 0.5, "ci95": [0.2, None], "unit": "rad/s",
+                                    "at_range_end": True},
+    }  # fmt: skip
+    line = _effect_lines({"effects": [entry]})[-1]
+    assert "Stribeck velocity (at the searched range's end" in line
+    assert "vs (rad/s) | 0.5 | [0.2, open]" in line
 
 
 def test_the_report_says_what_the_simulator_cannot_carry():

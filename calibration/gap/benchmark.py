@@ -349,12 +349,15 @@ def _summary(rep: dict, seed: int) -> dict:
     the JSON so that runs over different seeds can be merged): the effects named with their
     first parameter (value, unit, 95% interval), the truth, the medians over channels of the
     test trial's shrink and of its RMSE after over the noise floor, and the unexplained flag
-    (with creep named: `creep_time_s`, its fitted time constant)."""
+    (with creep named: `creep_time_s`, its fitted time constant; with stiction:
+    `stribeck_velocity_rad_s`, its profiled velocity)."""
     tau = [e["time_constant_s"] for e in rep["effects"] if "time_constant_s" in e]
+    vs = [e["stribeck_velocity_rad_s"] for e in rep["effects"] if "stribeck_velocity_rad_s" in e]
     return {
         "seed": seed,
         "named": {e["name"]: next(iter(e["params"].values())) for e in rep["effects"]},
         **({"creep_time_s": tau[0]} if tau else {}),
+        **({"stribeck_velocity_rad_s": vs[0]} if vs else {}),
         "truth": rep["_truth"],
         "shrink_median": float(np.median([g["shrink"] for g in rep["gap"].values()])),
         "after_over_floor_median": float(

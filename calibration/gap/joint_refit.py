@@ -29,6 +29,7 @@ from calibration.errors import CalibrationError
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, held_frames
+from calibration.static_friction import STRIBECK_VELOCITY
 from estimation.lm import LMConfig, solve
 from writing_rl.sim.params import SimParams
 
@@ -95,6 +96,9 @@ class Simulator:
         mean of the gains' prior."""
         self.prior_weight = 0.0
         """Noise sd (rad) / `gain_prior_sd`: the prior's rows in every fit (0: none)."""
+        self.stribeck_velocity = STRIBECK_VELOCITY
+        """rad/s: stiction's Stribeck velocity in every replay that has it (held in the LM;
+        `calibration.gap.joints` profiles it where stiction is named)."""
 
     def run(self, recs: list[JointResponse], models: list[Model]) -> list[np.ndarray]:
         """Simulated measurements [n_models, T, 8] per recording."""
@@ -110,6 +114,8 @@ class Simulator:
             if any(v is not None for v in vals):
                 default = 2.0 if key == "force_limit" else 0.0
                 hooks[key] = np.array([default if v is None else v for v in vals])
+        if "static_friction" in hooks:
+            hooks["stribeck_velocity"] = self.stribeck_velocity
         out = []
         for r in recs:
             cmd = np.stack(

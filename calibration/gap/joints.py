@@ -19,7 +19,7 @@
    Per round the candidates are ranked cheaply first (the best start's SSE, forward
    simulations only) and the best `RANKED_FITS` fitted. Stiction is tried only when a fit
    recording moves a joint slowly (`SLOW_HOOKS`), else reported as not tried, with its
-   experiment.
+   experiment; where it is named, its Stribeck velocity is profiled over `STRIBECK_BANK`.
 4. Accept greedily, one effect per round, while the best candidate passes every gate
    (`calibration.gap.selection`): dBIC <= -10, its interval excludes the null value, held-out
    RMSE improves by >= 10%, not at a bound. A confounded runner-up within dBIC 6 makes the
@@ -76,6 +76,7 @@ from calibration.gap.selection import (
     effective_n,
     every_trial,
     judge_round,
+    profile_interval,
     split_trials,
     trial_counts,
 )
@@ -98,6 +99,13 @@ as not tried, with the experiment that would show them. Their replays step the s
 physics step at a time, 2-3x the cost of the others."""
 SLOW_MOTION_MIN_S = 0.5
 """s of slow command motion a fit recording needs before `SLOW_HOOKS` effects are tried."""
+STRIBECK_BANK = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
+"""rad/s: the Stribeck velocities at which a named stiction is refitted with the gains and the
+other effects (`_profile_stribeck`); a parabola in log velocity through the best and its
+neighbours gives one more. A real servo's curve is not known in advance: at a fixed 0.05 a
+LuGre friction (bristles, a Gaussian curve at 0.02 rad/s; `calibration.gap.outside`) was named
+10% low, its interval covering nothing; on its slow triangles the library's curve matches it
+best near 0.1-0.2 (the bristles' pre-sliding spreads the breakaway over more speed)."""
 
 
 @dataclass
@@ -304,6 +312,9 @@ def _final_refit(trials: JointTrials, sel: Selection, names: list[str]) -> None:
     given ones (`_alias_entry`)."""
     library = trials.library
     current, final_fit = fit(trials.sim, trials.fit, sel.model, list(sel.model.effects), library)
+    stribeck = None
+    if any(library[n].hook in SLOW_HOOKS for n in current.effects):
+        current, final_fit, stribeck = _profile_stribeck(trials, current, final_fit)
     sel.model = current
     final_held, n_eff = trials.held_rmse(current), trials.n_eff_of(final_fit)
     for i, name in enumerate(current.effects):  # the report gives the final values
@@ -312,6 +323,8 @@ def _final_refit(trials: JointTrials, sel: Selection, names: list[str]) -> None:
         value, half = current.effects[name], half_width(final_fit, i, n_eff)
         entry["params"][pname] = {**p, "value": value, "ci95": [value - half, value + half]}
         entry["evidence"]["held_out_rmse_after_rad"] = final_held
+        if stribeck is not None and library[name].hook in SLOW_HOOKS:
+            entry["stribeck_velocity_rad_s"] = stribeck
         if library[name].alias:  # won against a Kd held near the given one by the prior
             entry["status"] = "ambiguous"
             entry["competing"] = ALIAS_COMPETITOR[library[name].alias]
@@ -320,6 +333,49 @@ def _final_refit(trials: JointTrials, sel: Selection, names: list[str]) -> None:
         entry = _alias_entry(name, library[name], current, final_fit, trials.sim, n_eff, final_held)
         if entry is not None:
             sel.accepted.append(entry)
+
+
+def _profile_stribeck(trials: JointTrials, model: Model, fitted: dict) -> tuple[Model, dict, dict]:
+    """Stiction's Stribeck velocity for `model` (fitted at the simulator's current one:
+    `fitted`), profiled: the model refitted (gains and every effect) at each of
+    `STRIBECK_BANK`, and at the vertex of a parabola in log velocity through the best and its
+    neighbours. The simulator keeps the best velocity; returns (its model, its fit, the report
+    entry). The 95% interval is where the profile's SSE stays within chi2(1, 0.95) = 3.84 noise
+    variances of its minimum (the variance inflated by n / n_eff, as for the effects' own
+    intervals); an end the profile does not cross within the bank is None."""
+    sim, free = trials.sim, list(model.effects)
+    profile = {sim.stribeck_velocity: (model, fitted)}
+
+    def sse_at(vs: float) -> float:
+        if vs not in profile:
+            sim.stribeck_velocity = vs
+            profile[vs] = fit(sim, trials.fit, model, free, trials.library)
+        return profile[vs][1]["sse"]
+
+    bank = np.array(STRIBECK_BANK)
+    sses = np.array([sse_at(float(v)) for v in bank])
+    i = int(np.argmin(sses))
+    if 0 < i < len(bank) - 1:
+        lv = np.log(bank[i - 1 : i + 2])
+        a, b, _ = np.polyfit(lv, sses[i - 1 : i + 2], 2)
+        if a > 0:
+            sse_at(float(np.exp(np.clip(-b / (2 * a), lv[0], lv[2]))))
+    best = min(profile, key=lambda v: profile[v][1]["sse"])
+    sim.stribeck_velocity = best
+    best_model, best_fit = profile[best]
+    vss = np.array(sorted(profile))
+    values = np.array([profile[v][1]["sse"] for v in vss])
+    n, k = trials.n, 6 + len(free) + 1
+    sse = best_fit["sse"]
+    limit = sse + 3.84 * sse / max(n - k, 1) * (n / trials.n_eff_of(best_fit))
+    entry = {
+        "value": float(best),
+        "ci95": profile_interval(vss, values, best, limit),
+        "unit": "rad/s",
+        "searched_rad_s": [float(bank[0]), float(bank[-1])],
+        "at_range_end": bool(best <= bank[0] or best >= bank[-1]),
+    }
+    return best_model, best_fit, entry
 
 
 def _joint_report(

@@ -81,19 +81,25 @@ def _effect_lines(report: dict) -> list[str]:
             f"{k * ev[f'held_out_rmse_before_{si}']:.2f} -> "
             f"{k * ev[f'held_out_rmse_after_{si}']:.2f} {unit} |"
         )
-        if "time_constant_s" in e:  # creep's time constant, fitted with its share
-            tc = e["time_constant_s"]
-            ci = [f"{v:.3g}" if v is not None else "open" for v in tc["ci95"]]
-            lines.append(
-                f"| {e['subsystem']} | {e['name']} | time constant"
-                + (
-                    " (at the searched range's end: the holds cannot show more)"
-                    if tc["at_range_end"]
-                    else ""
-                )  # fmt: skip
-                + f" | tau (s) | {tc['value']:.3g} | [{ci[0]}, {ci[1]}] | - | - |"
-            )
+        for key, what, symbol, unit, end in PROFILED:  # a scale profiled with the effect
+            if key in e:
+                tc = e[key]
+                ci = [f"{v:.3g}" if v is not None else "open" for v in tc["ci95"]]
+                lines.append(
+                    f"| {e['subsystem']} | {e['name']} | {what}"
+                    + (f" (at the searched range's end: {end})" if tc["at_range_end"] else "")
+                    + f" | {symbol} ({unit}) | {tc['value']:.3g} | [{ci[0]}, {ci[1]}] | - | - |"
+                )
     return lines
+
+
+PROFILED = (
+    ("time_constant_s", "time constant", "tau", "s", "the holds cannot show more"),
+    ("stribeck_velocity_rad_s", "Stribeck velocity", "vs", "rad/s", "the recordings' speeds "
+     "cannot show more"),
+)  # fmt: skip
+"""Scales profiled beside an effect's parameter: (entry key, what, symbol, unit, what the
+searched range's end means): creep's time constant, stiction's Stribeck velocity."""
 
 
 def _gap_lines(report: dict) -> list[str]:

@@ -166,3 +166,32 @@ def backward_rejection(name: str, subsystem: str, delta_bic: float) -> dict:
         "effects",
         "delta_bic": delta_bic,
     }
+
+
+def profile_interval(taus, values, tau, limit) -> list[float | None]:
+    """The 95% interval of a positive scale parameter (a time constant, a velocity) from its
+    profile (`values`, SSE at sorted `taus`; `limit`: the SSE the interval's ends reach): a
+    parabola in log scale through the minimum and its two neighbours where the minimum is
+    inside (a refining search puts them close to it: interpolating linearly to the limit would
+    understate the width), else the first crossings of `limit` either way."""
+    i = int(np.searchsorted(taus, tau))
+    if 0 < i < len(taus) - 1:
+        lt = np.log(taus[i - 1 : i + 2])
+        a = np.polyfit(lt - lt[1], values[i - 1 : i + 2], 2)[0]
+        if a > 0:
+            half = math.sqrt((limit - values[i]) / a)
+            return [float(tau * math.exp(-half)), float(tau * math.exp(half))]
+    return [crossing_of(taus, values, tau, limit, -1), crossing_of(taus, values, tau, limit, 1)]
+
+
+def crossing_of(taus, values, tau, limit, side: int) -> float | None:
+    """Where the profile (`values` at sorted `taus`) first rises over `limit` going from `tau`
+    towards `side` (-1 smaller, +1 larger), interpolated in log scale; None if it never does."""
+    order = np.nonzero(taus < tau)[0][::-1] if side < 0 else np.nonzero(taus > tau)[0]
+    prev_t, prev_v = tau, values[np.searchsorted(taus, tau)]
+    for j in order:
+        if values[j] > limit:
+            w = (limit - prev_v) / max(values[j] - prev_v, 1e-300)
+            return float(np.exp(np.log(prev_t) + w * (np.log(taus[j]) - np.log(prev_t))))
+        prev_t, prev_v = taus[j], values[j]
+    return None

@@ -41,6 +41,7 @@ from calibration.gap.selection import (
     effective_n,
     every_trial,
     judge_round,
+    profile_interval,
     split_trials,
     trial_counts,
 )
@@ -228,41 +229,13 @@ def profile_creep_time(
     values = np.array([profile[t][0] for t in taus])
     entry = {
         "value": float(tau),
-        "ci95": _profile_interval(taus, values, tau, limit),
+        "ci95": profile_interval(taus, values, tau, limit),
         "unit": "s",
         "searched_s": [float(bank[0]), float(bank[-1])],
         "longest_hold_s": hold,
         "at_range_end": bool(tau >= 0.99 * bank[-1] or tau <= 1.01 * bank[0]),
     }
     return entry, x, sse
-
-
-def _profile_interval(taus, values, tau, limit) -> list[float | None]:
-    """The 95% interval of the time constant from its profile (`values`, SSE at sorted
-    `taus`): a parabola in log time through the minimum and its two neighbours where the
-    minimum is inside (the bounded search puts them close to it: interpolating linearly to the
-    limit would understate the width), else the first crossings of `limit` either way."""
-    i = int(np.searchsorted(taus, tau))
-    if 0 < i < len(taus) - 1:
-        lt = np.log(taus[i - 1 : i + 2])
-        a = np.polyfit(lt - lt[1], values[i - 1 : i + 2], 2)[0]
-        if a > 0:
-            half = math.sqrt((limit - values[i]) / a)
-            return [float(tau * math.exp(-half)), float(tau * math.exp(half))]
-    return [_crossing(taus, values, tau, limit, -1), _crossing(taus, values, tau, limit, 1)]
-
-
-def _crossing(taus, values, tau, limit, side: int) -> float | None:
-    """Where the profile (`values` at sorted `taus`) first rises over `limit` going from `tau`
-    towards `side` (-1 shorter, +1 longer), interpolated in log time; None if it never does."""
-    order = np.nonzero(taus < tau)[0][::-1] if side < 0 else np.nonzero(taus > tau)[0]
-    prev_t, prev_v = tau, values[np.searchsorted(taus, tau)]
-    for j in order:
-        if values[j] > limit:
-            w = (limit - prev_v) / max(values[j] - prev_v, 1e-300)
-            return float(np.exp(np.log(prev_t) + w * (np.log(taus[j]) - np.log(prev_t))))
-        prev_t, prev_v = taus[j], values[j]
-    return None
 
 
 def _forward_rounds(
