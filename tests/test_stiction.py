@@ -165,10 +165,12 @@ def test_stiction_is_in_the_library_but_not_carried_into_the_simulator():
     effects = {"stiction": 0.1, "coulomb_friction": 0.05}
     assert params_update(effects, lib) == {"hand": {"joint_friction": 0.05}}
     assert not_in_simulator(effects, lib) == ["stiction"]
-    fitted = {"joints": {"kp": [30.0] * 8, "kd": [2.6] * 8, "effects": effects}}
+    fitted = {"joints": {"kp": [30.0] * 8, "kd": [2.6] * 8, "effects": effects,
+                         "stribeck_velocity_rad_s": 0.1}}  # fmt: skip
     update, details = calibration_update(fitted)
     assert "stiction" not in str(update)
     assert details["not_in_simulator"] == ["stiction"]
+    assert details["stribeck_velocity_rad_s"] == 0.1  # the excess means something only with it
 
 
 def test_the_stiction_scenarios_use_slow_triangles_and_judge_the_kinetic_level_optional():

@@ -99,6 +99,8 @@ as not tried, with the experiment that would show them. Their replays step the s
 physics step at a time, 2-3x the cost of the others."""
 SLOW_MOTION_MIN_S = 0.5
 """s of slow command motion a fit recording needs before `SLOW_HOOKS` effects are tried."""
+VERTEX_MIN_LOG_STEP = 0.05
+"""A profile's parabola vertex closer than this (in log velocity) to a bank point is not fitted."""
 STRIBECK_BANK = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 """rad/s: the Stribeck velocities at which a named stiction is refitted with the gains and the
 other effects (`_profile_stribeck`); a parabola in log velocity through the best and its
@@ -339,35 +341,42 @@ def _profile_stribeck(trials: JointTrials, model: Model, fitted: dict) -> tuple[
     """Stiction's Stribeck velocity for `model` (fitted at the simulator's current one:
     `fitted`), profiled: the model refitted (gains and every effect) at each of
     `STRIBECK_BANK`, and at the vertex of a parabola in log velocity through the best and its
-    neighbours. The simulator keeps the best velocity; returns (its model, its fit, the report
-    entry). The 95% interval is where the profile's SSE stays within chi2(1, 0.95) = 3.84 noise
-    variances of its minimum (the variance inflated by n / n_eff, as for the effects' own
-    intervals); an end the profile does not cross within the bank is None."""
+    neighbours (unless it lies within `VERTEX_MIN_LOG_STEP` of a bank point), each judged by the
+    fits' own objective (the data's SSE plus the gains' prior). The simulator keeps the best
+    velocity; returns (its model, its fit, the report entry). The 95% interval is where the
+    profile's objective stays within chi2(1, 0.95) = 3.84 noise variances of its minimum (the
+    variance inflated by n / n_eff, as for the effects' own intervals); an end the profile does
+    not cross within the bank is None. The selection's dBIC and the backward pass judged
+    stiction at the default velocity; its value, interval and held-out RMSE in the report are
+    those at the profiled one (conditional on it)."""
     sim, free = trials.sim, list(model.effects)
     profile = {sim.stribeck_velocity: (model, fitted)}
 
-    def sse_at(vs: float) -> float:
+    def objective_at(vs: float) -> float:
         if vs not in profile:
             sim.stribeck_velocity = vs
             profile[vs] = fit(sim, trials.fit, model, free, trials.library)
-        return profile[vs][1]["sse"]
+        return profile[vs][1]["objective"]
 
     bank = np.array(STRIBECK_BANK)
-    sses = np.array([sse_at(float(v)) for v in bank])
-    i = int(np.argmin(sses))
+    objectives = np.array([objective_at(float(v)) for v in bank])
+    i = int(np.argmin(objectives))
     if 0 < i < len(bank) - 1:
         lv = np.log(bank[i - 1 : i + 2])
-        a, b, _ = np.polyfit(lv, sses[i - 1 : i + 2], 2)
-        if a > 0:
-            sse_at(float(np.exp(np.clip(-b / (2 * a), lv[0], lv[2]))))
-    best = min(profile, key=lambda v: profile[v][1]["sse"])
+        a, b, _ = np.polyfit(lv, objectives[i - 1 : i + 2], 2)
+        vertex = -b / (2 * a) if a > 0 else lv[1]
+        # a vertex next to a bank point adds nothing and would make the interval's parabola
+        # pass through two near-identical points
+        if np.min(np.abs(vertex - np.log(bank))) > VERTEX_MIN_LOG_STEP:
+            objective_at(float(np.exp(np.clip(vertex, lv[0], lv[2]))))
+    best = min(profile, key=lambda v: profile[v][1]["objective"])
     sim.stribeck_velocity = best
     best_model, best_fit = profile[best]
     vss = np.array(sorted(profile))
-    values = np.array([profile[v][1]["sse"] for v in vss])
+    values = np.array([profile[v][1]["objective"] for v in vss])
     n, k = trials.n, 6 + len(free) + 1
     sse = best_fit["sse"]
-    limit = sse + 3.84 * sse / max(n - k, 1) * (n / trials.n_eff_of(best_fit))
+    limit = best_fit["objective"] + 3.84 * sse / max(n - k, 1) * (n / trials.n_eff_of(best_fit))
     entry = {
         "value": float(best),
         "ci95": profile_interval(vss, values, best, limit),
@@ -412,6 +421,11 @@ def _joint_report(
             "kp": kp.tolist(),
             "kd": kd.tolist(),
             "effects": dict(current.effects),
+            **(
+                {"stribeck_velocity_rad_s": sim.stribeck_velocity}
+                if any(trials.library[n].hook in SLOW_HOOKS for n in current.effects)
+                else {}
+            ),
             "gains_at_bound": gains_at_bound(current, sim),
             "gain_prior_sd": sim.gain_prior_sd,
         },

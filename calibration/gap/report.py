@@ -213,6 +213,8 @@ def calibration_update(fitted: dict, withheld: set[str] = frozenset()) -> tuple[
         update = _merge_update(update, {"hand": {"kp": j["kp"], "kd": j["kd"]}})
         update = _merge_update(update, params_update(j["effects"], library))
         details["joint_effects"] = j["effects"]
+        if "stribeck_velocity_rad_s" in j:  # the velocity stiction's excess was fitted at
+            details["stribeck_velocity_rad_s"] = j["stribeck_velocity_rad_s"]
         missing = not_in_simulator(j["effects"], library)
         if missing:  # named, but the simulator cannot carry them: here for the record only
             details["not_in_simulator"] = missing
