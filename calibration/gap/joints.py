@@ -77,6 +77,7 @@ from calibration.gap.selection import (
     every_trial,
     judge_round,
     profile_interval,
+    profile_limit,
     split_trials,
     trial_counts,
 )
@@ -249,6 +250,11 @@ def _ranked_out(name: str, round_no: int, ratio: float) -> dict:
     }
 
 
+def _has_slow_effect(model: Model, library: dict[str, Effect]) -> bool:
+    """Whether the model names a `SLOW_HOOKS` effect (stiction)."""
+    return any(library[n].hook in SLOW_HOOKS for n in model.effects)
+
+
 def _not_tried(effect: Effect, slow_s: float) -> dict:
     """The rejected entry of a `SLOW_HOOKS` effect that the fit recordings cannot show
     (`slow_s`: their longest slow stretch, s)."""
@@ -315,7 +321,7 @@ def _final_refit(trials: JointTrials, sel: Selection, names: list[str]) -> None:
     library = trials.library
     current, final_fit = fit(trials.sim, trials.fit, sel.model, list(sel.model.effects), library)
     stribeck = None
-    if any(library[n].hook in SLOW_HOOKS for n in current.effects):
+    if _has_slow_effect(current, library):
         current, final_fit, stribeck = _profile_stribeck(trials, current, final_fit)
     sel.model = current
     final_held, n_eff = trials.held_rmse(current), trials.n_eff_of(final_fit)
@@ -374,9 +380,10 @@ def _profile_stribeck(trials: JointTrials, model: Model, fitted: dict) -> tuple[
     best_model, best_fit = profile[best]
     vss = np.array(sorted(profile))
     values = np.array([profile[v][1]["objective"] for v in vss])
-    n, k = trials.n, 6 + len(free) + 1
-    sse = best_fit["sse"]
-    limit = best_fit["objective"] + 3.84 * sse / max(n - k, 1) * (n / trials.n_eff_of(best_fit))
+    k = 6 + len(free) + 1
+    limit = profile_limit(
+        best_fit["objective"], best_fit["sse"], trials.n, k, trials.n_eff_of(best_fit)
+    )
     entry = {
         "value": float(best),
         "ci95": profile_interval(vss, values, best, limit),
@@ -423,7 +430,7 @@ def _joint_report(
             "effects": dict(current.effects),
             **(
                 {"stribeck_velocity_rad_s": sim.stribeck_velocity}
-                if any(trials.library[n].hook in SLOW_HOOKS for n in current.effects)
+                if _has_slow_effect(current, trials.library)
                 else {}
             ),
             "gains_at_bound": gains_at_bound(current, sim),

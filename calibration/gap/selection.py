@@ -168,6 +168,13 @@ def backward_rejection(name: str, subsystem: str, delta_bic: float) -> dict:
     }
 
 
+def profile_limit(best: float, sse: float, n: int, k: int, n_eff: float) -> float:
+    """The objective a profile's 95% interval reaches: its minimum `best` plus chi2(1, 0.95) =
+    3.84 noise variances (`sse` over n - k degrees of freedom, inflated by n / n_eff, as for the
+    effects' own intervals)."""
+    return best + 3.84 * sse / max(n - k, 1) * (n / n_eff)
+
+
 def profile_interval(taus, values, tau, limit) -> list[float | None]:
     """The 95% interval of a positive scale parameter (a time constant, a velocity) from its
     profile (`values`, SSE at sorted `taus`; `limit`: the SSE the interval's ends reach): a

@@ -42,6 +42,7 @@ from calibration.gap.selection import (
     every_trial,
     judge_round,
     profile_interval,
+    profile_limit,
     split_trials,
     trial_counts,
 )
@@ -224,7 +225,7 @@ def profile_creep_time(
     sse, x = profile[tau]
     f.creep_time = trials.creep_time = tau
     n = max(trials.n, len(x) + 1)
-    limit = sse + 3.84 * sse / (n - len(x)) * (n / trials.model_n_eff(f, x))
+    limit = profile_limit(sse, sse, n, len(x), trials.model_n_eff(f, x))
     taus = np.array(sorted(profile))
     values = np.array([profile[t][0] for t in taus])
     entry = {
