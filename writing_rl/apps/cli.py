@@ -9,6 +9,8 @@ inhand estimate [--json OUT] [--plot PNG]     the tactile estimator against grou
 inhand train [--run DIR] [--preset P] [--<setting> V ...] | --resume DIR   PPO (TorchRL)
 inhand evaluate [CKPT] [--json OUT]           a policy on Table I's shapes, digits and text
 inhand write TEXT [--checkpoint CKPT] --out PNG   the hand writes TEXT in simulation
+inhand tools [CKPT] [--json OUT]              the policy zero-shot on other pens (a sweep)
+inhand ablation [--train] [--json OUT]        Raw SP, Compliant SP and full (Fig. 8)
 inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
 inhand bench train [--json]                   PPO frames/s end to end vs collection only
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
@@ -244,6 +246,47 @@ def _evaluate(args: argparse.Namespace) -> int:
         f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}, {text_png}",
         file=sys.stderr,
     )
+    return 0
+
+
+def _tools(args: argparse.Namespace) -> int:
+    from writing_rl.learn.evaluate import SHIPPED
+    from writing_rl.learn.tool_sweep import STEPS, sweep, write_sweep
+
+    path = Path(args.checkpoint) if args.checkpoint else SHIPPED
+    _at_least("--episodes", args.episodes, 1)
+    steps = STEPS if args.steps is None else tuple(args.steps)
+    report = sweep(
+        path,
+        episodes=args.episodes,
+        properties=tuple(args.properties),
+        steps=steps,
+        combinations=None if args.combinations else {},
+        progress=not args.quiet,
+    )
+    written = write_sweep(report, args.json)
+    print(_json(report["summary"], indent=2))
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from writing_rl.learn.ablation import evaluate_all, train_all, train_commands, write_ablation
+    from writing_rl.task.writing_task import as_stroke
+
+    _at_least("--seeds", args.seeds, 0)
+    _at_least("--frames", args.frames, 1)
+    for name in args.strokes:
+        as_stroke(name)  # an unknown stroke is refused before any work
+    if args.commands:
+        print("\n".join(train_commands(args.root, args.seeds, args.frames, args.strokes)))
+        return 0
+    if args.train:
+        train_all(args.root, args.seeds, args.frames, args.strokes, progress=not args.quiet)
+    report = evaluate_all(args.root, args.seeds, args.strokes, progress=not args.quiet)
+    written = write_ablation(report, args.json)
+    print(_json({"summary": report["summary"], "ordering": report["ordering"]}, indent=2))
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
     return 0
 
 
@@ -527,14 +570,17 @@ def _parser_estimate(sub) -> None:
 
 def _parser_train(sub) -> None:
     """`inhand train`."""
+    from writing_rl.learn.config import PRESETS
+
     train = sub.add_parser("train", help="PPO training (the main job)")
     train.add_argument("--run", default=None, help="run folder (default: runs/train-PRESET)")
     train.add_argument(
         "--preset",
         default=None,
-        choices=["default", "paper"],
+        choices=list(PRESETS),
         help="the settings the options change (default: default; the defaults shown below "
-        "are the default preset's)",
+        "are the default preset's; raw_sp and compliant_sp: the ablation's variants, "
+        "`inhand ablation`)",
     )
     train.add_argument(
         "--resume",
@@ -586,6 +632,80 @@ def _parser_evaluate(sub) -> None:
     )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)
+
+
+def _parser_ablation(sub) -> None:
+    """`inhand ablation`."""
+    from writing_rl.learn.ablation import STROKES
+
+    abl = sub.add_parser(
+        "ablation", help="the paper's ablation: Raw SP, Compliant SP and full, trained alike"
+    )
+    abl.add_argument(
+        "--root",
+        default="runs/ablation",
+        help="the runs, one folder per variant and seed: ROOT/<preset>-seed<k> "
+        "(default: %(default)s)",
+    )
+    abl.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    abl.add_argument(
+        "--frames",
+        type=int,
+        default=3_000_000,
+        help="each run's budget, for --train and --commands (default: %(default)s)",
+    )
+    abl.add_argument("--strokes", nargs="+", default=list(STROKES))
+    abl.add_argument(
+        "--train", action="store_true", help="train the missing runs first (hours on 2 cores)"
+    )
+    abl.add_argument("--commands", action="store_true", help="print the training commands and stop")
+    abl.add_argument(
+        "--json",
+        default="runs/ablation/ablation.json",
+        help="also writes .md and .png beside it (default: %(default)s)",
+    )
+    abl.add_argument("--quiet", action="store_true")
+    abl.set_defaults(func=_ablation)
+
+
+def _parser_tools(sub) -> None:
+    """`inhand tools`."""
+    from writing_rl.learn.tool_sweep import PROPERTIES
+
+    tools = sub.add_parser(
+        "tools", help="the policy zero-shot on other pens: radius, length, mass, frictions"
+    )
+    tools.add_argument("checkpoint", nargs="?", default=None, help="(default: the shipped policy)")
+    tools.add_argument(
+        "--json",
+        default="runs/tools/tools.json",
+        help="also writes .md and one PNG per property beside it (default: %(default)s)",
+    )
+    tools.add_argument(
+        "--episodes", type=int, default=3, help="per stroke and value (default: %(default)s)"
+    )
+    tools.add_argument(
+        "--properties",
+        nargs="+",
+        default=list(PROPERTIES),
+        choices=PROPERTIES,
+        help="the pen's properties to sweep (default: all)",
+    )
+    tools.add_argument(
+        "--steps",
+        nargs="+",
+        type=float,
+        default=None,
+        help="values in randomization half-widths from nominal (default: -1.5 -1 -0.5 0.5 1 1.5)",
+    )
+    tools.add_argument(
+        "--no-combinations",
+        dest="combinations",
+        action="store_false",
+        help="skip the combined pens (short heavy, long light, slippery)",
+    )
+    tools.add_argument("--quiet", action="store_true")
+    tools.set_defaults(func=_tools)
 
 
 def _parser_write(sub) -> None:
@@ -756,6 +876,8 @@ SUBCOMMANDS = (
     _parser_train,
     _parser_evaluate,
     _parser_write,
+    _parser_tools,
+    _parser_ablation,
     _parser_record_sim,
     _parser_calibrate,
     _parser_export,

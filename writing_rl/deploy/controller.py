@@ -282,7 +282,7 @@ def replay(
         worst = max(worst, float(np.abs(obs - r.observation.astype(float)).max()))
         action = ctrl.act(obs)
         r = task.step(action[None])
-        trace_step(rec, r, task.targets(), np.array([active]))
+        trace_step(rec, r, task.targets(), np.array([active]), task)
         active = active and not bool(r.terminated[0] | r.truncated[0])
         if not active:
             break

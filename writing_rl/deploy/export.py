@@ -124,6 +124,13 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
     from writing_rl.learn.evaluate import load_policy
 
     actor, config, params = load_policy(checkpoint)
+    if config.wrist != "compliant" or not config.observe_extrinsic:
+        raise InhandError(
+            f"{checkpoint}: an ablation variant (wrist {config.wrist}, observe_extrinsic "
+            f"{config.observe_extrinsic}, preset {config.preset}) is a comparison in simulation; "
+            "the controller runs the compliant wrist and the estimator: export a run of the "
+            "default preset"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     module = MeanPolicy(actor).eval()

@@ -19,7 +19,7 @@ from writing_rl.errors import ParameterError
 from writing_rl.learn.networks import CRITIC_INPUTS, CriticInputs
 from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
 from writing_rl.task.reward import RewardConfig
-from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig
+from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig, WristControl
 
 MAX_SEED = 2**32 - 1
 """The largest seed (numpy's and torch's generators take it; the task seeds s + i)."""
@@ -49,6 +49,11 @@ class TrainConfig:
     randomize: float = TaskConfig.randomize
     pool_size: int = TaskConfig.pool_size
     pose_source: PoseSourceName = TaskConfig.pose_source
+    wrist: WristControl = TaskConfig.wrist
+    """`TaskConfig.wrist`: `compliant` (the project's hand) or `fixed` (the Raw SP ablation)."""
+    observe_extrinsic: bool = TaskConfig.observe_extrinsic
+    """`TaskConfig.observe_extrinsic`: False for the ablation's SP variants (no estimate of the
+    pen's pose or its tip contact in the observation)."""
     track_termination_mm: float = 10.0
     """Early termination on a lost track in training (`TaskConfig.max_track_error`, mm): a
     pen-down step whose tip is further than this from the target ends the episode; 0: off.
@@ -132,6 +137,8 @@ class TrainConfig:
             randomize=self.randomize,
             pool_size=self.pool_size,
             pose_source=self.pose_source,
+            wrist=self.wrist,
+            observe_extrinsic=self.observe_extrinsic,
             reward=RewardConfig(
                 sigma_pos=self.reward_sigma_pos_mm / 1000, r_smooth=self.reward_smooth
             ),
@@ -223,6 +230,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "total_frames": 8_000_000,
         "strokes": ("circle_small",),
     },
+    # the paper's ablation (Sec. V-C.1, Fig. 8; `inhand ablation`): Raw SP, a policy on
+    # fingertip touch and joints alone with the wrist holding its height; Compliant SP, the
+    # same observation with the compliant wrist keeping 0.5 N. Everything else is the
+    # default's, so `--preset default` with the same strokes and budget is the full variant.
+    "raw_sp": {"wrist": "fixed", "observe_extrinsic": False},
+    "compliant_sp": {"observe_extrinsic": False},
 }
 
 

@@ -32,7 +32,7 @@ from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, wr
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import DIGITS, SHAPES, make_stroke
-from writing_rl.task.writing_task import WritingTask
+from writing_rl.task.writing_task import END_CAUSES, WritingTask
 
 TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
     "circle_small": {"perimeter_m": 0.094, "x_err_mm": 0.087, "y_err_mm": 0.074},
@@ -105,11 +105,16 @@ def rollout(
 
 
 def run_episodes(
-    task: WritingTask, actor, progress: bool = False, max_steps: int | None = None
+    task: WritingTask,
+    actor,
+    progress: bool = False,
+    max_steps: int | None = None,
+    record=None,
 ) -> dict:
     """Stroke i in environment i of `task`, from a reset, with the actor's mean action, until
     every stroke ended or terminated (or `max_steps` steps); per-step traces [N, T, ...]
-    (`rollout`'s result)."""
+    (`rollout`'s result). `record(task)`, if given, returns more per-step arrays [N, ...] by
+    name, traced after each step beside the others."""
     n, cfg = task.num_envs, task.config
     strokes = task.stroke_names
     r = task.reset(strokes=np.arange(n))
@@ -117,18 +122,24 @@ def run_episodes(
     if max_steps is not None:
         steps = min(steps, max_steps)
     active = np.ones(n, dtype=bool)
+    ended = np.zeros(n, dtype=bool)  # terminated or unstable before the stroke's end
     rec = new_trace()
     for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
         obs = torch.from_numpy(r.observation)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = actor(TensorDict({"observation": obs}, [n]))["action"].numpy()
         r = task.step(action)
-        trace_step(rec, r, task.targets(), active.copy())
+        trace_step(rec, r, task.targets(), active.copy(), task)
+        for key, value in (record(task) if record else {}).items():
+            rec.setdefault(key, []).append(np.array(value, copy=True))
+        ended |= active & (r.terminated | r.unstable)
         active &= ~(r.terminated | r.truncated)
         if not active.any():
             break
-    out = {k: np.stack(v, axis=1) for k, v in rec.items()}
-    out["completed"] = task.t >= task.stroke_len[task.stroke] - 1
+    out = {k: np.stack(v, axis=1) for k, v in rec.items() if v}
+    # (an environment that ended early keeps stepping while others run: its step counter
+    # alone would call it completed)
+    out["completed"] = (task.t >= task.stroke_len[task.stroke] - 1) & ~ended
     out["strokes"] = strokes
     out["touch_force"] = cfg.touch_force
     return out
@@ -157,10 +168,27 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
             "estimate_x_err_mm": float(np.abs(est_err[:, 0]).mean()) if len(err) else nan,
             "estimate_y_err_mm": float(np.abs(est_err[:, 1]).mean()) if len(err) else nan,
         }
+        if "end_cause" in run:  # the grasp over the episode, and why it ended
+            out[name].update(grasp_metrics(run, i))
         if name in DIGITS:  # a glyph: how legible (`writing_rl.task.legibility`)
             paths = list(make_stroke(name).paths)
             out[name].update(legibility(name, tip[:, :2], tg, paths).as_dict())
     return out
+
+
+def grasp_metrics(run: dict, i: int) -> dict:
+    """Episode `i`'s grasp (a trace recorded with the task): `max_slide_mm` (the grasp's
+    furthest slide on the pen), `max_tilt_deg` (the pen's largest tilt from its start), over
+    the running steps, and `end_cause` (`END_CAUSES`: why it was terminated; "" if it ran to
+    its end)."""
+    running = run["active"][i]
+    if not running.any():
+        return {"max_slide_mm": float("nan"), "max_tilt_deg": float("nan"), "end_cause": ""}
+    return {
+        "max_slide_mm": float(1000 * run["slide"][i][running].max()),
+        "max_tilt_deg": float(run["tilt_deg"][i][running].max()),
+        "end_cause": END_CAUSES[int(run["end_cause"][i][running][-1])],
+    }
 
 
 def subset(run: dict, rows: list[int]) -> dict:

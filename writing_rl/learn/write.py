@@ -27,7 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from writing_rl.errors import ParameterError
-from writing_rl.learn.traces import new_trace, trace_step
+from writing_rl.learn.traces import STEP_KEYS, new_trace, trace_step
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
@@ -92,7 +92,7 @@ def write_text(
     r = task.reset(strokes=np.zeros(1, np.int64))
     origin0 = task.origin[0].copy()
     stage0 = task.sim.wrist_xy()[0]
-    out = {k: [] for k in new_trace()}
+    out = {k: [] for k in STEP_KEYS}
     completed = np.zeros(len(glyphs), dtype=bool)
     alive, dropped_at = True, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)

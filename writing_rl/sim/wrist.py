@@ -45,6 +45,9 @@ class CompliantWrist:
         self.force = np.zeros(num_envs)
         self.armed = np.ones(num_envs, dtype=bool)  # may contact start the transition?
         self.air_load = np.zeros(num_envs)  # N: the servo's load with the pen in the air (tare)
+        self.fixed = np.zeros(num_envs, dtype=bool)
+        """[N] wrists that hold their command whatever the force and the target (a setting,
+        not state: the Raw SP ablation's wrist without control)."""
 
     def reset(self, ids: np.ndarray | slice, z_cmd: np.ndarray | float, z_target: float) -> None:
         """Position mode, command `z_cmd`, descending towards `z_target`."""
@@ -100,7 +103,8 @@ class CompliantWrist:
             1.0,
             np.where(self.mode == WristMode.TRANSITION, self.transition_i / n, 0.0),
         )
-        self.z_cmd = self.z_cmd + (1.0 - blend) * u_pos + blend * u_force
+        moved = self.z_cmd + (1.0 - blend) * u_pos + blend * u_force  # (this order: as ever)
+        self.z_cmd = np.where(self.fixed, self.z_cmd, moved)
 
         # mode changes for the next cycle
         pos = self.mode == WristMode.POSITION

@@ -58,6 +58,13 @@ ActionMode = Literal["offset", "delta"]
 ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
 PoseSourceName = Literal["estimator", "estimator:paper", "privileged"]
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSourceName)
+WristControl = Literal["compliant", "fixed"]
+WRIST_CONTROLS: tuple[str, ...] = get_args(WristControl)
+END_CAUSES = ("", "slid", "tilted", "grip lost", "off paper", "off track")
+"""Why an episode was terminated (`WritingTask.end_cause` indexes it; "" while it runs): the
+grasp slid `drop_distance` along or across the pen, the pen tilted `max_tilt_deg`, the
+fingertips' forces were all lost, the tip was off the paper too long, or (training only) the
+tip left the target by `max_track_error`; the first that applies, in this order."""
 
 
 def as_stroke(stroke: str | Stroke) -> Stroke:
@@ -110,6 +117,16 @@ class TaskConfig:
     """Where the observation's pen pose and extrinsic contact come from: `estimator` (the
     tactile estimator, default formulation), `estimator:paper`, or `privileged` (simulator
     values). A `source=` object passed to `WritingTask` overrides it."""
+    wrist: WristControl = "compliant"
+    """`compliant`: the wrist's position-force controller (Sec. IV-B.2) holds the tip force
+    and lifts and lowers the pen; `fixed`: the wrist holds the height the grasp's descent left
+    it at (the paper's Raw SP ablation, Sec. V-C.1): contact is the fingers' alone, and a
+    pen-up move cannot lift the pen."""
+    observe_extrinsic: bool = True
+    """The observation carries the pose source's estimate (`OBS_SOURCE_KEYS`: pen axis,
+    extrinsic contact position and force, target error). False zeroes those entries (the
+    width stays, so the networks are the same): the ablation's SP variants, which see
+    fingertip touch, joints and the target only (Sec. V-C.1)."""
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
@@ -141,6 +158,12 @@ class TaskConfig:
         if self.pose_source not in POSE_SOURCES:
             raise ParameterError(
                 f"task.pose_source = {self.pose_source!r}: expected one of {POSE_SOURCES}"
+            )
+        if self.wrist not in WRIST_CONTROLS:
+            raise ParameterError(f"task.wrist = {self.wrist!r}: expected one of {WRIST_CONTROLS}")
+        if not isinstance(self.observe_extrinsic, bool):
+            raise ParameterError(
+                f"task.observe_extrinsic = {self.observe_extrinsic!r}: expected true or false"
             )
         if not self.strokes:
             raise ParameterError("task.strokes is empty: name at least one stroke")
@@ -237,6 +260,7 @@ def target_columns() -> dict[str, slice]:
 
 
 TARGET = target_columns()
+_OBS_SLICES = observation_slices()
 
 TRUTH_LAYOUT = {
     "tip_pos": 3,  # m, stroke frame
@@ -298,6 +322,7 @@ class WritingTask:
         cfg = self.config
         self.pool = grasped_pool(self.params, cfg.pool_size, cfg.pool_seed, cfg.randomize, nthread)
         self.sim = HandSim(self.params, num_envs, seed=seed, nthread=nthread)
+        self.sim.wrist.fixed[:] = cfg.wrist == "fixed"
         self.rng = self.sim.rng
         from writing_rl.sense.kinematics import HandKinematics
 
@@ -340,6 +365,12 @@ class WritingTask:
         self.z_down = np.zeros(n)  # the wrist's descent target
         self.prev_action = np.zeros((n, NUM_ACTIONS))
         self.off_paper = np.zeros(n, dtype=np.int64)
+        self.end_cause = np.zeros(n, dtype=np.int64)
+        """[N] index into `END_CAUSES` of the last step's termination (0: not terminated)."""
+        self.slide = np.zeros(n)
+        """[N] m the grasp has slid on the pen since the episode's start (last step)."""
+        self.tilt_deg = np.zeros(n)
+        """[N] deg the pen axis has tilted from its start (last step)."""
         self.lifted = np.zeros(n, dtype=bool)  # has the wrist been told to lift the pen?
         self.f_ext = np.zeros(n)
         self._last: StepResult | None = None
@@ -412,6 +443,8 @@ class WritingTask:
         self.z_down[ids] = sim.wrist.z_target[ids]
         self.prev_action[ids] = 0.0
         self.off_paper[ids] = 0
+        self.end_cause[ids] = 0
+        self.slide[ids] = self.tilt_deg[ids] = 0.0
         self.lifted[ids] = False
         self.source.reset(sim, ids)
         self.episodes += len(ids)
@@ -548,7 +581,7 @@ class WritingTask:
         """The policy's input [n, OBS_DIM] from touch, the pose source's estimate `est`, the
         joint angles and the target the step should reach (`assemble_observation`)."""
         in_contact, contact_pos, contact_force = contacts
-        return assemble_observation(
+        obs = assemble_observation(
             in_contact,
             contact_pos,
             contact_force,
@@ -563,6 +596,10 @@ class WritingTask:
             target,
             action,
         )
+        if not self.config.observe_extrinsic:
+            for key in OBS_SOURCE_KEYS:
+                obs[:, _OBS_SLICES[key]] = 0.0
+        return obs
 
     def _truth(self, ids: np.ndarray, now: np.ndarray) -> dict[str, np.ndarray]:
         """The simulator's ground truth (`TRUTH_LAYOUT`, stroke frame) against the target of
@@ -607,18 +644,24 @@ class WritingTask:
         slid = np.linalg.norm(sim.pen_in_hand()[ids] - self.in_hand0[ids], axis=1)
         tilt_cos = np.einsum("ni,ni->n", truth["pen_axis"], self.axis0[ids])
         lost = truth["pad_force"].sum(axis=1) < cfg.touch_force
-        dropped = (slid > cfg.drop_distance) | (tilt_cos < math.cos(math.radians(cfg.max_tilt_deg)))
+        tilted = tilt_cos < math.cos(math.radians(cfg.max_tilt_deg))
         off_track = np.zeros_like(pen_down)
         if math.isfinite(cfg.max_track_error):  # training's early termination only
             off_track = pen_down & (
                 np.linalg.norm(truth["track_err"], axis=1) > cfg.max_track_error
             )
-        terminated = (dropped | lost | (off_paper > off_limit) | off_track) & ~unstable
+        causes = (slid > cfg.drop_distance, tilted, lost, off_paper > off_limit, off_track)
+        terminated = np.logical_or.reduce(causes) & ~unstable
+        first = 1 + np.argmax(np.stack(causes), axis=0)
+        self.end_cause[ids] = np.where(terminated, first, 0)
+        self.slide[ids] = slid
+        self.tilt_deg[ids] = np.degrees(np.arccos(np.clip(tilt_cos, -1.0, 1.0)))
         truncated = (self.t[ids] >= self.stroke_len[self.stroke[ids]] - 1) | unstable
         return terminated, truncated
 
 
 __all__ = [
+    "END_CAUSES",
     "OBSERVATION_LAYOUT",
     "OBS_DIM",
     "TARGET_LAYOUT",

@@ -1,0 +1,244 @@
+"""The paper's ablation variants (Raw SP, Compliant SP) and the pen sweep's bookkeeping.
+
+The presets are checked on the task itself: a Raw SP wrist does not move whatever the fingers
+do, a Compliant SP observation carries no estimate (its source entries are zero while the
+default's are not), and the episode's end cause names what ended it. The ablation and the tool
+sweep run end to end on tiny trained runs; their figures are checked against what the traces
+say, not against themselves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import TINY_TRAIN
+
+from writing_rl.errors import InhandError
+from writing_rl.learn import ablation, tool_sweep
+from writing_rl.learn.config import make_config
+from writing_rl.sim.params import SimParams
+from writing_rl.task.writing_task import (
+    END_CAUSES,
+    OBS_SOURCE_KEYS,
+    WritingTask,
+    observation_slices,
+)
+
+OBS = observation_slices()
+
+
+def _task(preset: str, n: int = 2, **task) -> WritingTask:
+    cfg = make_config(preset, strokes=("circle_small",), pool_size=1).task()
+    return WritingTask(SimParams(), dataclasses.replace(cfg, **task), n, seed=0)
+
+
+def _wrist_heights(task: WritingTask, steps: int, amplitude: float) -> tuple:
+    """The wrist's command and height over `steps` steps of a finger action that presses the
+    pen (every flexion joint driven the same way: the tip force changes)."""
+    r = task.reset(strokes=np.zeros(task.num_envs, np.int64))
+    z = task.sim.index.wrist_qpos[2]
+    cmd, height, force = [], [], []
+    for k in range(steps):
+        sign = 1.0 if (k // 10) % 2 == 0 else -1.0
+        r = task.step(np.full((task.num_envs, 6), sign * amplitude))
+        cmd.append(task.sim.wrist.z_cmd.copy())
+        height.append(task.sim.qpos[:, z].copy())
+        force.append(r.truth["tip_force"][:, 0].copy())
+    return np.array(cmd), np.array(height), np.array(force)
+
+
+def test_raw_sp_wrist_holds_its_command_while_the_compliant_wrist_answers_the_force():
+    fixed_cmd, _, fixed_force = _wrist_heights(_task("raw_sp"), 40, 0.8)
+    moving_cmd, _, _ = _wrist_heights(_task("compliant_sp"), 40, 0.8)
+    assert np.ptp(fixed_cmd, axis=0).max() == 0.0  # not a micrometre
+    assert np.ptp(moving_cmd, axis=0).min() > 1e-5  # the compliant wrist answers (> 10 um)
+    assert np.ptp(fixed_force, axis=0).min() > 0.05  # and the fixed one had force to answer
+
+
+def test_sp_observations_carry_no_estimate_and_the_default_does():
+    default = _task("default").reset().observation
+    sp = _task("compliant_sp").reset().observation
+    for key in OBS_SOURCE_KEYS:
+        assert np.all(sp[:, OBS[key]] == 0.0), key
+    assert np.abs(default[:, OBS["ext_force"]]).min() > 0.1  # the pen is on the paper at 0.5 N
+    touch = [k for k in OBS if k not in OBS_SOURCE_KEYS]
+    for key in touch:  # the rest is the same observation
+        np.testing.assert_array_equal(sp[:, OBS[key]], default[:, OBS[key]], err_msg=key)
+
+
+def test_the_presets_differ_only_in_wrist_and_observation():
+    base = dataclasses.asdict(make_config("default"))
+    for preset, changed in (
+        ("raw_sp", {"wrist": "fixed", "observe_extrinsic": False}),
+        ("compliant_sp", {"observe_extrinsic": False}),
+    ):
+        cfg = dataclasses.asdict(make_config(preset))
+        diff = {k: v for k, v in cfg.items() if v != base[k] and k != "preset"}
+        assert diff == changed, preset
+
+
+def test_an_end_cause_names_the_termination():
+    task = _task("default", n=2, drop_distance=1e-4)  # any slide at all ends the episode
+    task.reset(strokes=np.zeros(2, np.int64))
+    for _ in range(30):
+        r = task.step(np.ones((2, 6)))
+        if r.terminated.all():
+            break
+    assert r.terminated.all()
+    assert {END_CAUSES[c] for c in task.end_cause} == {"slid"}
+    assert (task.slide > 1e-4).all()
+
+
+def test_export_refuses_an_ablation_variant(tmp_path):
+    from writing_rl.deploy.export import export
+    from writing_rl.learn.train import Trainer
+
+    run = tmp_path / "raw"
+    cfg = make_config("raw_sp", total_frames=64, **TINY_TRAIN)
+    with Trainer.create(cfg, SimParams(), run) as trainer:
+        trainer.train(progress=False)
+        trainer.checkpoint.save(run / "policy.torchrl")
+    with pytest.raises(InhandError, match="ablation variant"):
+        export(run / "policy.torchrl", tmp_path / "out")
+
+
+@pytest.fixture(scope="module")
+def ablation_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ablation")
+    ablation.train_all(
+        root,
+        [0],
+        64,
+        strokes=("circle_small",),
+        progress=False,
+        **{k: v for k, v in TINY_TRAIN.items() if k != "evaluate"},
+    )
+    return root
+
+
+def test_ablation_trains_three_variants_alike_and_measures_them(ablation_root, tmp_path):
+    for preset in ablation.VARIANTS:
+        saved = json.loads(
+            (ablation.run_folder(ablation_root, preset, 0) / "config.json").read_text()
+        )
+        assert saved["train"]["strokes"] == ["circle_small"]
+        assert saved["train"]["total_frames"] == 64 and saved["train"]["seed"] == 0
+    report = ablation.evaluate_all(ablation_root, [0], strokes=("circle_small",), progress=False)
+    assert set(report["variants"]) == set(ablation.VARIANTS)
+    for preset, runs in report["variants"].items():
+        (run,) = runs
+        trace = run["traces"]["circle_small"]
+        force = np.array(trace["force"])
+        m = run["strokes"]["circle_small"]
+        # the figures are the traces' own: contact fraction and force mean from the force
+        assert m["contact_fraction"] == pytest.approx((force > 0.02).mean())
+        assert m["f_ext_mean_N"] == pytest.approx(force.mean(), rel=1e-6)
+        assert m["longest_loss_s"] == ablation.longest_loss_s(force, 0.02, 50.0)
+        if preset == "raw_sp":  # the fixed wrist's command never moved
+            assert np.ptp(trace["wrist_cmd"]) == 0.0
+    (one,) = report["variants"]["default"]
+    assert (
+        report["summary"]["default"]["circle_small"]["contact_fraction"]["mean"]
+        == (one["strokes"]["circle_small"]["contact_fraction"])
+    )
+    written = ablation.write_ablation(report, tmp_path / "abl.json")
+    assert all(p.exists() and p.stat().st_size > 0 for p in written)
+    assert "Compliant SP" in (tmp_path / "abl.md").read_text()
+
+
+def test_ablation_lists_a_missing_run_and_refuses_an_empty_root(ablation_root, tmp_path):
+    report = ablation.evaluate_all(ablation_root, [0, 1], strokes=("circle_small",), progress=False)
+    assert len(report["missing"]) == 3  # seed 1 of every variant
+    with pytest.raises(InhandError, match="no ablation runs"):
+        ablation.evaluate_all(tmp_path, [0], progress=False)
+
+
+def test_longest_loss_counts_the_longest_run_of_lost_steps():
+    force = np.array([0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5])
+    assert ablation.longest_loss_s(force, 0.02, 50.0) == pytest.approx(3 / 50)
+    assert ablation.longest_loss_s(np.full(4, 0.5), 0.02, 50.0) == 0.0
+
+
+def test_tool_settings_sit_where_their_steps_say():
+    params = SimParams()
+    rows = tool_sweep.settings(params, scale=1.0)
+    names = [r.name for r in rows]
+    assert names[0] == "nominal" and len(names) == len(set(names))
+    assert len(rows) == 1 + len(tool_sweep.PROPERTIES) * 6 + len(tool_sweep.COMBINATIONS)
+    mass = {r.steps["mass"]: r.values["mass"] for r in rows if list(r.steps) == ["mass"]}
+    # mass is randomized +-40%: one half-width is 0.4 x 12 g
+    assert mass[1.0] == pytest.approx(0.012 * 1.4)
+    assert mass[-1.5] == pytest.approx(0.012 * 0.4)
+    assert {r.name: r.inside for r in rows}["mass+1"] and not {r.name: r.inside for r in rows}[
+        "mass+1.5"
+    ]
+    short = tool_sweep.pen_params(params, next(r for r in rows if r.name == "short_heavy"))
+    assert short.pen.length == pytest.approx(0.14 * (1 - 1.5 * 0.15))
+    assert short.pen.grasp_height <= short.pen.length - 0.01
+
+
+def test_tool_summary_reads_its_rows():
+    def row(name, steps, err, completed=1.0, inside=True):
+        s = {"err_mm": err, "completed": completed, "held": completed, "end_causes": {}}
+        return {"name": name, "steps": steps, "inside_range": inside,
+                "strokes": {"circle_small": s, "heart": dict(s)}}  # fmt: skip
+
+    rows = [
+        row("nominal", {}, 2.0),
+        row("mass-1", {"mass": -1.0}, 2.5),
+        row("mass+1", {"mass": 1.0}, 3.2),  # 1.6x: over the goal
+        row("mass+1.5", {"mass": 1.5}, 2.2, inside=False),
+        row("mass-1.5", {"mass": -1.5}, 2.0, completed=0.5, inside=False),
+    ]
+    s = tool_sweep.summarize(rows)
+    assert s["within_range_max_ratio"] == pytest.approx(1.6)
+    assert not s["within_range_goal_met"]
+    assert s["within_range_ended_early"] == {}
+    # low side: -1 writes, -1.5 completes only half; high side: +1 is over 1.5x already
+    assert s["still_writes_steps"]["mass"] == {"low": -1.0, "high": 0.0}
+    rows[1]["strokes"]["heart"]["completed"] = 2 / 3  # one episode of three ended early
+    s = tool_sweep.summarize(rows)
+    assert list(s["within_range_ended_early"]) == ["mass-1"]
+    assert s["still_writes_steps"]["mass"]["low"] == -1.0  # most episodes still completed
+    assert s["worst"]["name"] == "mass-1.5"  # the fewest episodes completed
+
+
+def test_tool_sweep_runs_on_a_tiny_policy(ablation_root, tmp_path):
+    ckpt = ablation.run_checkpoint(ablation.run_folder(ablation_root, "default", 0))
+    report = tool_sweep.sweep(
+        ckpt, episodes=1, properties=("mass",), steps=(1.0,), combinations={}, progress=False
+    )
+    assert [r["name"] for r in report["settings"]] == ["nominal", "mass+1"]
+    assert report["randomization"]["mass"] == pytest.approx([0.012 * 0.6, 0.012 * 1.4])
+    for r in report["settings"]:
+        for stroke in tool_sweep.STROKES:
+            m = r["strokes"][stroke]
+            assert sum(m["end_causes"].values()) == 1
+            assert 0.0 <= m["held"] <= 1.0
+    written = tool_sweep.write_sweep(report, tmp_path / "tools.json")
+    assert [p.name for p in written] == ["tools.json", "tools.md", "tools_mass.png"]
+    with pytest.raises(InhandError, match="unknown pen properties"):
+        tool_sweep.sweep(ckpt, properties=("colour",), progress=False)
+
+
+def test_an_episode_that_ended_early_is_not_completed_while_another_runs_on():
+    from tensordict import TensorDict
+
+    from writing_rl.learn.evaluate import metrics, run_episodes
+
+    def actor(td):  # environment 0 shakes the pen out of the grasp, environment 1 holds still
+        action = np.zeros((2, 6), np.float32)
+        action[0] = np.where(np.arange(6) % 2, 1.0, -1.0)
+        return TensorDict({"action": torch.from_numpy(action)}, [2])
+
+    task = _task("default", n=2, drop_distance=1e-3, strokes=("line", "circle_small"))
+    run = run_episodes(task, actor)
+    shaken, still = run["completed"]
+    assert not shaken and still
+    m = metrics(run)
+    assert m["line"]["end_cause"] in ("slid", "tilted", "grip lost", "off paper")
+    assert m["circle_small"]["end_cause"] == ""
