@@ -651,7 +651,7 @@ def _parser_ablation(sub) -> None:
     abl.add_argument(
         "--frames",
         type=int,
-        default=3_000_000,
+        default=1_000_000,
         help="each run's budget, for --train and --commands (default: %(default)s)",
     )
     abl.add_argument("--strokes", nargs="+", default=list(STROKES))
