@@ -71,6 +71,10 @@ def test_a_setting_out_of_range_is_refused_before_the_run_folder(tmp_path, capsy
         (["gap", "x.npz", "--out", "o", "--max-effects", "-1"], "--max-effects -1"),
         (["record-sim", "joint", "--out", "o.npz", "--seed", "-1"], "--seed -1"),
         (["sim-demo", "--seed", "-2"], "--seed -2"),
+        (["tools", "--episodes", "0"], "--episodes 0"),
+        (["ablation", "--seeds", "-1"], "--seeds -1"),
+        (["ablation", "--frames", "0", "--commands"], "--frames 0"),
+        (["ablation", "--strokes", "squiggle", "--commands"], "squiggle"),
     ],
 )
 def test_a_count_below_its_least_value_is_refused(capsys, argv, message):
