@@ -52,11 +52,17 @@ def _wrist_heights(task: WritingTask, steps: int, amplitude: float) -> tuple:
 
 
 def test_raw_sp_wrist_holds_its_command_while_the_compliant_wrist_answers_the_force():
+    """The small circle is pen-down from its first step (no lift): what moves the compliant
+    wrist is the force the pressing fingers make (measured: 2.4 mm of command under the press
+    against 0.04 mm at rest, its increments correlated 0.83 with the force's excess)."""
     fixed_cmd, _, fixed_force = _wrist_heights(_task("raw_sp"), 40, 0.8)
-    moving_cmd, _, _ = _wrist_heights(_task("compliant_sp"), 40, 0.8)
+    moving_cmd, _, moving_force = _wrist_heights(_task("compliant_sp"), 40, 0.8)
+    rest_cmd, _, _ = _wrist_heights(_task("compliant_sp"), 40, 0.0)
     assert np.ptp(fixed_cmd, axis=0).max() == 0.0  # not a micrometre
-    assert np.ptp(moving_cmd, axis=0).min() > 1e-5  # the compliant wrist answers (> 10 um)
-    assert np.ptp(fixed_force, axis=0).min() > 0.05  # and the fixed one had force to answer
+    assert np.ptp(fixed_force, axis=0).min() > 0.5  # and the fixed one had force to answer
+    assert (np.ptp(moving_cmd, axis=0) > 10 * np.ptp(rest_cmd, axis=0)).all()
+    rises = np.diff(moving_cmd[:, 0])  # too much force: the command goes up
+    assert np.corrcoef(rises, moving_force[1:, 0] - 0.5)[0, 1] > 0.5
 
 
 def test_sp_observations_carry_no_estimate_and_the_default_does():
@@ -137,7 +143,10 @@ def test_ablation_trains_three_variants_alike_and_measures_them(ablation_root, t
         # the figures are the traces' own: contact fraction and force mean from the force
         assert m["contact_fraction"] == pytest.approx((force > 0.02).mean())
         assert m["f_ext_mean_N"] == pytest.approx(force.mean(), rel=1e-6)
-        assert m["longest_loss_s"] == ablation.longest_loss_s(force, 0.02, 50.0)
+        lost = np.flatnonzero(np.diff(np.r_[0, force <= 0.02, 0]))  # the runs' edges
+        runs = lost[1::2] - lost[::2]
+        assert m["longest_loss_s"] == pytest.approx((runs.max() if len(runs) else 0) / 50.0)
+        assert 0 < len(force) <= trace["pen_down_steps"]
         if preset == "raw_sp":  # the fixed wrist's command never moved
             assert np.ptp(trace["wrist_cmd"]) == 0.0
     (one,) = report["variants"]["default"]
@@ -151,8 +160,13 @@ def test_ablation_trains_three_variants_alike_and_measures_them(ablation_root, t
 
 
 def test_ablation_lists_a_missing_run_and_refuses_an_empty_root(ablation_root, tmp_path):
-    report = ablation.evaluate_all(ablation_root, [0, 1], strokes=("circle_small",), progress=False)
-    assert len(report["missing"]) == 3  # seed 1 of every variant
+    report = ablation.evaluate_all(
+        ablation_root, [0, 1, 0], strokes=("circle_small",), progress=False
+    )
+    assert len(report["missing"]) == 3  # seed 1 of every variant; seed 0 measured once
+    assert all(len(runs) == 1 for runs in report["variants"].values())
+    for checks in report["ordering"].values():  # one seed a variant separates nothing
+        assert not any(c["separated"] for c in checks.values())
     with pytest.raises(InhandError, match="no ablation runs"):
         ablation.evaluate_all(tmp_path, [0], progress=False)
 
@@ -161,6 +175,7 @@ def test_longest_loss_counts_the_longest_run_of_lost_steps():
     force = np.array([0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5])
     assert ablation.longest_loss_s(force, 0.02, 50.0) == pytest.approx(3 / 50)
     assert ablation.longest_loss_s(np.full(4, 0.5), 0.02, 50.0) == 0.0
+    assert ablation.longest_loss_s(np.zeros(5), 0.02, 50.0) == pytest.approx(5 / 50)
 
 
 def test_tool_settings_sit_where_their_steps_say():
@@ -210,19 +225,24 @@ def test_tool_summary_reads_its_rows():
 def test_tool_sweep_runs_on_a_tiny_policy(ablation_root, tmp_path):
     ckpt = ablation.run_checkpoint(ablation.run_folder(ablation_root, "default", 0))
     report = tool_sweep.sweep(
-        ckpt, episodes=1, properties=("mass",), steps=(1.0,), combinations={}, progress=False
+        ckpt, episodes=2, properties=("mass",), steps=(1.0,), combinations={}, progress=False
     )
     assert [r["name"] for r in report["settings"]] == ["nominal", "mass+1"]
     assert report["randomization"]["mass"] == pytest.approx([0.012 * 0.6, 0.012 * 1.4])
     for r in report["settings"]:
         for stroke in tool_sweep.STROKES:
             m = r["strokes"][stroke]
-            assert sum(m["end_causes"].values()) == 1
-            assert 0.0 <= m["held"] <= 1.0
+            ends = m["end_causes"]
+            assert sum(ends.values()) == 2  # one end per episode, its kind from the episode
+            assert ends.get("completed", 0) == round(2 * m["completed"])
+            failed = sum(ends.get(c, 0) for c in tool_sweep.GRASP_FAILURES)
+            assert m["held"] == pytest.approx(1 - failed / 2)
     written = tool_sweep.write_sweep(report, tmp_path / "tools.json")
     assert [p.name for p in written] == ["tools.json", "tools.md", "tools_mass.png"]
     with pytest.raises(InhandError, match="unknown pen properties"):
         tool_sweep.sweep(ckpt, properties=("colour",), progress=False)
+    with pytest.raises(InhandError, match="mass"):  # a negative mass, refused before any work
+        tool_sweep.sweep(ckpt, properties=("mass",), steps=(1.0, -3.0), progress=False)
 
 
 def test_an_episode_that_ended_early_is_not_completed_while_another_runs_on():
@@ -242,3 +262,26 @@ def test_an_episode_that_ended_early_is_not_completed_while_another_runs_on():
     m = metrics(run)
     assert m["line"]["end_cause"] in ("slid", "tilted", "grip lost", "off paper")
     assert m["circle_small"]["end_cause"] == ""
+
+
+def test_the_ordering_is_separated_only_by_seeds_whose_spreads_do_not_overlap():
+    def stats(contact, spread, sd=0.01, n=3):
+        return {
+            "contact_fraction": {"mean": contact, "std": sd, "n": n},
+            "f_ext_std_N": {"mean": spread, "std": sd, "n": n},
+        }
+
+    summary = {
+        "default": {"c": stats(0.95, 0.10)},
+        "compliant_sp": {"c": stats(0.80, 0.20)},
+        "raw_sp": {"c": stats(0.50, 0.40)},
+    }
+    out = ablation.ordering(summary, strokes=("c",))["c"]
+    assert out["contact_fraction"]["holds"] and out["contact_fraction"]["separated"]
+    assert out["f_ext_std_N"]["holds"] and out["f_ext_std_N"]["separated"]
+    summary["compliant_sp"]["c"] = stats(0.80, 0.20, sd=0.2)  # seeds spread wider than the gap
+    out = ablation.ordering(summary, strokes=("c",))["c"]
+    assert out["contact_fraction"]["holds"] and not out["contact_fraction"]["separated"]
+    summary["raw_sp"]["c"] = stats(0.99, 0.05)  # Raw SP best: the paper's order does not hold
+    out = ablation.ordering(summary, strokes=("c",))["c"]
+    assert not out["contact_fraction"]["holds"] and not out["f_ext_std_N"]["holds"]

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from writing_rl.errors import InhandError
 from writing_rl.json_text import dumps
 from writing_rl.learn.evaluate import load_policy, metrics, run_episodes
-from writing_rl.task.writing_task import WritingTask
+from writing_rl.task.writing_task import TARGET, WritingTask
 
 VARIANTS = {"raw_sp": "Raw SP", "compliant_sp": "Compliant SP", "default": "full"}
 """Preset -> the paper's name for it, in the paper's order (weakest first)."""
@@ -59,8 +59,8 @@ def train_commands(root, seeds, frames: int, strokes=STROKES) -> list[str]:
     """The command lines that train every run (what `train_all` does in-process)."""
     return [
         f"inhand train --preset {preset} --run {run_folder(root, preset, s)} "
-        f"--strokes {' '.join(strokes)} --total-frames {frames} --seed {s}"
-        for s in seeds
+        f"--strokes {' '.join(strokes)} --total-frames {frames} --seed {s} --evaluate false"
+        for s in dict.fromkeys(seeds)
         for preset in VARIANTS
     ]
 
@@ -76,7 +76,7 @@ def train_all(
     from writing_rl.sim.params import SimParams
 
     done = []
-    for seed in seeds:
+    for seed in dict.fromkeys(seeds):  # each seed once, in the order given
         for preset in VARIANTS:
             folder = run_folder(root, preset, seed)
             if (folder / "policy.torchrl").exists():
@@ -138,6 +138,7 @@ def measure_run(checkpoint: Path, strokes=STROKES) -> dict:
     run = run_episodes(task, actor, record=_responses)
     report = metrics(run)
     hz = params.physics.policy_hz
+    pen_down = task.stroke_targets[..., TARGET["pen_down"]][..., 0] > 0.5  # [strokes, steps]
     traces = {}
     for i, stroke in enumerate(run["strokes"]):
         down = run["active"][i] & run["pen_down"][i]
@@ -146,6 +147,7 @@ def measure_run(checkpoint: Path, strokes=STROKES) -> dict:
             longest_loss_s(force, run["touch_force"], hz) if len(force) else math.nan
         )
         traces[stroke] = {
+            "pen_down_steps": int(pen_down[i, 1 : task.stroke_len[i]].sum()),
             "force": force.tolist(),
             **{
                 k: run[k][i][down].tolist()
@@ -176,6 +178,7 @@ def evaluate_all(root, seeds, strokes=STROKES, progress: bool = True) -> dict:
     per variant the seeds' mean and spread of each figure, and the paper's ordering checked."""
     variants = {}
     missing = []
+    seeds = list(dict.fromkeys(seeds))  # a seed given twice is one run
     todo = [(p, s) for p in VARIANTS for s in seeds]
     for preset, seed in tqdm(todo, desc="ablation", disable=not progress):
         folder = run_folder(root, preset, seed)
@@ -213,7 +216,8 @@ def evaluate_all(root, seeds, strokes=STROKES, progress: bool = True) -> dict:
 def ordering(summary: dict, strokes=STROKES) -> dict:
     """The paper's claim, per stroke: contact fraction full > Compliant SP > Raw SP and the
     force spread in the reverse order; `holds` on the seeds' means, `separated` when each
-    neighbour's means differ by more than the sum of their spreads (seeds that separate them)."""
+    neighbour's means differ by more than the sum of their spreads (seeds that separate them;
+    never with fewer than two seeds a variant: one seed has no spread to compare)."""
     order = [p for p in ("default", "compliant_sp", "raw_sp") if p in summary]
     out = {}
     for stroke in strokes:
@@ -226,7 +230,10 @@ def ordering(summary: dict, strokes=STROKES) -> dict:
                 "means": [s["mean"] for s in stats],
                 "holds": all(better * (a["mean"] - b["mean"]) > 0 for a, b in pairs),
                 "separated": all(
-                    better * (a["mean"] - b["mean"]) > a["std"] + b["std"] for a, b in pairs
+                    a["n"] >= 2
+                    and b["n"] >= 2
+                    and better * (a["mean"] - b["mean"]) > a["std"] + b["std"]
+                    for a, b in pairs
                 ),
             }
         out[stroke] = checks
@@ -262,7 +269,7 @@ def markdown(report: dict) -> str:
         for figure, c in checks.items():
             names = " > ".join(VARIANTS[p] for p in c["order"])
             verdict = "holds" if c["holds"] else "does not hold"
-            sep = ", separated by the seeds" if c["separated"] else ", within the seeds' spread"
+            sep = ", separated by the seeds" if c["separated"] else ", not separated by the seeds"
             kind = "contact fraction" if figure == "contact_fraction" else "force steadiness"
             means = ", ".join(f"{m:.3f}" for m in c["means"])
             lines.append(f"{stroke}, {kind} ({names}; {means}): {verdict}{sep}.")
@@ -288,7 +295,8 @@ def plot(report: dict, path: str | Path) -> None:
         for preset, runs in report["variants"].items():
             for k, r in enumerate(runs):
                 force = np.array(r["traces"][stroke]["force"])
-                arc = np.linspace(0, 360, len(force)) if len(force) else force
+                # degrees of the whole stroke: an episode that ended early stops short
+                arc = 360.0 * np.arange(len(force)) / max(1, r["traces"][stroke]["pen_down_steps"])
                 ax.plot(
                     arc,
                     force,
@@ -298,7 +306,7 @@ def plot(report: dict, path: str | Path) -> None:
                     label=VARIANTS[preset] if k == 0 else None,
                 )
         ax.axhline(0.5, color="gray", lw=0.8, ls=":")
-        ax.set_xlabel(f"{stroke}: arc (deg of the stroke's pen-down steps)")
+        ax.set_xlabel(f"{stroke}: arc (deg of the stroke; an early end stops short)")
         ax.set_ylabel("tip force (N, true)")
         ax.set_title(f"(b) tip force along {stroke}", fontsize=10)
         ax.legend(fontsize=8)
@@ -321,7 +329,7 @@ def plot(report: dict, path: str | Path) -> None:
         ax_w.set_xlabel("s")
         ax_w.set_ylabel("mm")
         ax_w.legend(fontsize=8)
-    for ax in axes[0, 2:]:
+    for ax in [*axes[0, 2:], *axes[1, len(strokes) :]]:
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -131,6 +131,8 @@ def run_episodes(
         r = task.step(action)
         trace_step(rec, r, task.targets(), active.copy(), task)
         for key, value in (record(task) if record else {}).items():
+            if key in new_trace():
+                raise ValueError(f"record's {key!r} would overwrite the trace's own")
             rec.setdefault(key, []).append(np.array(value, copy=True))
         ended |= active & (r.terminated | r.unstable)
         active &= ~(r.terminated | r.truncated)
@@ -179,8 +181,8 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
 def grasp_metrics(run: dict, i: int) -> dict:
     """Episode `i`'s grasp (a trace recorded with the task): `max_slide_mm` (the grasp's
     furthest slide on the pen), `max_tilt_deg` (the pen's largest tilt from its start), over
-    the running steps, and `end_cause` (`END_CAUSES`: why it was terminated; "" if it ran to
-    its end)."""
+    the running steps, and `end_cause` (`END_CAUSES`: why it ended early, "unstable" included;
+    "" if it ran to its end)."""
     running = run["active"][i]
     if not running.any():
         return {"max_slide_mm": float("nan"), "max_tilt_deg": float("nan"), "end_cause": ""}

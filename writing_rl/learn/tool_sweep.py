@@ -10,10 +10,11 @@ each, each episode with its own sensor noise.
 
 A value is named by its place against the range: `steps` in units of the randomization
 half-width w (0: nominal, +-1: the range's edges, +-1.5: half as far again outside). Per
-value and stroke: Table I's errors (mm, over the episodes' pen-down steps), the contact
-fraction, the tip force's mean and spread (N), the fraction of episodes in which the grasp
-held (not ended by the grasp sliding, the pen tilting or the grip lost), the grasp's largest
-slide on the pen (mm), the pen's largest tilt (deg), and every episode's end cause.
+value and stroke: Table I's errors (mm; each episode's over its pen-down steps, then the mean
+over episodes), the contact fraction and the tip force's mean and spread (N), likewise; the
+fractions of episodes that completed and in which the grasp held (not ended by the grasp
+sliding, the pen tilting or the grip lost); the grasp's largest slide on the pen (mm) and the
+pen's largest tilt (deg), over all episodes; and every episode's end.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from writing_rl.errors import InhandError, ParameterError
 from writing_rl.json_text import dumps
 from writing_rl.learn.evaluate import load_policy, metrics, rollout, subset
 from writing_rl.sim.params import SimParams
-from writing_rl.sim.randomization import randomization_table
+from writing_rl.sim.randomization import randomization_ranges, randomization_table
 
 PROPERTIES = ("radius", "length", "mass", "pad_friction", "tip_friction")
 """The pen's properties swept (`PenParams` fields, all randomized in training)."""
@@ -56,11 +57,8 @@ class Setting:
     name: str
     steps: dict[str, float]
     values: dict[str, float]
-
-    @property
-    def inside(self) -> bool:
-        """Every changed property within the randomization range the policy trained on."""
-        return all(abs(s) <= 1.0 + 1e-9 for s in self.steps.values())
+    inside: bool = True
+    """Every changed property within the randomization range the policy trained on."""
 
 
 def half_widths(params: SimParams) -> dict[str, float]:
@@ -74,14 +72,21 @@ def half_widths(params: SimParams) -> dict[str, float]:
 
 def make_setting(name: str, steps: dict[str, float], params: SimParams, scale: float) -> Setting:
     """The pen `params.pen` with each property moved by `steps` half-widths (times the run's
-    randomization `scale`); refuses a value outside the parameter's allowed range."""
+    randomization `scale`); `inside` from the range training drew from (clipped, as the draws
+    are, to the field's allowed range). A value outside the allowed range is refused when the
+    setting's parameters are made (`pen_params`)."""
     widths = half_widths(params)
-    values = {}
+    ranges = randomization_ranges(params, scale)
+    values, inside = {}, True
     for prop, k in steps.items():
         if prop not in widths:
             raise InhandError(f"unknown pen property {prop!r}: expected one of {PROPERTIES}")
+        if not math.isfinite(k):
+            raise InhandError(f"tool setting {name}: {prop} steps = {k!r} is not a number")
         values[prop] = float(getattr(params.pen, prop) * (1.0 + k * widths[prop] * scale))
-    return Setting(name, dict(steps), values)
+        lo, hi = ranges[f"pen.{prop}"]
+        inside &= bool(lo * (1 - 1e-9) <= values[prop] <= hi * (1 + 1e-9))
+    return Setting(name, dict(steps), values, inside)
 
 
 def settings(
@@ -122,7 +127,9 @@ def _summary(per_episode: list[dict]) -> dict:
         vals = [m[key] for m in per_episode if math.isfinite(m[key])]
         return float(np.mean(vals)) if vals else float("nan")
 
-    causes = [m["end_cause"] for m in per_episode]
+    ends = [
+        m["end_cause"] or ("completed" if m["completed"] else "unfinished") for m in per_episode
+    ]
     return {
         **{
             k: mean(k)
@@ -133,14 +140,16 @@ def _summary(per_episode: list[dict]) -> dict:
                 "contact_fraction",
                 "f_ext_mean_N",
                 "f_ext_std_N",
-                "max_slide_mm",
-                "max_tilt_deg",
             )
+        },
+        **{
+            k: max((m[k] for m in per_episode), default=math.nan)
+            for k in ("max_slide_mm", "max_tilt_deg")
         },
         "err_mm": mean("x_err_mm") / 2 + mean("y_err_mm") / 2,
         "completed": float(np.mean([m["completed"] for m in per_episode])),
-        "held": float(np.mean([c not in GRASP_FAILURES for c in causes])),
-        "end_causes": dict(Counter(c or "completed" for c in causes)),
+        "held": float(np.mean([c not in GRASP_FAILURES for c in ends])),
+        "end_causes": dict(Counter(ends)),
     }
 
 
@@ -179,17 +188,18 @@ def sweep(
     if scale <= 0:
         raise InhandError(f"{path}: trained without randomization: there is no range to sweep")
     todo = settings(params, scale, properties, steps, combinations)
+    for setting in todo:  # every pen valid before any is measured
+        pen_params(params, setting)
     rows = []
     for setting in tqdm(todo, desc="tools", disable=not progress):
         rows.append(measure(actor, params, config, setting, episodes))
-    widths = half_widths(params)
     return {
         "checkpoint": str(path),
         "episodes": episodes,
         "strokes": list(STROKES),
         "nominal": {p: float(getattr(params.pen, p)) for p in PROPERTIES},
         "randomization": {
-            p: [float(getattr(params.pen, p) * (1 + s * widths[p] * scale)) for s in (-1, 1)]
+            p: [float(v) for v in randomization_ranges(params, scale)[f"pen.{p}"]]
             for p in PROPERTIES
         },
         "settings": rows,
@@ -212,6 +222,7 @@ def summarize(rows: list[dict]) -> dict:
 
     inside = [r for r in rows if r["inside_range"]]
     ratio = {r["name"]: r["strokes"]["circle_small"]["err_mm"] / nominal for r in rows}
+
     def completed(r) -> float:
         return float(np.mean([m["completed"] for m in r["strokes"].values()]))
 

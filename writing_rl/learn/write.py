@@ -131,7 +131,7 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
     rec = new_trace()
     for _ in range(steps if alive else 0):
         r = task.step(_actor_action(actor, r.observation))
-        trace_step(rec, r, task.targets(), np.ones(1, dtype=bool))
+        trace_step(rec, r, task.targets(), np.ones(1, dtype=bool), task)
         bar.update(1)
         if r.terminated[0] or r.unstable[0]:
             alive = False

@@ -60,11 +60,12 @@ PoseSourceName = Literal["estimator", "estimator:paper", "privileged"]
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSourceName)
 WristControl = Literal["compliant", "fixed"]
 WRIST_CONTROLS: tuple[str, ...] = get_args(WristControl)
-END_CAUSES = ("", "slid", "tilted", "grip lost", "off paper", "off track")
-"""Why an episode was terminated (`WritingTask.end_cause` indexes it; "" while it runs): the
+END_CAUSES = ("", "slid", "tilted", "grip lost", "off paper", "off track", "unstable")
+"""Why an episode ended early (`WritingTask.end_cause` indexes it; "" while it runs): the
 grasp slid `drop_distance` along or across the pen, the pen tilted `max_tilt_deg`, the
 fingertips' forces were all lost, the tip was off the paper too long, or (training only) the
-tip left the target by `max_track_error`; the first that applies, in this order."""
+tip left the target by `max_track_error`, the first that applies in this order; or MuJoCo's
+simulation went unstable (the step is truncated, not terminated)."""
 
 
 def as_stroke(stroke: str | Stroke) -> Stroke:
@@ -549,6 +550,7 @@ class WritingTask:
         terms = self._reward_terms(ids, truth, now, action)
         terminated, truncated = self._termination(ids, truth, now, unstable)
         if reset:  # a fresh episode is neither done nor rewarded
+            self.end_cause[ids] = 0
             terminated[:] = truncated[:] = False
         for term in terms.values():
             term[unstable | reset] = 0.0  # an unstable step's state is garbage
@@ -653,7 +655,7 @@ class WritingTask:
         causes = (slid > cfg.drop_distance, tilted, lost, off_paper > off_limit, off_track)
         terminated = np.logical_or.reduce(causes) & ~unstable
         first = 1 + np.argmax(np.stack(causes), axis=0)
-        self.end_cause[ids] = np.where(terminated, first, 0)
+        self.end_cause[ids] = np.where(terminated, first, np.where(unstable, 6, 0))
         self.slide[ids] = slid
         self.tilt_deg[ids] = np.degrees(np.arccos(np.clip(tilt_cos, -1.0, 1.0)))
         truncated = (self.t[ids] >= self.stroke_len[self.stroke[ids]] - 1) | unstable
