@@ -285,3 +285,15 @@ def test_the_ordering_is_separated_only_by_seeds_whose_spreads_do_not_overlap():
     summary["raw_sp"]["c"] = stats(0.99, 0.05)  # Raw SP best: the paper's order does not hold
     out = ablation.ordering(summary, strokes=("c",))["c"]
     assert not out["contact_fraction"]["holds"] and not out["f_ext_std_N"]["holds"]
+
+
+def test_ablation_variants_can_all_start_from_one_checkpoint(ablation_root, tmp_path):
+    donor = ablation.run_checkpoint(ablation.run_folder(ablation_root, "default", 0))
+    tiny = {k: v for k, v in TINY_TRAIN.items() if k != "evaluate"}
+    ablation.train_all(
+        tmp_path, [3], 64, strokes=("circle_small",), progress=False, init_from=donor, **tiny
+    )
+    for preset in ablation.VARIANTS:
+        saved = json.loads((ablation.run_folder(tmp_path, preset, 3) / "config.json").read_text())
+        assert saved["init_from"] == str(donor), preset
+        assert saved["train"]["preset"] == preset and saved["train"]["seed"] == 3

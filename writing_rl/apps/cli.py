@@ -278,11 +278,25 @@ def _ablation(args: argparse.Namespace) -> int:
     _at_least("--frames", args.frames, 1)
     for name in args.strokes:
         as_stroke(name)  # an unknown stroke is refused before any work
+    _at_least("--critic-warmup-frames", args.critic_warmup_frames, 0)
+    init = Path(args.init_from) if args.init_from else None
+    if init is not None and not init.exists():
+        raise InhandError(f"--init-from {init}: no such checkpoint")
+    warmup = args.critic_warmup_frames if init is not None else 0
     if args.commands:
-        print("\n".join(train_commands(args.root, args.seeds, args.frames, args.strokes)))
+        lines = train_commands(args.root, args.seeds, args.frames, args.strokes, init, warmup)
+        print("\n".join(lines))
         return 0
     if args.train:
-        train_all(args.root, args.seeds, args.frames, args.strokes, progress=not args.quiet)
+        train_all(
+            args.root,
+            args.seeds,
+            args.frames,
+            args.strokes,
+            progress=not args.quiet,
+            init_from=init,
+            critic_warmup_frames=warmup,
+        )
     report = evaluate_all(args.root, args.seeds, args.strokes, progress=not args.quiet)
     written = write_ablation(report, args.json)
     print(_json({"summary": report["summary"], "ordering": report["ordering"]}, indent=2))
@@ -655,6 +669,19 @@ def _parser_ablation(sub) -> None:
         help="each run's budget, for --train and --commands (default: %(default)s)",
     )
     abl.add_argument("--strokes", nargs="+", default=list(STROKES))
+    abl.add_argument(
+        "--init-from",
+        default=None,
+        help="every variant starts from this checkpoint (e.g. the shipped writer), as the paper "
+        "fine-tunes its SP variants; default: from scratch",
+    )
+    abl.add_argument(
+        "--critic-warmup-frames",
+        type=int,
+        default=262144,
+        help="with --init-from: frames in which only the fresh critic learns "
+        "(default: %(default)s)",
+    )
     abl.add_argument(
         "--train", action="store_true", help="train the missing runs first (hours on 2 cores)"
     )

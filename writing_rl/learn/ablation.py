@@ -55,22 +55,34 @@ def run_folder(root: str | Path, preset: str, seed: int) -> Path:
     return Path(root) / f"{preset}-seed{seed}"
 
 
-def train_commands(root, seeds, frames: int, strokes=STROKES) -> list[str]:
+def train_commands(
+    root, seeds, frames: int, strokes=STROKES, init_from=None, warmup: int = 0
+) -> list[str]:
     """The command lines that train every run (what `train_all` does in-process)."""
+    start = f" --init-from {init_from} --critic-warmup-frames {warmup}" if init_from else ""
     return [
         f"inhand train --preset {preset} --run {run_folder(root, preset, s)} "
-        f"--strokes {' '.join(strokes)} --total-frames {frames} --seed {s} --evaluate false"
+        f"--strokes {' '.join(strokes)} --total-frames {frames} --seed {s} --evaluate false" + start
         for s in dict.fromkeys(seeds)
         for preset in VARIANTS
     ]
 
 
 def train_all(
-    root, seeds, frames: int, strokes=STROKES, progress: bool = True, **settings
+    root,
+    seeds,
+    frames: int,
+    strokes=STROKES,
+    progress: bool = True,
+    init_from: Path | None = None,
+    **settings,
 ) -> list[Path]:
     """Train each variant and seed that has no final policy yet (an unfinished run resumes to
     its budget); the same strokes, budget, seed and further `settings` (`TrainConfig` fields)
-    for every variant, no evaluation of their own (`evaluate_all` measures them)."""
+    for every variant, no evaluation of their own (`evaluate_all` measures them). With
+    `init_from`, every variant starts from that checkpoint's networks (the paper fine-tunes
+    its SP variants from a pretrained policy; an actor-only checkpoint such as the shipped
+    policy wants `critic_warmup_frames` in `settings`)."""
     from writing_rl.learn.config import make_config
     from writing_rl.learn.train import train_main
     from writing_rl.sim.params import SimParams
@@ -92,7 +104,7 @@ def train_all(
                     total_frames=frames,
                     seed=seed,
                 )
-                train_main(config, SimParams(), folder, progress=progress)
+                train_main(config, SimParams(), folder, progress=progress, init_from=init_from)
             done.append(folder)
     return done
 
