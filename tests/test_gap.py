@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import hashlib
 import json
 import math
 from pathlib import Path
@@ -68,16 +67,56 @@ def _run_case(
     return copy.deepcopy(_cached_case(*key))
 
 
-def _digest(a: np.ndarray) -> str:
-    """dtype, shape and the sha256 of an array's bytes (C order)."""
-    sha = hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-    return f"{a.dtype.str}{list(a.shape)}:{sha}"
+GOLDEN_RTOL = 1e-5
+"""How close a float must stay to its golden value (relative; 1e-12 absolute below). The same
+code on another CPU rounds MuJoCo's and numpy's vectorized reductions differently in the last
+digits: on an AMD EPYC machine (22 December) the goldens written the day before on this kind
+of machine came back up to 7e-8 off (viscous_friction_strong's Kd in the full suite; 2.2e-10
+with the case alone), so byte-identical reports failed where nothing had changed. A change of what the workflow computes moves its figures by
+far more (a named effect, a gate, an interval: 1e-4 and up)."""
+
+
+def _digest(a: np.ndarray) -> dict:
+    """dtype, shape and summary statistics of a trace array (floats: compared to
+    `GOLDEN_RTOL`, where the bytes would differ in the last digits across CPUs)."""
+    x = np.asarray(a, dtype=float)
+    return {
+        "dtype": a.dtype.str,
+        "shape": list(a.shape),
+        "mean": float(x.mean()),
+        "rms": float(np.sqrt((x**2).mean())),
+        "min": float(x.min()),
+        "max": float(x.max()),
+        "first": float(x.flat[0]),
+        "last": float(x.flat[-1]),
+    }
+
+
+def _close(new, old, path: str = "") -> list[str]:
+    """Where two golden bodies differ: structure, strings, integers and booleans exactly,
+    floats to `GOLDEN_RTOL`; [] if they agree."""
+    if isinstance(old, dict):
+        if not isinstance(new, dict) or list(new) != list(old):
+            return [f"{path}: keys {list(new) if isinstance(new, dict) else new!r} != {list(old)}"]
+        return [d for k in old for d in _close(new[k], old[k], f"{path}.{k}")]
+    if isinstance(old, list):
+        if not isinstance(new, list) or len(new) != len(old):
+            return [f"{path}: {new!r} != {old!r}"]
+        pairs = enumerate(zip(new, old, strict=True))
+        return [d for i, (a, b) in pairs for d in _close(a, b, f"{path}[{i}]")]
+    if isinstance(old, float) and isinstance(new, float):
+        return (
+            []
+            if math.isclose(new, old, rel_tol=GOLDEN_RTOL, abs_tol=1e-12)
+            else [f"{path}: {new!r} != {old!r}"]
+        )
+    return [] if (type(new) is type(old) and new == old) else [f"{path}: {new!r} != {old!r}"]
 
 
 def _golden_text(name: str, seed: int) -> str:
     """One seed of a benchmark scenario as the golden file holds it: the benchmark's per-seed
     row (`per_seed`), the whole report as `report.json` holds it (key order kept) and a sha256
-    of every test-trial trace array's bytes (the plots' input)."""
+    summary of every test-trial trace array (the plots' input; `_digest`)."""
     case = scenarios()[name]
     report = _run_case(case["effects"], case["ar1"], seed, case["subsystem"])
     traces = report.pop("_traces")
@@ -86,7 +125,7 @@ def _golden_text(name: str, seed: int) -> str:
         "scenario": name,
         "seed": seed,
         "per_seed": _summary(report, seed),
-        "traces_sha256": digests,
+        "traces": digests,
         "report": report,
     }
     return json.dumps(body, indent=2) + "\n"
@@ -480,12 +519,32 @@ def test_a_wide_dead_zone_is_not_absorbed_by_the_curve():
     assert not report["unexplained"]["structure_remains"]
 
 
+def test_the_golden_comparison_tolerates_rounding_and_nothing_else():
+    old = {"effects": [{"name": "viscous", "value": 0.0020164264993525, "n": 3}], "ok": True}
+    rounded = copy.deepcopy(old)
+    rounded["effects"][0]["value"] = 0.0020164263547215  # 7e-8 relative: another CPU's digits
+    assert _close(rounded, old) == []
+    for change in (
+        lambda d: d["effects"][0].update(value=0.00201663),  # 1e-4: the code computes otherwise
+        lambda d: d["effects"][0].update(name="coulomb"),
+        lambda d: d["effects"][0].update(n=4),
+        lambda d: d.update(ok=False),
+        lambda d: d["effects"].append({}),
+        lambda d: d.pop("ok"),
+    ):
+        changed = copy.deepcopy(old)
+        change(changed)
+        assert _close(changed, old), changed
+
+
 @pytest.mark.parametrize("name,seed", GOLDEN_CASES, ids=[f"{n}-{s}" for n, s in GOLDEN_CASES])
-def test_the_benchmark_report_is_byte_identical_to_the_golden_one(name, seed):
-    # moving code must not change what it computes: per-seed row, report and traces, byte
-    # for byte (floats as Python writes them: the shortest repr that reads back exactly)
-    golden = (GOLDEN / f"{name}_seed{seed}.json").read_text()
-    assert _golden_text(name, seed) == golden
+def test_the_benchmark_report_matches_the_golden_one(name, seed):
+    # moving code must not change what it computes: per-seed row, report and traces, every
+    # key, string and count exactly, every float to GOLDEN_RTOL (the last digits move with the
+    # CPU's vector unit, not with the code)
+    golden = json.loads((GOLDEN / f"{name}_seed{seed}.json").read_text())
+    differences = _close(json.loads(_golden_text(name, seed)), golden)
+    assert not differences, "\n".join(differences[:20])
 
 
 def test_the_report_is_standard_json_with_null_for_what_could_not_be_computed():
