@@ -72,8 +72,9 @@ GOLDEN_RTOL = 1e-5
 code on another CPU rounds MuJoCo's and numpy's vectorized reductions differently in the last
 digits: on an AMD EPYC machine (22 December) the goldens written the day before on this kind
 of machine came back up to 7e-8 off (viscous_friction_strong's Kd in the full suite; 2.2e-10
-with the case alone), so byte-identical reports failed where nothing had changed. A change of what the workflow computes moves its figures by
-far more (a named effect, a gate, an interval: 1e-4 and up)."""
+with the case alone), so byte-identical reports failed where nothing had changed. A change
+of what the workflow computes moves its figures by far more (a named effect, a gate, an
+interval: 1e-4 and up)."""
 
 
 def _digest(a: np.ndarray) -> dict:
