@@ -124,6 +124,7 @@ def run_episodes(
     active = np.ones(n, dtype=bool)
     ended = np.zeros(n, dtype=bool)  # terminated or unstable before the stroke's end
     rec = new_trace()
+    own = set(rec)
     for _ in tqdm(range(steps), desc="evaluate", disable=not progress):
         obs = torch.from_numpy(r.observation)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -131,7 +132,7 @@ def run_episodes(
         r = task.step(action)
         trace_step(rec, r, task.targets(), active.copy(), task)
         for key, value in (record(task) if record else {}).items():
-            if key in new_trace():
+            if key in own:
                 raise ValueError(f"record's {key!r} would overwrite the trace's own")
             rec.setdefault(key, []).append(np.array(value, copy=True))
         ended |= active & (r.terminated | r.unstable)

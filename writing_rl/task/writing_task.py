@@ -262,6 +262,7 @@ def target_columns() -> dict[str, slice]:
 
 TARGET = target_columns()
 _OBS_SLICES = observation_slices()
+_UNSTABLE = END_CAUSES.index("unstable")
 
 TRUTH_LAYOUT = {
     "tip_pos": 3,  # m, stroke frame
@@ -655,7 +656,7 @@ class WritingTask:
         causes = (slid > cfg.drop_distance, tilted, lost, off_paper > off_limit, off_track)
         terminated = np.logical_or.reduce(causes) & ~unstable
         first = 1 + np.argmax(np.stack(causes), axis=0)
-        self.end_cause[ids] = np.where(terminated, first, np.where(unstable, 6, 0))
+        self.end_cause[ids] = np.where(terminated, first, np.where(unstable, _UNSTABLE, 0))
         self.slide[ids] = slid
         self.tilt_deg[ids] = np.degrees(np.arccos(np.clip(tilt_cos, -1.0, 1.0)))
         truncated = (self.t[ids] >= self.stroke_len[self.stroke[ids]] - 1) | unstable
