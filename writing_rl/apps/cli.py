@@ -13,6 +13,8 @@ inhand tools [CKPT] [--json OUT]              the policy zero-shot on other pens
 inhand ablation [--train] [--json OUT]        Raw SP, Compliant SP and full (Fig. 8)
 inhand bench estimator [--json]               estimator latency vs scipy, FK time, env share
 inhand bench train [--json]                   PPO frames/s end to end vs collection only
+inhand bench train --collectors 1 2 [--ray local --workers 1 2] [--json]
+                                              the same in worker processes / on Ray workers
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
@@ -85,6 +87,19 @@ def _bench(args: argparse.Namespace) -> int:
         from calibration.commands import bench_calibrate
 
         result = bench_calibrate(params)
+    elif args.target == "train" and (args.collectors or args.ray):
+        from writing_rl.apps.bench_collection import bench_collection
+
+        for n in [*(args.collectors or []), *(args.workers or [])]:
+            _at_least("--collectors / --workers", n, 1)
+        _at_least("--batches", args.batches, 1)
+        result = bench_collection(
+            collectors=tuple(args.collectors or ()),
+            ray=args.ray,
+            workers=tuple(args.workers or (1, 2)),
+            batches=args.batches,
+            params=params,
+        )
     elif args.target == "train":
         from writing_rl.apps.bench import bench_train
 
@@ -501,8 +516,22 @@ def _add_train_options(parser: argparse.ArgumentParser) -> None:
             )
         else:
             parser.add_argument(
-                flag, dest=f"set_{f.name}", type=kind, default=None, help=f"(default: {default})"
+                flag,
+                dest=f"set_{f.name}",
+                type=kind,
+                default=None,
+                help=_TRAIN_OPTION_HELP.get(f.name, "") + f"(default: {default!r})",
             )
+
+
+_TRAIN_OPTION_HELP = {
+    "collectors": "processes collecting on this machine, each with num_envs / N environments "
+    "and --physics-threads threads (TorchRL's MultiSyncCollector) ",
+    "ray": "collect on a Ray cluster at this address (HEAD:6379; 'local' starts one here) with "
+    '--workers workers; needs pip install -e ".[distributed]" ',
+    "workers": "Ray workers (with --ray) ",
+}
+"""Help for the training options whose name alone does not say enough."""
 
 
 def _parser_sim_demo(sub) -> None:
@@ -557,6 +586,20 @@ def _parser_bench(sub) -> None:
         "--env-steps", type=int, default=4096, help="env: environment steps per timed block"
     )
     bench.add_argument("--pool-size", type=int, default=32, help="env: grasped variants")
+    bench.add_argument(
+        "--collectors",
+        type=int,
+        nargs="+",
+        default=None,
+        help="train: collect in N worker processes (each N measured beside the default)",
+    )
+    bench.add_argument(
+        "--ray", default=None, help="train: collect on Ray workers at this address (or local)"
+    )
+    bench.add_argument(
+        "--workers", type=int, nargs="+", default=None, help="train, with --ray: worker counts"
+    )
+    bench.add_argument("--batches", type=int, default=5, help="train: timed batches per setting")
     bench.set_defaults(func=_bench)
 
 

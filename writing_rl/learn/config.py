@@ -88,6 +88,17 @@ class TrainConfig:
     the results do not depend on it (`mujoco.batch` is bit-identical across thread counts)."""
     update_threads: int = 2
     """torch's threads for the PPO update (collection runs the policy on one)."""
+    collectors: int = 1
+    """Processes collecting on this machine (`writing_rl.learn.collection`): 1, the trainer's
+    own in-process collector; N > 1, TorchRL's `MultiSyncCollector`, each process with
+    `num_envs / N` environments and `physics_threads` MuJoCo threads (on 2 cores: 2 with
+    `physics_threads` 1). Reproducible for a given N, not across N."""
+    ray: str = ""
+    """A Ray cluster's address (`HEAD:6379`; `local`: start a Ray instance here) to collect on
+    `workers` Ray workers (TorchRL's `RayCollector`, synchronous); empty: no Ray. Needs the
+    `distributed` extra."""
+    workers: int = 1
+    """Ray workers (with `ray`), each with `num_envs / workers` environments."""
     checkpoint_minutes: float = 5.0
     keep_checkpoints: int = 3
     picture_minutes: float = 5.0
@@ -114,6 +125,22 @@ class TrainConfig:
             raise ParameterError(
                 f"train.frames_per_batch = {self.frames_per_batch} must be a multiple of "
                 f"train.num_envs = {self.num_envs}"
+            )
+        if self.workers > 1 and not self.ray:
+            raise ParameterError(
+                f"train.workers = {self.workers} needs train.ray (a Ray address or 'local'); "
+                "processes on this machine: train.collectors"
+            )
+        if self.ray and self.collectors > 1:
+            raise ParameterError(
+                f"train.collectors = {self.collectors} and train.ray = {self.ray!r}: one or the "
+                "other (Ray workers: train.workers)"
+            )
+        count = self.workers if self.ray else self.collectors
+        if self.num_envs % count:
+            raise ParameterError(
+                f"train.num_envs = {self.num_envs} must be a multiple of the {count} "
+                "collecting workers (each gets the same share)"
             )
         if self.critic_inputs not in CRITIC_INPUTS:
             raise ParameterError(
@@ -168,6 +195,8 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "pool_size",
             "physics_threads",
             "update_threads",
+            "collectors",
+            "workers",
             "max_grad_norm",
             "init_scale",
             "checkpoint_minutes",

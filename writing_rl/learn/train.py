@@ -1,8 +1,11 @@
 """`inhand train`: PPO with TorchRL on the batched writing environment (Sec. IV-B.1, V-A).
 
-One in-process `Collector` over `WritingEnv` (N environments in one MuJoCo batch), `GAE`,
-`ClipPPOLoss`, a TanhNormal `ProbabilisticActor` and a separate value network
-(`writing_rl.learn.networks`), observation normalization saved with the policy.
+By default one in-process `Collector` over `WritingEnv` (N environments in one MuJoCo batch);
+`--collectors N` (processes here) or `--ray ADDRESS --workers N` (a Ray cluster) collect in
+workers instead (`writing_rl.learn.collection`: synchronous, weights sent after every update,
+each batch's policy version checked). Then `GAE`, `ClipPPOLoss`, a TanhNormal
+`ProbabilisticActor` and a separate value network (`writing_rl.learn.networks`), observation
+normalization saved with the policy.
 
 The run folder `runs/<run>/` gets, before any work, `config.json` (the resolved `TrainConfig`,
 the simulator parameters and the git revision); then TensorBoard event files (`tb/`; the global
@@ -43,15 +46,20 @@ from torchrl.checkpoint import (
     GlobalRNGState,
     StopOnSignal,
 )
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
 from writing_rl.errors import InhandError
+from writing_rl.learn.collection import (
+    as_env_by_time,
+    batch_policy_version,
+    is_distributed,
+    make_collector,
+    send_weights,
+)
 from writing_rl.learn.config import TrainConfig, config_to_dict, git_revision, read_run_config
 from writing_rl.learn.networks import make_networks, truth_vector
 from writing_rl.learn.run_lock import RunLock
@@ -121,7 +129,9 @@ class Trainer:
     config: TrainConfig
     params: SimParams
     run_dir: Path
-    env: WritingEnv = field(init=False)
+    env: WritingEnv | None = field(init=False)
+    """The trainer's own environments (the in-process collector's); None when workers own
+    them (`collection.is_distributed`)."""
     frames: int = 0
     iteration: int = 0
 
@@ -129,9 +139,12 @@ class Trainer:
         c = self.config
         torch.manual_seed(c.seed)
         torch.set_num_threads(1)
-        self.env = WritingEnv(
-            c.num_envs, self.params, c.training_task(), seed=c.seed, nthread=c.physics_threads
-        )
+        self.env = None
+        if not is_distributed(c):
+            self.env = WritingEnv(
+                c.num_envs, self.params, c.training_task(), seed=c.seed, nthread=c.physics_threads
+            )
+        self.unstable_steps = 0  # workers' unstable steps, counted from their batches
         self.actor, self.critic, self.norm = make_networks(
             c.hidden, c.layers, c.init_scale, c.critic_inputs
         )
@@ -155,12 +168,14 @@ class Trainer:
             batch_size=c.minibatch,
         )
         self.rng_state = GlobalRNGState()
-        task = self.env.task
+        task = self.env.task if self.env is not None else None
 
-        def env_rng_get():
-            return [g.bit_generator.state for g in task.rng.generators]
+        def env_rng_get():  # workers' generators are not saved (`collection`: a resume reseeds)
+            return [g.bit_generator.state for g in task.rng.generators] if task else []
 
         def env_rng_set(states):
+            if task is None:
+                return
             for g, s in zip(task.rng.generators, states, strict=True):
                 g.bit_generator.state = s
 
@@ -321,14 +336,9 @@ class Trainer:
             return {}
         # steps after the last checkpoint (logged before a kill) are purged: each step once
         writer = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=self.frames + 1)
-        collector = Collector(
-            self.env,
-            self.actor,
-            frames_per_batch=c.frames_per_batch,
-            total_frames=-1,
-            exploration_type=ExplorationType.RANDOM,
-            auto_register_policy_transforms=False,
-        )
+        # workers' environments are reseeded past the frames trained (`collection`)
+        collector = make_collector(c, self.params, self.actor, self.env, seed_offset=self.frames)
+        sends = 1  # weights sent to the workers so far (make_collector sends once)
         bar = tqdm(
             total=c.total_frames,
             initial=self.frames,
@@ -344,8 +354,16 @@ class Trainer:
         try:
             with StopOnSignal() as stop:
                 for batch in collector:
+                    batch = as_env_by_time(batch)
+                    version = batch_policy_version(batch)
                     t_batch = time.perf_counter()
                     stats = self._update(batch)
+                    if version is not None:  # workers: how stale the batch was, then new weights
+                        stats["collect/policy_version"] = float(version)
+                        stats["collect/policy_lag"] = float(sends - version)
+                        self.unstable_steps += int(batch["next", "unstable"].sum())
+                        send_weights(collector, self.actor)
+                        sends += 1
                     self.frames += batch.numel()
                     self.iteration += 1
                     stats["perf/frames_per_s"] = batch.numel() / max(
@@ -353,7 +371,9 @@ class Trainer:
                     )
                     t_start = time.perf_counter()
                     stats["perf/update_s"] = t_start - t_batch
-                    stats["sim/unstable_count"] = float(self.env.unstable_count)
+                    stats["sim/unstable_count"] = float(
+                        self.env.unstable_count if self.env is not None else self.unstable_steps
+                    )
                     for k, v in stats.items():
                         writer.add_scalar(k, v, global_step=self.frames)
                     bar.update(batch.numel())
