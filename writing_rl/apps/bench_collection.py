@@ -7,7 +7,8 @@ default configuration (256 environments x 32 steps), with a fresh policy. Per ba
 the collection (`next(collector)`: the workers' stepping, the batch's transfer and its
 assembly), the update and the weights' send; medians over `batches` batches after one warm-up
 batch. The default is the in-process collector with `physics_threads` 2 (this machine's cores)
-and 2 update threads; a setting with N workers gives each `max(1, cores // N)` MuJoCo threads,
+and 2 update threads, measured first and again last (`default_drift`: last / first; the
+settings are compared with the mean of the two); a setting with N workers gives each `max(1, cores // N)` MuJoCo threads,
 so every setting uses the same cores.
 
 The projection (`projection`): a synchronous batch of W workers takes the collection of one
@@ -134,6 +135,7 @@ def bench_collection(
         except ImportError:
             raise InhandError(collection.RAY_EXTRA_MESSAGE) from None
         runs += [("ray", n) for n in workers]
+    runs.append(("default", 1))  # again at the end: the machine's drift over the run
         if ray == collection.RAY_LOCAL and not _ray.is_initialized():  # one instance for all
             _ray.init(num_cpus=max(os.cpu_count() or 1, *workers), include_dashboard=False,
                       log_to_driver=False)  # fmt: skip
@@ -144,12 +146,17 @@ def bench_collection(
             import ray as _ray
 
             _ray.shutdown()
-    default = results[0]
+    first, last = results[0], results[-1]
+    default = {  # the mean of the default's two measurements, first and last
+        k: (first[k] + last[k]) / 2
+        for k in ("end_to_end_frames_per_s", "collect_only_frames_per_s", "update_s", "send_weights_s")
+    }
     for r in results:
         r["vs_default"] = r["end_to_end_frames_per_s"] / default["end_to_end_frames_per_s"]
     out = {
         "results": results,
         "default_end_to_end_frames_per_s": default["end_to_end_frames_per_s"],
+        "default_drift": last["end_to_end_frames_per_s"] / first["end_to_end_frames_per_s"],
         "cores": cores,
         "batches": batches,
         "statistic": "median",
