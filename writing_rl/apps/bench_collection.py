@@ -8,8 +8,8 @@ the collection (`next(collector)`: the workers' stepping, the batch's transfer a
 assembly), the update and the weights' send; medians over `batches` batches after one warm-up
 batch. The default is the in-process collector with `physics_threads` 2 (this machine's cores)
 and 2 update threads, measured first and again last (`default_drift`: last / first; the
-settings are compared with the mean of the two); a setting with N workers gives each `max(1, cores // N)` MuJoCo threads,
-so every setting uses the same cores.
+settings are compared with the mean of the two); a setting with N workers gives each
+`max(1, cores // N)` MuJoCo threads, so every setting uses the same cores.
 
 The projection (`projection`): a synchronous batch of W workers takes the collection of one
 worker's share, `B / (W r)` (r: frames per second of one worker on one core, measured with
@@ -135,10 +135,10 @@ def bench_collection(
         except ImportError:
             raise InhandError(collection.RAY_EXTRA_MESSAGE) from None
         runs += [("ray", n) for n in workers]
-    runs.append(("default", 1))  # again at the end: the machine's drift over the run
         if ray == collection.RAY_LOCAL and not _ray.is_initialized():  # one instance for all
             _ray.init(num_cpus=max(os.cpu_count() or 1, *workers), include_dashboard=False,
                       log_to_driver=False)  # fmt: skip
+    runs.append(("default", 1))  # again at the end: the machine's drift over the run
     try:
         results = [_setting(kind, n, cores, ray, params, batches) for kind, n in runs]
     finally:
@@ -149,7 +149,8 @@ def bench_collection(
     first, last = results[0], results[-1]
     default = {  # the mean of the default's two measurements, first and last
         k: (first[k] + last[k]) / 2
-        for k in ("end_to_end_frames_per_s", "collect_only_frames_per_s", "update_s", "send_weights_s")
+        for k in ("end_to_end_frames_per_s", "collect_only_frames_per_s")
+        + ("update_s", "send_weights_s")
     }
     for r in results:
         r["vs_default"] = r["end_to_end_frames_per_s"] / default["end_to_end_frames_per_s"]
