@@ -140,7 +140,7 @@ def test_ray_without_the_extra_says_how_to_install_it(monkeypatch, tmp_path):
     [
         ({"workers": 2}, "needs train.ray"),
         ({"ray": "local", "workers": 2, "collectors": 2}, "one or the other"),
-        ({"collectors": 3}, "multiple of the 3 collecting workers"),
+        ({"collectors": 3}, "train.collectors = 3: train.num_envs = 4 is not a multiple"),
         ({"collectors": 0}, "train.collectors = 0"),
         ({"ray": "local", "workers": 0}, "train.workers = 0"),
     ],

@@ -52,6 +52,9 @@ def test_a_bad_parameter_file_gets_one_line(tmp_path, capsys, content, message):
         ["--keep-checkpoints", "0"],
         ["--checkpoint-minutes", "nan"],
         ["--randomize", "-0.5"],
+        ["--collectors", "0"],
+        ["--collectors", "3"],  # 256 environments do not split in 3
+        ["--workers", "2"],  # without --ray
     ],
 )
 def test_a_setting_out_of_range_is_refused_before_the_run_folder(tmp_path, capsys, setting):
@@ -75,6 +78,7 @@ def test_a_setting_out_of_range_is_refused_before_the_run_folder(tmp_path, capsy
         (["ablation", "--seeds", "-1"], "--seeds -1"),
         (["ablation", "--frames", "0", "--commands"], "--frames 0"),
         (["ablation", "--strokes", "squiggle", "--commands"], "squiggle"),
+        (["bench", "train", "--collectors", "0"], "--collectors / --workers 0"),
     ],
 )
 def test_a_count_below_its_least_value_is_refused(capsys, argv, message):

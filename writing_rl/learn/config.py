@@ -136,11 +136,11 @@ class TrainConfig:
                 f"train.collectors = {self.collectors} and train.ray = {self.ray!r}: one or the "
                 "other (Ray workers: train.workers)"
             )
-        count = self.workers if self.ray else self.collectors
+        name, count = ("workers", self.workers) if self.ray else ("collectors", self.collectors)
         if self.num_envs % count:
             raise ParameterError(
-                f"train.num_envs = {self.num_envs} must be a multiple of the {count} "
-                "collecting workers (each gets the same share)"
+                f"train.{name} = {count}: train.num_envs = {self.num_envs} is not a multiple "
+                "of it (each collecting worker gets the same share of the environments)"
             )
         if self.critic_inputs not in CRITIC_INPUTS:
             raise ParameterError(
