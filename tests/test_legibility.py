@@ -120,6 +120,10 @@ def test_after_a_dropped_pen_the_writer_stops_and_says_where(tmp_path):
     assert all(t.shape == (0, 2) for t in run["target"][1:])
     m = glyph_metrics(run)
     assert m["dropped_at_glyph"] == 0 and m["recognized_fraction"] == 0.0
+    # why it stopped, by name: one finger pushed to its limit throws the pen out of the grasp
+    assert (
+        m["drop_cause"] in ("slid", "tilted", "grip lost") and m["drop_cause"] == run["drop_cause"]
+    )
     # the glyphs never written have no figures: the evaluation's JSON holds null, not NaN
     unwritten = m["glyphs"]["1:1"]
     assert math.isnan(unwritten["x_err_mm"]), unwritten

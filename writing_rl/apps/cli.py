@@ -335,7 +335,7 @@ def _write(args: argparse.Namespace) -> int:
     if run["dropped_at"] is not None:
         k = run["dropped_at"]
         print(
-            f"the hand dropped the pen (or its simulation went unstable) in glyph {k} "
+            f"the hand dropped the pen ({run['drop_cause'] or 'unknown cause'}) in glyph {k} "
             f"({run['glyphs'][k].char!r}): nothing after it was written",
             file=sys.stderr,
         )

@@ -31,7 +31,7 @@ from writing_rl.learn.traces import STEP_KEYS, new_trace, trace_step
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
-from writing_rl.task.writing_task import WritingTask
+from writing_rl.task.writing_task import END_CAUSES, WritingTask
 
 DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
 """The digits' size (15 mm), the size the glyphs are trained and evaluated at."""
@@ -82,7 +82,9 @@ def write_text(
     `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
     [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
-    nothing more is written: its glyphs' traces are empty; None); and `touch_force`."""
+    nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
+    an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None), and
+    `touch_force`."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
     glyphs = glyph_line(text, size=size_mm / 1000.0)
@@ -94,7 +96,7 @@ def write_text(
     stage0 = task.sim.wrist_xy()[0]
     out = {k: [] for k in STEP_KEYS}
     completed = np.zeros(len(glyphs), dtype=bool)
-    alive, dropped_at = True, None
+    alive, dropped_at, drop_cause = True, None, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
     for k, glyph in enumerate(glyphs):
         shift = glyph.centre - glyphs[0].centre  # the glyph's place on the line (m)
@@ -105,7 +107,7 @@ def write_text(
             r = task.begin_stroke(k, origin0 + [*shift, 0.0])
         trace = _write_glyph(task, actor, r, alive, bar)
         if alive and not trace["alive"]:
-            dropped_at = k
+            dropped_at, drop_cause = k, END_CAUSES[int(task.end_cause[0])]
         alive = trace.pop("alive")
         completed[k] = trace.pop("completed")
         for key, v in trace.items():
@@ -118,6 +120,7 @@ def write_text(
         "glyphs": glyphs,
         "completed": completed,
         "dropped_at": dropped_at,
+        "drop_cause": drop_cause,
         "touch_force": cfg.touch_force,
         "text": text,
         "size_mm": size_mm,
@@ -177,6 +180,7 @@ def glyph_metrics(run: dict) -> dict:
         "recognized_fraction": float(np.mean([g["recognized"] for g in per_glyph.values()])),
         "completed": bool(run["completed"].all()),
         "dropped_at_glyph": run.get("dropped_at"),
+        "drop_cause": run.get("drop_cause"),
         "glyphs": per_glyph,
     }
 
@@ -221,7 +225,12 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
         title
         or f'"{run["text"]}" at {run["size_mm"]:g} mm: {metrics["recognized_fraction"]:.0%} '
         f"of glyphs recognized,\nRMSE {100 * metrics['rmse_share_mean']:.0f}% of the height "
-        "(target red, tip blue)",
+        "(target red, tip blue)"
+        + (
+            f"; the pen dropped in glyph {run['dropped_at']} ({run.get('drop_cause')})"
+            if run.get("dropped_at") is not None
+            else ""
+        ),
         fontsize=9,
     )
     fig.tight_layout()
