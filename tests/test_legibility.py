@@ -71,6 +71,38 @@ def test_in_a_line_a_glyph_must_also_stand_at_its_place_and_size():
     assert legibility("3", pts + [0.003, 0.0], pts, paths, in_line=True).recognized
 
 
+@pytest.mark.parametrize("letter", ["o", "c", "s", "x", "z"])
+def test_in_a_line_a_letter_and_its_capital_are_told_apart_by_size(letter):
+    """The font draws "o" and "O" alike (the small one at 2/3 of the capital's height): shape
+    alone reads an "o" as either; a reader of the line reads the size."""
+    glyph = glyph_line(letter, size=0.012)[0]  # at its place in a line of 12 mm capitals
+    paths = [p + glyph.centre for p in glyph.stroke.paths]
+    traj = sample_stroke(glyph.stroke)
+    pts = traj.pos[traj.pen_down] + glyph.centre
+    rng = np.random.default_rng(2)
+    shaky = pts + rng.normal(0, 1e-4, pts.shape)
+    small = legibility(letter, shaky, shaky, paths, in_line=True)
+    assert small.recognized and small.read_as == letter and small.margin > 1.0
+    # the same shape at the capital's size is the capital (placed: within 0.5-2x of the target)
+    centre = pts.mean(axis=0)
+    big = centre + 1.5 * (shaky - centre)
+    as_capital = legibility(letter, big, shaky, paths, in_line=True)
+    assert as_capital.placed and as_capital.read_as == letter.upper()
+    assert not as_capital.recognized
+    # alone (no line to measure against) the shape decides, as for a digit
+    alone = legibility(letter, shaky, shaky, paths)
+    assert alone.read_as in (letter, letter.upper())
+    # a letter the font draws unlike its capital keeps the shape's reading at any size
+    a = glyph_line("a", size=0.012)[0]
+    traj = sample_stroke(a.stroke)
+    a_pts = traj.pos[traj.pen_down] + a.centre
+    big_a = a_pts.mean(axis=0) + 1.5 * (a_pts - a_pts.mean(axis=0))
+    assert (
+        legibility("a", big_a, a_pts, [p + a.centre for p in a.stroke.paths], in_line=True).read_as
+        == "a"
+    )
+
+
 def test_rmse_share_is_the_rmse_over_the_glyph_height():
     pts, paths = _drawn("1")  # the "1" is 15 mm tall
     shifted = pts + [0.0003, 0.0004]  # 0.5 mm everywhere

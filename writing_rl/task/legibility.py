@@ -26,7 +26,14 @@ In a line of text a reader also reads where a glyph stands: a well-formed "w" dr
 "o" beside it is not read as the "w" of that word. So a glyph of text (`in_line`) is recognized
 only where it is also `placed`: the drawing's bounding-box centre within `MAX_OFFSET` (35% of
 the glyph's height) of its target's, and its size (the larger side) within `SIZE_RANGE` (0.5-2x)
-of the target's. A lone digit is judged by its shape alone, as above.
+of the target's. And in a line a reader tells a letter from its other case by size where the
+shapes agree: the font draws c, i, o, s, v, w, x and z like their capitals (templates within
+`CASE_TWIN_DISTANCE` of each other), the small one at two thirds of the capital's height.
+When the nearest shape is such a letter or its other case, the drawing is read as whichever
+of the two its size (the larger side) is nearer to, in ratio, at the line's scale
+(`_case_by_size`: a small "o" is an "o", the same shape at the capital's size an "O"); the
+margin is then taken against the other candidates.
+A lone digit is judged by its shape alone, as above.
 
 This is a template matcher, not a person: it can be fooled by a drawing that is close to its
 own glyph in the chamfer sense and still looks odd, so the evaluation's PNG stays the judge.
@@ -53,6 +60,10 @@ MAX_DISTANCE = 0.08
 MAX_OFFSET = 0.35
 """In a line: the largest distance between the drawing's box centre and its target's (share of
 the glyph's height) for a recognized glyph of text."""
+CASE_TWIN_DISTANCE = 0.045
+"""Letters whose template is this near their other case's (share of the size) are told apart by
+size in a line (measured: c 0.029, i 0.015, o 0.039, s 0.022, v 0.022, w 0.016, x 0.025,
+z 0.012; the next, p, 0.053)."""
 SIZE_RANGE = (0.5, 2.0)
 """In a line: the drawing's size over its target's, for a recognized glyph of text."""
 
@@ -155,7 +166,13 @@ def legibility(
         return Legibility(glyph, height * 1000, rmse / height, False, "", 0.0, nan)
     read_as, dist = read_glyph(drawn, candidates)
     own = dist[glyph]
-    other = min(d for c, d in dist.items() if c != glyph)
+    rivals = {c: d for c, d in dist.items() if c != glyph}
+    twin = glyph.swapcase()
+    if in_line and read_as in (glyph, twin) and _case_twins(glyph) and twin in dist:
+        read_as = _case_by_size(glyph, drawn, allpts)
+        if read_as == glyph:  # its other case told apart by size: the margin is on the rest
+            rivals.pop(twin)
+    other = min(rivals.values())
     placed = _placed(drawn, allpts, height) if in_line else None
     return Legibility(
         glyph,
@@ -167,6 +184,32 @@ def legibility(
         own,
         placed,
     )
+
+
+@cache
+def _case_twins(glyph: str) -> bool:
+    """Does the font draw `glyph` like its other case (`CASE_TWIN_DISTANCE`)?"""
+    twin = glyph.swapcase()
+    return twin != glyph and chamfer(_template(glyph), _template(twin)) < CASE_TWIN_DISTANCE
+
+
+@cache
+def _font_size(glyph: str) -> float:
+    """The glyph's larger side in the font at unit cap height."""
+    return float(
+        np.ptp(np.concatenate(text_stroke(glyph, height=1.0, max_extent=1e9).paths), axis=0).max()
+    )
+
+
+def _case_by_size(glyph: str, drawn: np.ndarray, target: np.ndarray) -> str:
+    """`glyph` or its other case, whichever size at the line's scale the drawing [K, 2] is
+    nearer to (in log ratio); the line's scale from the target [L, 2] (m) of `glyph`."""
+    drawn_size = float(np.ptp(drawn, axis=0).max())
+    own_size = float(np.ptp(target, axis=0).max())
+    twin = glyph.swapcase()
+    twin_size = own_size * _font_size(twin) / _font_size(glyph)
+    own_off = abs(np.log(drawn_size / own_size))
+    return glyph if own_off <= abs(np.log(drawn_size / twin_size)) else twin
 
 
 def _placed(drawn: np.ndarray, target: np.ndarray, height: float) -> bool:
