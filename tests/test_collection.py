@@ -136,6 +136,21 @@ def test_ray_without_the_extra_says_how_to_install_it(monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize(
+    "address, message",
+    [
+        ("127.0.0.1:1", "no Ray head answers there"),  # nothing listens on port 1
+        ("headnode", "expected HEAD_HOST:PORT"),
+        ("headnode:port", "expected HEAD_HOST:PORT"),
+    ],
+)
+def test_a_ray_address_nothing_answers_at_is_refused_at_once(address, message):
+    with pytest.raises(InhandError, match=message):
+        collection.check_ray_address(address)
+    collection.check_ray_address("local")  # started here
+    collection.check_ray_address("auto")  # Ray's own: this machine's cluster
+
+
+@pytest.mark.parametrize(
     "settings, message",
     [
         ({"workers": 2}, "needs train.ray"),

@@ -66,6 +66,22 @@ def test_a_setting_out_of_range_is_refused_before_the_run_folder(tmp_path, capsy
 
 
 @pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        (["--ray", "127.0.0.1:1", "--workers", "2"], "no Ray head answers there"),
+        (["--ray", "headnode", "--workers", "2"], "expected HEAD_HOST:PORT"),
+    ],
+)
+def test_a_ray_head_that_does_not_answer_is_refused_before_the_run_folder(
+    tmp_path, capsys, setting, message
+):
+    run = tmp_path / "run"
+    assert main(["train", "--run", str(run), "--quiet", *setting]) == 2
+    assert message in _one_line(capsys)
+    assert not run.exists()
+
+
+@pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["estimate", "--steps", "-5"], "--steps -5"),

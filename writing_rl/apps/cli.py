@@ -209,6 +209,10 @@ def _train(args: argparse.Namespace) -> int:
                 overrides[f.name] = tuple(value) if f.name == "strokes" else value
         preset = args.preset or "default"
         config = make_config(preset, **overrides)
+        if config.ray:  # Ray installed and its head answering, before the run folder
+            from writing_rl.learn.collection import check_ray
+
+            check_ray(config.ray)
         run = Path(args.run) if args.run else Path("runs") / f"train-{preset}"
         trainer = train_main(
             config,

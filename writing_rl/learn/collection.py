@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import os
+import socket
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -58,6 +59,8 @@ RAY_LOCAL = "local"
 UNBOUNDED_FRAMES = 2**62
 """`total_frames` for the collectors: the trainer decides when to stop (Ray's collector stops
 at its `total_frames`, it has no "unbounded")."""
+RAY_CONNECT_TIMEOUT_S = 5.0
+"""How long `check_ray_address` waits for the head's port (Ray itself retries for minutes)."""
 RAY_EXTRA_MESSAGE = (
     '--ray needs Ray: install the distributed extra (pip install -e ".[distributed]")'
 )
@@ -169,11 +172,9 @@ def ray_collector(
     """TorchRL's synchronous `RayCollector`, `workers` (default `config.workers`) remote
     `Collector`s on the Ray cluster at `config.ray` (`local`: started here, with enough CPUs
     declared for every worker's `physics_threads`), the learner's weights sent once."""
-    try:
-        import ray  # noqa: F401  (the extra's presence, before torchrl's own import)
-        from torchrl.collectors.distributed import RayCollector
-    except ImportError:
-        raise InhandError(RAY_EXTRA_MESSAGE) from None
+    check_ray(config.ray)
+    from torchrl.collectors.distributed import RayCollector
+
     count = workers or config.workers
     threads = config.physics_threads
     if config.ray == RAY_LOCAL:
@@ -196,6 +197,37 @@ def ray_collector(
     )
     send_weights(collector, actor)  # the learner's weights, before the first batch
     return collector
+
+
+def check_ray(address: str) -> None:
+    """Before any work: Ray is installed (the `distributed` extra) and `address` answers
+    (`check_ray_address`); one-line errors otherwise."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise InhandError(RAY_EXTRA_MESSAGE) from None
+    check_ray_address(address)
+
+
+def check_ray_address(address: str) -> None:
+    """Refuse, in one line, a `--ray HOST:PORT` whose port does not answer within
+    `RAY_CONNECT_TIMEOUT_S` (Ray would retry for minutes), or one that is not HOST:PORT.
+    `local` and `auto` (Ray's own: the cluster this machine belongs to) pass unchecked."""
+    if address in (RAY_LOCAL, "auto"):
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise InhandError(
+            f"--ray {address!r}: expected HEAD_HOST:PORT (the head's `ray start --head --port "
+            "PORT`), 'auto' or 'local'"
+        )
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        raise InhandError(
+            f"--ray {address}: no Ray head answers there ({e}); start one with "
+            f"`ray start --head --port {port}` on {host}, or use --ray local"
+        ) from None
 
 
 def send_weights(collector, actor) -> None:
