@@ -99,17 +99,68 @@ def test_two_processes_collect_with_the_learners_weights_after_every_update(tmp_
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_a_resumed_two_process_run_reseeds_its_workers_past_the_frames_trained(tmp_path):
+def test_a_resumed_two_process_run_reseeds_its_workers_past_the_frames_trained(
+    tmp_path, monkeypatch
+):
     cfg = make_config(total_frames=64, **TINY_TRAIN, collectors=2)
     assert collection.worker_seeds(cfg) == [0, 2]
     assert collection.worker_seeds(cfg, seed_offset=64) == [64, 66]
+    import writing_rl.learn.train as train_module
+
+    offsets, first_obs = [], []
+    make = train_module.make_collector
+
+    def recording(*args, seed_offset=0, **kwargs):
+        offsets.append(seed_offset)
+        return make(*args, seed_offset=seed_offset, **kwargs)
+
+    monkeypatch.setattr(train_module, "make_collector", recording)
     run = tmp_path / "run"
-    with Trainer.create(cfg, SimParams(), run) as trainer:
+    for resume in (False, True):
+        trainer = (
+            Trainer.resume(run, total_frames=128)
+            if resume
+            else Trainer.create(cfg, SimParams(), run)
+        )
+        update = trainer._update
+        trainer._update = lambda b, u=update: first_obs.append(b["observation"][:, 0]) or u(b)
+        with trainer:
+            trainer.train(progress=False)
+    assert offsets == [0, 64] and trainer.frames == 128
+    # the resumed workers' environments start as environments seeded 64 + i in one process
+    torch.testing.assert_close(first_obs[1], _one_process_first_observations(seed=64))
+
+
+def test_a_worker_that_dies_stops_the_run_with_the_finished_batches_saved(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import writing_rl.learn.train as train_module
+
+    collectors = []
+    make = train_module.make_collector
+    monkeypatch.setattr(
+        train_module,
+        "make_collector",
+        lambda *a, **k: collectors.append(make(*a, **k)) or collectors[-1],
+    )
+    cfg = make_config(total_frames=64 * 5, **TINY_TRAIN, collectors=2)
+    trainer = Trainer.create(cfg, SimParams(), tmp_path / "run")
+    update = trainer._update
+
+    def update_then_kill_a_worker(batch):
+        out = update(batch)
+        if trainer.iteration == 0:  # after the first batch's update: a worker is killed
+            os.kill(collectors[0].procs[0].pid, signal.SIGKILL)
+        return out
+
+    trainer._update = update_then_kill_a_worker
+    with trainer, pytest.raises(Exception):  # noqa: B017  (torchrl's own error, any kind)
         trainer.train(progress=False)
-    with Trainer.resume(run, total_frames=128) as trainer:
-        assert trainer.frames == 64
-        trainer.train(progress=False)
-        assert trainer.frames == 128
+    saved = sorted((tmp_path / "run" / "checkpoints").iterdir())
+    assert [p.name for p in saved] == ["checkpoint-000000000064.torchrl"]  # the finished batch
+    with Trainer.resume(tmp_path / "run") as resumed:
+        assert resumed.frames == 64
 
 
 def test_ray_local_with_two_workers_trains_and_checkpoints(tmp_path):

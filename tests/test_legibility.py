@@ -71,7 +71,7 @@ def test_in_a_line_a_glyph_must_also_stand_at_its_place_and_size():
     assert legibility("3", pts + [0.003, 0.0], pts, paths, in_line=True).recognized
 
 
-@pytest.mark.parametrize("letter", ["o", "c", "s", "x", "z"])
+@pytest.mark.parametrize("letter", ["o", "c", "s", "v", "w", "x", "z"])
 def test_in_a_line_a_letter_and_its_capital_are_told_apart_by_size(letter):
     """The font draws "o" and "O" alike (the small one at 2/3 of the capital's height): shape
     alone reads an "o" as either; a reader of the line reads the size."""
@@ -93,6 +93,14 @@ def test_in_a_line_a_letter_and_its_capital_are_told_apart_by_size(letter):
     alone = legibility(letter, shaky, shaky, paths)
     assert alone.read_as in (letter, letter.upper())
     # a letter the font draws unlike its capital keeps the shape's reading at any size
+    # an "i" is as tall as an "I": in a line either reads as the "i" written
+    i = glyph_line("i", size=0.012)[0]
+    traj = sample_stroke(i.stroke)
+    i_pts = traj.pos[traj.pen_down] + i.centre
+    for scale in (0.95, 1.0, 1.05):
+        drawn = i_pts.mean(axis=0) + scale * (i_pts - i_pts.mean(axis=0))
+        leg = legibility("i", drawn, i_pts, [p + i.centre for p in i.stroke.paths], in_line=True)
+        assert leg.recognized and leg.margin > 1.0, (scale, leg)
     a = glyph_line("a", size=0.012)[0]
     traj = sample_stroke(a.stroke)
     a_pts = traj.pos[traj.pen_down] + a.centre

@@ -11,13 +11,16 @@ and 2 update threads, measured first and again last (`default_drift`: last / fir
 settings are compared with the mean of the two); a setting with N workers gives each
 `max(1, cores // N)` MuJoCo threads, so every setting uses the same cores.
 
-The projection (`projection`): a synchronous batch of W workers takes the collection of one
-worker's share, `B / (W r)` (r: frames per second of one worker on one core, measured with
-two workers, the transfer included), plus the learner's time, `B u` (u: seconds of update and
-send per frame, measured in the default; it does not shrink with workers: PPO updates on every
-frame). So frames per second = 1 / (1 / (W r) + u), at most 1 / u however many workers.
-Assumed: the per-worker rate and the per-frame transfer stay as measured (one machine, two
-workers; a cluster's network adds to the transfer), the learner on the same 2 threads.
+The projection (`projection`, per kind with a two-worker row): a synchronous batch of B
+frames on W workers takes the collection of one worker's share, `B / (W r)` (r: frames per
+second of one worker on one core, the transfer included: the two-worker row's collection rate
+/ 2), the learner's update, `B u` (u: seconds per frame, the default's; it does not shrink with
+workers: PPO updates on every frame), and the weights' send to each worker, `W s` (s: the
+two-worker row's send time / 2; in-process nothing is sent). So frames per second
+= 1 / (1 / (W r) + u + W s / B), at most about 1 / u, and past the best W the sends take
+over. Assumed: a worker collects as fast as here and the transfer and the send per worker stay
+as measured (one machine, two workers; a cluster's network adds to both), the learner on the
+same threads, the batch fixed (`frames_per_batch`).
 """
 
 from __future__ import annotations
@@ -73,6 +76,8 @@ def _setting(kind: str, workers: int, cores: int, ray: str | None, params, batch
 
     threads = cores if kind == "default" else max(1, cores // workers)
     extra = {"ray": ray, "workers": workers} if kind == "ray" else {}
+    if kind == "processes" and workers > 1:  # validated as a run's; no trainer environment
+        extra = {"collectors": workers}
     cfg = make_config(
         physics_threads=threads,
         update_threads=cores,
@@ -103,16 +108,30 @@ def _setting(kind: str, workers: int, cores: int, ray: str | None, params, batch
     }
 
 
-def projection(per_worker_frames_per_s: float, learner_s_per_frame: float) -> dict:
-    """Frames per second of W synchronous workers, 1 / (1 / (W r) + u) (module docstring),
-    for `PROJECTED_WORKERS`, and the bound 1 / u."""
-    r, u = per_worker_frames_per_s, learner_s_per_frame
+def projection(
+    per_worker_frames_per_s: float,
+    learner_s_per_frame: float,
+    send_s_per_worker: float,
+    frames_per_batch: int,
+) -> dict:
+    """Frames per second of W synchronous workers, 1 / (1 / (W r) + u + W s / B) (module
+    docstring), for `PROJECTED_WORKERS`, the best W and the bound 1 / u."""
+    r, u, s, b = per_worker_frames_per_s, learner_s_per_frame, send_s_per_worker, frames_per_batch
+
+    def rate(w: int) -> float:
+        return 1.0 / (1.0 / (w * r) + u + w * s / b)
+
+    best = max(range(1, 1025), key=rate)
     return {
         "per_worker_frames_per_s": r,
         "learner_s_per_frame": u,
-        "frames_per_s": {str(w): 1.0 / (1.0 / (w * r) + u) for w in PROJECTED_WORKERS},
+        "send_s_per_worker": s,
+        "frames_per_batch": b,
+        "frames_per_s": {str(w): rate(w) for w in PROJECTED_WORKERS},
+        "best_workers": best,
+        "best_frames_per_s": rate(best),
         "bound_frames_per_s": 1.0 / u,
-        "model": "1 / (1 / (W r) + u): one worker's share of the batch, then the update",
+        "model": "1 / (1 / (W r) + u + W s / B): a worker's share, the update, the sends",
     }
 
 
@@ -127,7 +146,7 @@ def bench_collection(
     """The default (in-process) and every requested setting, measured in this one run; with
     a two-worker process setting, the projection to `PROJECTED_WORKERS`."""
     params = params or SimParams()
-    cores = cores or min(os.cpu_count() or 1, 2)
+    cores = cores or os.cpu_count() or 1
     runs = [("default", 1)] + [("processes", n) for n in collectors]
     if ray:
         try:
@@ -163,8 +182,12 @@ def bench_collection(
         "statistic": "median",
         "torch": torch.__version__,
     }
-    two = next((r for r in results if r["kind"] == "processes" and r["workers"] == 2), None)
-    if two is not None:
-        u = (default["update_s"] + default["send_weights_s"]) / make_config().frames_per_batch
-        out["projection"] = projection(two["collect_only_frames_per_s"] / 2, u)
+    fpb = make_config().frames_per_batch
+    u = default["update_s"] / fpb
+    out["projection"] = {
+        kind: projection(two["collect_only_frames_per_s"] / 2, u, two["send_weights_s"] / 2, fpb)
+        for kind in ("processes", "ray")
+        for two in results
+        if two["kind"] == kind and two["workers"] == 2
+    }
     return out

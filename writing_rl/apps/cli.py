@@ -87,6 +87,8 @@ def _bench(args: argparse.Namespace) -> int:
         from calibration.commands import bench_calibrate
 
         result = bench_calibrate(params)
+    elif args.target == "train" and args.workers and not args.ray:
+        raise InhandError("--workers counts Ray workers: give --ray ADDRESS (or local) too")
     elif args.target == "train" and (args.collectors or args.ray):
         from writing_rl.apps.bench_collection import bench_collection
 

@@ -36,7 +36,9 @@ flattened), so the update does not know where it came from.
 from __future__ import annotations
 
 import functools
+import ipaddress
 import os
+import signal
 import socket
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -56,6 +58,9 @@ if TYPE_CHECKING:
 
 RAY_LOCAL = "local"
 """`--ray local`: start a Ray instance in this process (one machine, for trying the path)."""
+WORKER_MEMORY = 2 * 1024**3
+"""Bytes of memory each Ray worker reserves (torchrl's default; a 128-environment batch with
+its model and pool takes about 0.5 GB)."""
 UNBOUNDED_FRAMES = 2**62
 """`total_frames` for the collectors: the trainer decides when to stop (Ray's collector stops
 at its `total_frames`, it has no "unbounded")."""
@@ -80,7 +85,10 @@ def worker_env(
     num_envs: int, params: SimParams, task: TaskConfig, seed: int, nthread: int
 ) -> WritingEnv:
     """One worker's environments (runs in the worker: its torch generator is seeded here, so
-    the actions' noise is reproducible; torch on one thread, MuJoCo on `nthread`)."""
+    the actions' noise is reproducible; torch on one thread, MuJoCo on `nthread`). The worker
+    ignores SIGINT: Ctrl-C reaches the whole process group, and the trainer, not its workers,
+    decides to stop (it finishes the batch and saves; `StopOnSignal`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.manual_seed(seed)
     torch.set_num_threads(1)
     return WritingEnv(num_envs, params, task, seed=seed, nthread=nthread)
@@ -158,8 +166,7 @@ def process_collector(
         auto_register_policy_transforms=False,
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
     )
-    send_weights(collector, actor)  # the learner's weights, before the first batch
-    return collector
+    return _sent_once(collector, actor)
 
 
 def ray_collector(
@@ -171,8 +178,11 @@ def ray_collector(
 ):
     """TorchRL's synchronous `RayCollector`, `workers` (default `config.workers`) remote
     `Collector`s on the Ray cluster at `config.ray` (`local`: started here, with enough CPUs
-    declared for every worker's `physics_threads`), the learner's weights sent once."""
+    declared for every worker's `physics_threads`), the learner's weights sent once. The
+    cluster must hold every worker's reservation (`physics_threads` CPUs, `WORKER_MEMORY`):
+    checked, since Ray would leave the workers pending and the constructor waiting."""
     check_ray(config.ray)
+    import ray
     from torchrl.collectors.distributed import RayCollector
 
     count = workers or config.workers
@@ -182,6 +192,15 @@ def ray_collector(
     else:
         init = {"address": config.ray}
     init.update(include_dashboard=False, log_to_driver=False)
+    if not ray.is_initialized():
+        ray.init(**init)
+    have = ray.cluster_resources()
+    if have.get("CPU", 0) < count * threads or have.get("memory", 0) < count * WORKER_MEMORY:
+        raise InhandError(
+            f"--ray {config.ray}: {count} workers need {count * threads} CPUs "
+            f"(--physics-threads {threads} each) and {count * WORKER_MEMORY / 2**30:g} GiB; the "
+            f"cluster has {have.get('CPU', 0):g} CPUs and {have.get('memory', 0) / 2**30:.1f} GiB"
+        )
     collector = RayCollector(
         worker_env_factories(config, params, seed_offset, count),
         actor,
@@ -193,9 +212,19 @@ def ray_collector(
         sync=True,
         num_collectors=count,
         ray_init_config=init,
-        remote_configs={"num_cpus": threads, "memory": 2 * 1024**3},
+        remote_configs={"num_cpus": threads, "memory": WORKER_MEMORY},
     )
-    send_weights(collector, actor)  # the learner's weights, before the first batch
+    return _sent_once(collector, actor)
+
+
+def _sent_once(collector, actor):
+    """The learner's weights sent before the first batch; the workers shut down if that
+    fails (a worker process left behind would hold the interpreter at exit)."""
+    try:
+        send_weights(collector, actor)
+    except BaseException:
+        collector.shutdown()
+        raise
     return collector
 
 
@@ -212,7 +241,10 @@ def check_ray(address: str) -> None:
 def check_ray_address(address: str) -> None:
     """Refuse, in one line, a `--ray HOST:PORT` whose port does not answer within
     `RAY_CONNECT_TIMEOUT_S` (Ray would retry for minutes), or one that is not HOST:PORT.
-    `local` and `auto` (Ray's own: the cluster this machine belongs to) pass unchecked."""
+    `local` and `auto` (Ray's own: the cluster this machine belongs to) pass unchecked. A head
+    on another machine also needs this machine's own name to resolve to an address the
+    workers reach: torchrl's `RayWeightSyncScheme` sends the weights over torch.distributed
+    from `gethostbyname(gethostname())`; a loopback answer is refused (fix /etc/hosts)."""
     if address in (RAY_LOCAL, "auto"):
         return
     host, sep, port = address.removeprefix("ray://").rpartition(":")
@@ -228,6 +260,27 @@ def check_ray_address(address: str) -> None:
             f"--ray {address}: no Ray head answers there ({e}); start one with "
             f"`ray start --head --port {port}` on {host}, or use --ray local"
         ) from None
+    if not _is_loopback(host) and _is_loopback(_own_address()):
+        raise InhandError(
+            f"--ray {address}: this machine's name ({socket.gethostname()}) resolves to "
+            f"{_own_address()}, which workers on other machines cannot reach (torchrl sends "
+            "the weights from that address): map the name to this machine's network address "
+            "in /etc/hosts"
+        )
+
+
+def _own_address() -> str:
+    try:
+        return socket.gethostbyname(socket.gethostname())
+    except OSError:
+        return "127.0.0.1"
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
 
 
 def send_weights(collector, actor) -> None:

@@ -336,9 +336,7 @@ class Trainer:
             return {}
         # steps after the last checkpoint (logged before a kill) are purged: each step once
         writer = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=self.frames + 1)
-        # workers' environments are reseeded past the frames trained (`collection`)
-        collector = make_collector(c, self.params, self.actor, self.env, seed_offset=self.frames)
-        sends = 1  # weights sent to the workers so far (make_collector sends once)
+        collector = None
         bar = tqdm(
             total=c.total_frames,
             initial=self.frames,
@@ -350,10 +348,23 @@ class Trainer:
         last_save = time.monotonic()
         pictures, last_picture = None, -math.inf
         stats: dict = {}
-        t_start = time.perf_counter()
+        saved_frames = self.frames
         try:
+            # workers' environments are reseeded past the frames trained (`collection`)
+            collector = make_collector(
+                c, self.params, self.actor, self.env, seed_offset=self.frames
+            )
+            sends = 1  # weights sent to the workers so far (make_collector sends once)
+            batches = iter(collector)
+            t_start = time.perf_counter()
             with StopOnSignal() as stop:
-                for batch in collector:
+                while True:
+                    try:
+                        batch = next(batches)
+                    except Exception:  # a worker failed: keep what the finished batches trained
+                        if self.frames > saved_frames:
+                            self.save()
+                        raise
                     batch = as_env_by_time(batch)
                     version = batch_policy_version(batch)
                     t_batch = time.perf_counter()
@@ -400,11 +411,12 @@ class Trainer:
                     due = time.monotonic() - last_save > 60 * c.checkpoint_minutes
                     if done or due or stop.requested:
                         self.save()
-                        last_save = time.monotonic()
+                        saved_frames, last_save = self.frames, time.monotonic()
                     if done or stop.requested:
                         break
         finally:
-            collector.shutdown()
+            if collector is not None:
+                collector.shutdown()
             bar.close()
             writer.close()
         return stats

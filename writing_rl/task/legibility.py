@@ -28,11 +28,13 @@ only where it is also `placed`: the drawing's bounding-box centre within `MAX_OF
 the glyph's height) of its target's, and its size (the larger side) within `SIZE_RANGE` (0.5-2x)
 of the target's. And in a line a reader tells a letter from its other case by size where the
 shapes agree: the font draws c, i, o, s, v, w, x and z like their capitals (templates within
-`CASE_TWIN_DISTANCE` of each other), the small one at two thirds of the capital's height.
-When the nearest shape is such a letter or its other case, the drawing is read as whichever
-of the two its size (the larger side) is nearer to, in ratio, at the line's scale
-(`_case_by_size`: a small "o" is an "o", the same shape at the capital's size an "O"); the
-margin is then taken against the other candidates.
+`CASE_TWIN_DISTANCE` of each other), most of them smaller (o 0.67 of O's size, w 0.76; i is
+as tall as I). When the nearest shape is such a letter or its other case, the drawing is read
+as whichever of the two its size (the larger side) is nearer to, in ratio, at the line's
+scale (`_case_by_size`: a small "o" is an "o", the same shape at the capital's size an "O");
+where the two sizes are within `CASE_SIZE_RATIO` of each other (i / I) neither size nor shape
+tells them apart and the drawing counts as the glyph. The margin is then taken from the
+nearer of the two against the other candidates.
 A lone digit is judged by its shape alone, as above.
 
 This is a template matcher, not a person: it can be fooled by a drawing that is close to its
@@ -64,6 +66,8 @@ CASE_TWIN_DISTANCE = 0.045
 """Letters whose template is this near their other case's (share of the size) are told apart by
 size in a line (measured: c 0.029, i 0.015, o 0.039, s 0.022, v 0.022, w 0.016, x 0.025,
 z 0.012; the next, p, 0.053)."""
+CASE_SIZE_RATIO = 1.2
+"""A letter and its capital whose sizes differ by less than this are not told apart by size."""
 SIZE_RANGE = (0.5, 2.0)
 """In a line: the drawing's size over its target's, for a recognized glyph of text."""
 
@@ -171,7 +175,7 @@ def legibility(
     if in_line and read_as in (glyph, twin) and _case_twins(glyph) and twin in dist:
         read_as = _case_by_size(glyph, drawn, allpts)
         if read_as == glyph:  # its other case told apart by size: the margin is on the rest
-            rivals.pop(twin)
+            own = min(own, rivals.pop(twin))
     other = min(rivals.values())
     placed = _placed(drawn, allpts, height) if in_line else None
     return Legibility(
@@ -207,7 +211,10 @@ def _case_by_size(glyph: str, drawn: np.ndarray, target: np.ndarray) -> str:
     drawn_size = float(np.ptp(drawn, axis=0).max())
     own_size = float(np.ptp(target, axis=0).max())
     twin = glyph.swapcase()
-    twin_size = own_size * _font_size(twin) / _font_size(glyph)
+    ratio = _font_size(twin) / _font_size(glyph)
+    if max(ratio, 1 / ratio) < CASE_SIZE_RATIO:  # i / I: as tall as each other
+        return glyph
+    twin_size = own_size * ratio
     own_off = abs(np.log(drawn_size / own_size))
     return glyph if own_off <= abs(np.log(drawn_size / twin_size)) else twin
 
