@@ -6,6 +6,7 @@ import copy
 import functools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +76,14 @@ of machine came back up to 7e-8 off (viscous_friction_strong's Kd in the full su
 with the case alone), so byte-identical reports failed where nothing had changed. A change
 of what the workflow computes moves its figures by far more (a named effect, a gate, an
 interval: 1e-4 and up)."""
+REJECTED_VALUE_RTOL = 0.1
+"""How close a rejected candidate's fitted value (`.report.rejected[i].value`) must stay. A
+candidate the workflow rejects explains little, so its value sits on a flat optimum: on 22
+December, with nothing changed (467cc45 too) and a fresh environment on this machine type,
+taxel_out_of_library seed 2's rejected `taxel_saturation` came back at 2.367 V for the golden's
+2.466 (4%) while its delta_bic and held-out RMSE agreed to 1e-5. Everything the report
+concludes (the accepted effects, every gate's figure) keeps `GOLDEN_RTOL`."""
+_REJECTED_VALUE = re.compile(r"\.report\.rejected\[\d+\]\.value")
 
 
 def _digest(a: np.ndarray) -> dict:
@@ -95,7 +104,8 @@ def _digest(a: np.ndarray) -> dict:
 
 def _close(new, old, path: str = "") -> list[str]:
     """Where two golden bodies differ: structure, strings, integers and booleans exactly,
-    floats to `GOLDEN_RTOL`; [] if they agree."""
+    floats to `GOLDEN_RTOL` (a rejected candidate's value to `REJECTED_VALUE_RTOL`); [] if
+    they agree."""
     if isinstance(old, dict):
         if not isinstance(new, dict) or list(new) != list(old):
             return [f"{path}: keys {list(new) if isinstance(new, dict) else new!r} != {list(old)}"]
@@ -106,9 +116,10 @@ def _close(new, old, path: str = "") -> list[str]:
         pairs = enumerate(zip(new, old, strict=True))
         return [d for i, (a, b) in pairs for d in _close(a, b, f"{path}[{i}]")]
     if isinstance(old, float) and isinstance(new, float):
+        rtol = REJECTED_VALUE_RTOL if _REJECTED_VALUE.fullmatch(path) else GOLDEN_RTOL
         return (
             []
-            if math.isclose(new, old, rel_tol=GOLDEN_RTOL, abs_tol=1e-12)
+            if math.isclose(new, old, rel_tol=rtol, abs_tol=1e-12)
             else [f"{path}: {new!r} != {old!r}"]
         )
     return [] if (type(new) is type(old) and new == old) else [f"{path}: {new!r} != {old!r}"]
@@ -536,6 +547,17 @@ def test_the_golden_comparison_tolerates_rounding_and_nothing_else():
         changed = copy.deepcopy(old)
         change(changed)
         assert _close(changed, old), changed
+    # a rejected candidate's value on its flat optimum: 4% passes, 20% does not; its other
+    # figures keep the tight tolerance
+    report = {"report": {"rejected": [{"value": 2.465912150925061, "delta_bic": 6.675782255}]}}
+    moved = copy.deepcopy(report)
+    moved["report"]["rejected"][0]["value"] = 2.3666666666666663
+    assert _close(moved, report) == []
+    moved["report"]["rejected"][0]["value"] = 2.0
+    assert _close(moved, report)
+    moved = copy.deepcopy(report)
+    moved["report"]["rejected"][0]["delta_bic"] = 6.6764
+    assert _close(moved, report)
 
 
 @pytest.mark.parametrize("name,seed", GOLDEN_CASES, ids=[f"{n}-{s}" for n, s in GOLDEN_CASES])
