@@ -117,6 +117,16 @@ def worker_env_factories(
     ]
 
 
+def _batches(config: TrainConfig) -> dict:
+    """What every worker collector is given alike: the batch size, no frame limit (the
+    trainer stops), and exploration (the actor samples)."""
+    return dict(
+        frames_per_batch=config.frames_per_batch,
+        total_frames=UNBOUNDED_FRAMES,
+        exploration_type=ExplorationType.RANDOM,
+    )
+
+
 def make_collector(
     config: TrainConfig,
     params: SimParams,
@@ -158,9 +168,7 @@ def process_collector(
     collector = MultiSyncCollector(
         worker_env_factories(config, params, seed_offset, workers),
         actor,
-        frames_per_batch=config.frames_per_batch,
-        total_frames=UNBOUNDED_FRAMES,
-        exploration_type=ExplorationType.RANDOM,
+        **_batches(config),
         cat_results=0,
         track_policy_version=True,
         auto_register_policy_transforms=False,
@@ -204,9 +212,7 @@ def ray_collector(
     collector = RayCollector(
         worker_env_factories(config, params, seed_offset, count),
         actor,
-        frames_per_batch=config.frames_per_batch,
-        total_frames=UNBOUNDED_FRAMES,
-        exploration_type=ExplorationType.RANDOM,
+        **_batches(config),
         collector_class=Collector,
         collector_kwargs={"auto_register_policy_transforms": False, "track_policy_version": True},
         sync=True,
