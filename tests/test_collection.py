@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import copy
 import json
+import socket
+import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -176,6 +179,36 @@ def test_ray_local_with_two_workers_trains_and_checkpoints(tmp_path):
     assert (config.ray, config.workers) == ("local", 2)
     for a, b in zip(actor.parameters(), trainer.actor.parameters(), strict=True):
         torch.testing.assert_close(a, b)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_cluster_started_with_ray_start_is_joined_by_its_address(tmp_path):
+    """The README's cluster recipe on one machine: `ray start --head` in its own processes,
+    then training given HOST:PORT (not `local`): the address is checked, joined, its CPUs
+    counted, and the weights reach the workers as with a local instance."""
+    ray = pytest.importorskip("ray", reason="the distributed extra (ray) is not installed")
+    cli = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    head = [str(cli), "start", "--head", f"--port={port}", "--num-cpus=2"]
+    head += ["--include-dashboard=false", "--disable-usage-stats"]
+    subprocess.run(head, check=True, capture_output=True, timeout=120)
+    try:
+        address = f"127.0.0.1:{port}"
+        collection.check_ray_address(address)
+        _, seen = _train_watching_weights(
+            tmp_path / "run", ray=address, workers=2, physics_threads=1
+        )
+    finally:
+        ray.shutdown()
+        subprocess.run([str(cli), "stop"], capture_output=True, timeout=120)
+    _check_weights_reached_the_workers(seen)
+    _, config, _ = load_policy(sorted((tmp_path / "run" / "checkpoints").iterdir())[-1])
+    assert (config.ray, config.workers) == (address, 2)
 
 
 def test_ray_without_the_extra_says_how_to_install_it(monkeypatch, tmp_path):
