@@ -142,6 +142,24 @@ def test_the_writer_carries_the_hand_between_glyphs():
     assert set(m["glyphs"]) == {"0:1", "1:1"} and 0.0 <= m["recognized_fraction"] <= 1.0
 
 
+def test_the_writer_paces_its_glyphs_at_the_policys_glyph_speed_or_the_one_asked(capsys):
+    """`write_text(speed_mm_s=...)` (`inhand write --speed`): the glyph is drawn at that pace
+    (twice the pen-down steps at half the speed), and the run says which; by default the pace
+    the policy trained its glyphs at (`TrainConfig.glyph_speed_mm_s`, 0: its shapes' speed)."""
+    from writing_rl.apps.cli import main
+
+    actor, config, params = load_policy(SHIPPED)
+    trained = 1000.0 * config.task().stroke_speed(make_stroke("1"))
+    runs = {v: write_text(actor, params, config, "1", speed_mm_s=v) for v in (None, trained / 2)}
+    assert runs[None]["speed_mm_s"] == pytest.approx(trained)
+    assert glyph_metrics(runs[trained / 2])["speed_mm_s"] == pytest.approx(trained / 2)
+    down = {v: int(r["pen_down"][0].sum()) for v, r in runs.items()}
+    assert down[trained / 2] == pytest.approx(2 * down[None], abs=3)
+    for bad in ("0", "nan"):
+        assert main(["write", "1", "--speed", bad, "--out", "never.png"]) == 2
+        assert "--speed" in capsys.readouterr().err
+
+
 class _PushOneFinger(torch.nn.Module):
     """An "actor" that drives one finger's flexion to its limit: it throws the pen away."""
 

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,47 @@ def test_a_centred_shape_keeps_its_form_and_halves_the_reach(name):
     starts_on_shape = np.linalg.norm(moved.paths[0][0]) < 1e-9
     assert traj.pen_down[0] == starts_on_shape  # otherwise a pen-up move to the first point
     assert np.abs(traj.pos).max() <= np.abs(sample_stroke(shape).pos).max() + 1e-9
+
+
+def test_glyph_speed_paces_digits_and_text_and_leaves_the_shapes_at_table_is_pace():
+    """`TaskConfig.glyph_speed`: digits, text strokes and a line's glyphs are sampled at it,
+    the shapes at `speed`; 0 keeps every stroke at `speed`. The velocity targets follow."""
+    from writing_rl.task.strokes import glyph_line, is_glyph
+    from writing_rl.task.writing_task import TaskConfig, WritingTask
+
+    glyph = glyph_line("a")[0].stroke
+    assert [is_glyph(s) for s in (make_stroke("5"), make_stroke("text:ab"), glyph)] == [True] * 3
+    assert not any(is_glyph(make_stroke(n)) for n in ("circle_small", "spiral", "line"))
+    cfg = TaskConfig(strokes=("circle_small", "5", "text:a"), pool_size=1)
+    slow = dataclasses.replace(cfg, glyph_speed=0.5 * cfg.speed)
+    assert [slow.stroke_speed(make_stroke(n)) for n in cfg.strokes] == pytest.approx(
+        [cfg.speed, 0.5 * cfg.speed, 0.5 * cfg.speed]
+    )
+    assert {cfg.stroke_speed(make_stroke(n)) for n in cfg.strokes} == {cfg.speed}
+    base, half = WritingTask(config=cfg), WritingTask(config=slow)
+    assert half.stroke_len[0] == base.stroke_len[0]  # the circle: 140 steps either way
+
+    def down_steps(task, s):
+        return int(task.stroke_targets[s, : task.stroke_len[s], 4].sum())
+
+    def top_speed(task, s):
+        return np.linalg.norm(task.stroke_targets[s, :, 2:4], axis=1).max()
+
+    for s in (1, 2):  # twice the pen-down steps (the lifts and rests are times, unchanged)
+        assert down_steps(half, s) == pytest.approx(2 * down_steps(base, s), abs=3)
+        assert top_speed(half, s) == pytest.approx(0.5 * top_speed(base, s), rel=1e-6)
+    with pytest.raises(ParameterError, match="glyph_speed"):
+        TaskConfig(glyph_speed=-0.01)
+
+
+def test_the_training_setting_is_in_mm_s_and_the_evaluation_says_both_paces():
+    from writing_rl.learn.config import make_config
+    from writing_rl.learn.evaluate import markdown
+
+    assert make_config(glyph_speed_mm_s=25.0, pool_size=1).task().glyph_speed == 0.025
+    assert make_config(pool_size=1).task().glyph_speed == 0.0  # unset: the shapes' speed
+    with pytest.raises(ParameterError, match="glyph_speed_mm_s"):
+        make_config(glyph_speed_mm_s=-1.0)
+    speeds = {"shapes": 33.6, "glyphs": 25.0}
+    md = markdown({"shapes": {}, "digits": {}, "text": {}, "speeds_mm_s": speeds})
+    assert "Shapes drawn at 33.6 mm/s (Table I's pace), digits and text at 25.0 mm/s." in md

@@ -331,9 +331,12 @@ def _write(args: argparse.Namespace) -> int:
     from writing_rl.task.strokes import glyph_line
 
     _at_least("--size", args.size, 0.1)  # mm
+    _at_least("--speed", args.speed, 0.1)  # mm/s (None: the policy's)
     glyph_line(args.text, size=args.size / 1000.0)  # bad text: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
-    run = write_text(actor, params, config, args.text, args.size, progress=not args.quiet)
+    run = write_text(
+        actor, params, config, args.text, args.size, progress=not args.quiet, speed_mm_s=args.speed
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_text(run, out)
@@ -798,6 +801,12 @@ def _parser_write(sub) -> None:
         type=float,
         default=1000.0 * GLYPH_SIZE,
         help="glyph (cap) height, mm (default: %(default)s)",
+    )
+    write.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help="mm/s along each glyph (default: the speed the policy trained its glyphs at)",
     )
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")

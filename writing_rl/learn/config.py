@@ -42,6 +42,9 @@ class TrainConfig:
     """Trained strokes: all shapes (one policy, conditioned on the target), or one shape
     (the paper's per-shape mode)."""
     speed: float = TaskConfig.speed  # m/s along the strokes
+    glyph_speed_mm_s: float = 0.0
+    """mm/s along the digits and text (`TaskConfig.glyph_speed`), in training and in the
+    evaluation and writing of the policy trained with it; 0: `speed`. The shapes keep `speed`."""
     centre_strokes: bool = TaskConfig.centre_strokes
     """Centre each stroke on the start point (`TaskConfig.centre_strokes`): half the reach."""
     action_mode: ActionMode = TaskConfig.action_mode
@@ -159,6 +162,7 @@ class TrainConfig:
         return TaskConfig(
             strokes=self.strokes,
             speed=self.speed,
+            glyph_speed=self.glyph_speed_mm_s / 1000,
             centre_strokes=self.centre_strokes,
             action_mode=self.action_mode,
             randomize=self.randomize,
@@ -213,6 +217,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "critic_warmup_frames",
             "track_termination_mm",
             "reward_smooth",
+            "glyph_speed_mm_s",
         )
     },
     "reward_sigma_pos_mm": ("> 0", _positive),

@@ -278,6 +278,11 @@ def evaluate_checkpoint(
     )
     runs["line"] = line
     report["checkpoint"] = str(path)
+    task = config.task()
+    report["speeds_mm_s"] = {  # shapes at Table I's pace; digits and text as trained
+        "shapes": 1000.0 * task.speed,
+        "glyphs": 1000.0 * task.stroke_speed(make_stroke(DIGITS[0])),
+    }
     report["table_i"] = TABLE_I
     return report, runs
 
@@ -297,6 +302,13 @@ def markdown(report: dict) -> str:
             f"{m['contact_fraction']:.2f} | {m['completed']} | "
             f"{m['estimate_x_err_mm']:.3f} / {m['estimate_y_err_mm']:.3f} |"
         )
+    speeds = report.get("speeds_mm_s")
+    if speeds:
+        lines += [
+            "",
+            f"Shapes drawn at {speeds['shapes']:.1f} mm/s (Table I's pace), digits and text at "
+            f"{speeds['glyphs']:.1f} mm/s.",
+        ]
     lines += ["", *legibility_markdown(report)]
     return "\n".join(lines) + "\n"
 

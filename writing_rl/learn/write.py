@@ -76,9 +76,12 @@ def write_text(
     size_mm: float = DEFAULT_SIZE_MM,
     seed: int = 0,
     progress: bool = False,
+    speed_mm_s: float | None = None,
 ) -> dict:
     """Write `text` at cap height `size_mm` with the policy `actor` (the run's `TrainConfig`
-    `config` sets the task; no randomization). Returns the traces, per glyph: `glyphs` (the
+    `config` sets the task; no randomization), each glyph drawn at `speed_mm_s` (mm/s along
+    it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`). Returns
+    the traces, per glyph: `glyphs` (the
     `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
     [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
@@ -87,9 +90,13 @@ def write_text(
     `touch_force`."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
+    if speed_mm_s is not None and not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
+        raise ParameterError(f"write speed = {speed_mm_s!r} must be a positive number of mm/s")
     glyphs = glyph_line(text, size=size_mm / 1000.0)
     strokes = tuple(g.stroke for g in glyphs)
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    if speed_mm_s is not None:
+        cfg = dataclasses.replace(cfg, glyph_speed=speed_mm_s / 1000.0)
     task = WritingTask(params, cfg, 1, seed=seed)
     r = task.reset(strokes=np.zeros(1, np.int64))
     origin0 = task.origin[0].copy()
@@ -124,6 +131,7 @@ def write_text(
         "touch_force": cfg.touch_force,
         "text": text,
         "size_mm": size_mm,
+        "speed_mm_s": 1000.0 * cfg.stroke_speed(strokes[0]),
     }
 
 
@@ -174,6 +182,7 @@ def glyph_metrics(run: dict) -> dict:
     return {
         "text": run["text"],
         "size_mm": run["size_mm"],
+        "speed_mm_s": run["speed_mm_s"],
         "x_err_mm": float(np.abs(allerr[:, 0]).mean()) if len(allerr) else nan,
         "y_err_mm": float(np.abs(allerr[:, 1]).mean()) if len(allerr) else nan,
         "rmse_share_mean": float(np.nanmean(shares)) if np.isfinite(shares).any() else nan,
@@ -223,7 +232,8 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
     ax.set_xlabel("mm")
     ax.set_title(
         title
-        or f'"{run["text"]}" at {run["size_mm"]:g} mm: {metrics["recognized_fraction"]:.0%} '
+        or f'"{run["text"]}" at {run["size_mm"]:g} mm, {run["speed_mm_s"]:.0f} mm/s: '
+        f"{metrics['recognized_fraction']:.0%} "
         f"of glyphs recognized,\nRMSE {100 * metrics['rmse_share_mean']:.0f}% of the height "
         "(target red, tip blue)"
         + (

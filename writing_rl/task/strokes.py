@@ -155,6 +155,17 @@ DIGITS = tuple(str(d) for d in range(10))
 TEXT_PREFIX = "text:"
 
 
+GLYPH_PREFIX = "glyph:"
+"""The name of one character of a line (`glyph_line`)."""
+
+
+def is_glyph(stroke: Stroke) -> bool:
+    """A digit, a text stroke or a glyph of a line (what `TaskConfig.glyph_speed` paces),
+    not a shape or a practice stroke."""
+    name = stroke.name
+    return name in DIGITS or name.startswith((TEXT_PREFIX, GLYPH_PREFIX))
+
+
 def make_stroke(name: str) -> Stroke:
     """A built-in shape (`SHAPES`), a practice stroke (`PRACTICE`), a digit "0"-"9", or
     `text:<any string>`."""
@@ -265,7 +276,7 @@ def glyph_line(text: str, *, size: float = GLYPH_SIZE, font: str = "futural") ->
             continue
         allpts = np.concatenate(paths)
         centre = 0.5 * (allpts.min(axis=0) + allpts.max(axis=0))
-        stroke = Stroke(f"glyph:{char}", tuple(p - centre for p in paths))
+        stroke = Stroke(f"{GLYPH_PREFIX}{char}", tuple(p - centre for p in paths))
         glyphs.append(Glyph(char, stroke, centre))
     if not glyphs:
         raise ParameterError(f"text {text!r}: the font {font!r} has no strokes for it")

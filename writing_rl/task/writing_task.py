@@ -49,6 +49,7 @@ from writing_rl.task.strokes import (
     SHAPES,
     Stroke,
     centred,
+    is_glyph,
     make_stroke,
     sample_stroke,
 )
@@ -87,6 +88,9 @@ class TaskConfig:
     """Names for `strokes.make_stroke` (or `Stroke`s themselves, as the glyph-by-glyph writer
     passes); each episode draws one uniformly."""
     speed: float = DEFAULT_SPEED  # m/s along the stroke
+    glyph_speed: float = 0.0
+    """m/s along digits and text (`strokes.is_glyph`); 0: `speed`. The shapes keep `speed`
+    (Table I's pace: the small circle in 2.8 s); slower glyphs are drawn more precisely."""
     centre_strokes: bool = False
     """Centre every stroke's bounding box on the start point (`strokes.centred`; digits and
     text already are): the shapes then need half the reach, and the hand first lifts the pen
@@ -146,7 +150,7 @@ class TaskConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"task.{name} = {v!r} must be > 0")
-        for name in ("lift_time", "lower_time", "lift_height", "max_off_paper_time"):
+        for name in ("glyph_speed", "lift_time", "lower_time", "lift_height", "max_off_paper_time"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ParameterError(f"task.{name} = {v!r} must be >= 0")
@@ -170,6 +174,10 @@ class TaskConfig:
             raise ParameterError("task.strokes is empty: name at least one stroke")
         for name in self.strokes:
             as_stroke(name)  # raises, naming the stroke, if unknown
+
+    def stroke_speed(self, stroke: Stroke) -> float:
+        """The speed (m/s) `stroke` is drawn at: `glyph_speed` for a glyph, if set; else `speed`."""
+        return self.glyph_speed if self.glyph_speed and is_glyph(stroke) else self.speed
 
 
 # The policy observation, in order: name -> width. Positions in m (stroke frame), forces in N.
@@ -335,7 +343,7 @@ class WritingTask:
         trajs = [
             sample_stroke(
                 centred(as_stroke(n)) if cfg.centre_strokes else as_stroke(n),
-                cfg.speed,
+                cfg.stroke_speed(as_stroke(n)),
                 self.params.physics.policy_hz,
                 lift_time=cfg.lift_time,
                 lower_time=cfg.lower_time,
