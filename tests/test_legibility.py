@@ -158,6 +158,8 @@ def test_the_writer_paces_its_glyphs_at_the_policys_glyph_speed_or_the_one_asked
     for bad in ("0", "nan"):
         assert main(["write", "1", "--speed", bad, "--out", "never.png"]) == 2
         assert "--speed" in capsys.readouterr().err
+        assert main(["evaluate", "--glyph-speed", bad, "--json", "never.json"]) == 2
+        assert "--glyph-speed" in capsys.readouterr().err
 
 
 class _PushOneFinger(torch.nn.Module):

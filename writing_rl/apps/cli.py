@@ -256,8 +256,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     path = Path(args.checkpoint) if args.checkpoint else SHIPPED
     _at_least("--size", args.size, 0.1)  # mm
     _at_least("--episodes", args.episodes, 1)
+    _at_least("--glyph-speed", args.glyph_speed, 0.1)  # mm/s (None: the policy's)
     report, runs = evaluate_checkpoint(
-        path, text=args.text, progress=not args.quiet, size_mm=args.size, episodes=args.episodes
+        path,
+        text=args.text,
+        progress=not args.quiet,
+        size_mm=args.size,
+        episodes=args.episodes,
+        glyph_speed_mm_s=args.glyph_speed,
     )
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
@@ -695,6 +701,13 @@ def _parser_evaluate(sub) -> None:
         default=1,
         help="each digit this many times, each with its own sensor noise; the JSON and the "
         "table add per-digit counts and medians (default: %(default)s)",
+    )
+    evaluate.add_argument(
+        "--glyph-speed",
+        type=float,
+        default=None,
+        help="mm/s along the digits and the text (default: the pace the policy trained its "
+        "glyphs at); the shapes keep Table I's",
     )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)

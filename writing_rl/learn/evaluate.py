@@ -253,14 +253,18 @@ def evaluate_checkpoint(
     progress: bool = True,
     size_mm: float = DEFAULT_SIZE_MM,
     episodes: int = 1,
+    glyph_speed_mm_s: float | None = None,
 ):
     """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`; the
     text is written glyph by glyph at cap height `size_mm` (`inhand write`'s writer); each
     digit `episodes` times (`digit_episodes`: one episode says little, a checkpoint's digit
-    count moves by 2 between seeds)."""
+    count moves by 2 between seeds); digits and text at `glyph_speed_mm_s` (None: the pace
+    the policy trained its glyphs at, `TrainConfig.glyph_speed_mm_s`)."""
     if episodes < 1:
         raise InhandError(f"episodes = {episodes}: expected at least 1")
     actor, config, params = load_policy(path)
+    if glyph_speed_mm_s is not None:
+        config = dataclasses.replace(config, glyph_speed_mm_s=float(glyph_speed_mm_s))
     if not text.strip():
         raise InhandError(f"evaluate text {text!r} has nothing to write")
     flat, line = text_run(actor, params, config, text, size_mm, progress)
