@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -192,12 +194,16 @@ def test_a_cluster_started_with_ray_start_is_joined_by_its_address(tmp_path):
     then training given HOST:PORT (not `local`): the address is checked, joined, its CPUs
     counted, and the weights reach the workers as with a local instance."""
     ray = pytest.importorskip("ray", reason="the distributed extra (ray) is not installed")
-    cli = Path(sys.executable).with_name("ray")
+    cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
+    if cli is None:
+        pytest.skip("the ray command is not installed")
+    if Path(tempfile.gettempdir(), "ray", "ray_current_cluster").exists():
+        pytest.skip("a Ray cluster runs on this machine: `ray stop` would stop it too")
     port = _free_port()
-    head = [str(cli), "start", "--head", f"--port={port}", "--num-cpus=2"]
+    head = [cli, "start", "--head", f"--port={port}", "--num-cpus=2"]
     head += ["--include-dashboard=false", "--disable-usage-stats"]
-    subprocess.run(head, check=True, capture_output=True, timeout=120)
     try:
+        subprocess.run(head, check=True, capture_output=True, timeout=120)
         address = f"127.0.0.1:{port}"
         collection.check_ray_address(address)
         _, seen = _train_watching_weights(
@@ -205,7 +211,7 @@ def test_a_cluster_started_with_ray_start_is_joined_by_its_address(tmp_path):
         )
     finally:
         ray.shutdown()
-        subprocess.run([str(cli), "stop"], capture_output=True, timeout=120)
+        subprocess.run([cli, "stop"], capture_output=True, timeout=120)
     _check_weights_reached_the_workers(seen)
     _, config, _ = load_policy(sorted((tmp_path / "run" / "checkpoints").iterdir())[-1])
     assert (config.ray, config.workers) == (address, 2)

@@ -24,7 +24,7 @@ from writing_rl.task.writing_task import OBS_DIM, TaskConfig, WritingTask, obser
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("export")
-    cfg = make_config(**{**TINY_TRAIN, "total_frames": 64})
+    cfg = make_config(**{**TINY_TRAIN, "total_frames": 64, "glyph_speed_mm_s": 20.0})
     trainer = Trainer.create(cfg, SimParams(), root / "run")
     trainer.train(progress=False)
     trainer.close()
@@ -76,6 +76,8 @@ def test_the_manifest_matches_and_mismatches_are_refused(exported, tmp_path):
     assert manifest["observation"]["dim"] == OBS_DIM
     assert manifest["action"]["mode"] == make_config().action_mode
     assert manifest["observation"]["layout"]["prev_action"] == [43, 49]
+    shapes = pytest.approx(1000.0 * make_config().speed)  # the paces the run trained at
+    assert manifest["target_speed_mm_s"] == {"shapes": shapes, "glyphs": 20.0}
     # a different calibration file than the one the policy was trained with
     other = tmp_path / "other.json"
     other.write_text(json.dumps({"hand": {"kp": 30.0}}))

@@ -3,6 +3,7 @@ glyph-by-glyph writer moves the hand along the line; training logs the writing p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -149,12 +150,17 @@ def test_the_writer_paces_its_glyphs_at_the_policys_glyph_speed_or_the_one_asked
     from writing_rl.apps.cli import main
 
     actor, config, params = load_policy(SHIPPED)
-    trained = 1000.0 * config.task().stroke_speed(make_stroke("1"))
-    runs = {v: write_text(actor, params, config, "1", speed_mm_s=v) for v in (None, trained / 2)}
-    assert runs[None]["speed_mm_s"] == pytest.approx(trained)
-    assert glyph_metrics(runs[trained / 2])["speed_mm_s"] == pytest.approx(trained / 2)
+    pace = 1000.0 * config.task().stroke_speed(make_stroke("1"))
+    runs = {v: write_text(actor, params, config, "1", speed_mm_s=v) for v in (None, pace / 2)}
+    assert runs[None]["speed_mm_s"] == pytest.approx(pace)
+    assert glyph_metrics(runs[pace / 2])["speed_mm_s"] == pytest.approx(pace / 2)
     down = {v: int(r["pen_down"][0].sum()) for v, r in runs.items()}
-    assert down[trained / 2] == pytest.approx(2 * down[None], abs=3)
+    assert down[pace / 2] == pytest.approx(2 * down[None], abs=3)
+    # a policy trained with its glyphs at a slower pace writes at it by default
+    slow = dataclasses.replace(config, glyph_speed_mm_s=pace / 2)
+    run = write_text(actor, params, slow, "1")
+    assert run["speed_mm_s"] == pytest.approx(pace / 2)
+    assert int(run["pen_down"][0].sum()) == down[pace / 2]
     for bad in ("0", "nan"):
         assert main(["write", "1", "--speed", bad, "--out", "never.png"]) == 2
         assert "--speed" in capsys.readouterr().err

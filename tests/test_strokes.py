@@ -177,6 +177,15 @@ def test_the_training_setting_is_in_mm_s_and_the_evaluation_says_both_paces():
     assert make_config(pool_size=1).task().glyph_speed == 0.0  # unset: the shapes' speed
     with pytest.raises(ParameterError, match="glyph_speed_mm_s"):
         make_config(glyph_speed_mm_s=-1.0)
-    speeds = {"shapes": 33.6, "glyphs": 25.0}
-    md = markdown({"shapes": {}, "digits": {}, "text": {}, "speeds_mm_s": speeds})
-    assert "Shapes drawn at 33.6 mm/s (Table I's pace), digits and text at 25.0 mm/s." in md
+    from writing_rl.task.strokes import DEFAULT_SPEED
+
+    def pace_line(shapes: float) -> str:
+        speeds = {"shapes": shapes, "glyphs": 25.0}
+        md = markdown({"shapes": {}, "digits": {}, "text": {}, "speeds_mm_s": speeds})
+        return next(line for line in md.splitlines() if line.startswith("Shapes drawn"))
+
+    paper = 1000.0 * DEFAULT_SPEED
+    assert pace_line(paper) == (
+        f"Shapes drawn at {paper:.1f} mm/s (Table I's pace), digits and text at 25.0 mm/s."
+    )
+    assert pace_line(20.0) == "Shapes drawn at 20.0 mm/s, digits and text at 25.0 mm/s."

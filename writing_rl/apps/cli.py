@@ -545,6 +545,9 @@ _TRAIN_OPTION_HELP = {
     "ray": "collect on a Ray cluster at this address (HEAD:6379; 'local' starts one here) with "
     '--workers workers; needs pip install -e ".[distributed]" ',
     "workers": "Ray workers (with --ray) ",
+    "speed": "m/s along the shapes (Table I's pace by default) ",
+    "glyph_speed_mm_s": "mm/s along the digits and text, in training and in this policy's "
+    "evaluation and writing; 0: --speed ",
 }
 """Help for the training options whose name alone does not say enough."""
 
@@ -707,7 +710,8 @@ def _parser_evaluate(sub) -> None:
         type=float,
         default=None,
         help="mm/s along the digits and the text (default: the pace the policy trained its "
-        "glyphs at); the shapes keep Table I's",
+        "glyphs at; the shapes keep theirs); give --json too, or it replaces the run's own "
+        "evaluate.json",
     )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)

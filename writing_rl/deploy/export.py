@@ -169,6 +169,11 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
             "joints": ["f1_mcp", "f1_pip", "f2_mcp", "f2_pip", "f3_mcp", "f3_pip"],
         },
         "pose_source": task.pose_source,
+        # the target's pace the policy was trained at (its observation carries the velocity)
+        "target_speed_mm_s": {
+            "shapes": 1000.0 * task.speed,
+            "glyphs": 1000.0 * (task.glyph_speed or task.speed),
+        },
         "params_file": "params.json",
         "params_sha256": _sha256(out / "params.json"),
         "files": {name: _sha256(out / name) for name in REQUIRED_FILES},

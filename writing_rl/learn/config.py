@@ -217,10 +217,11 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "critic_warmup_frames",
             "track_termination_mm",
             "reward_smooth",
-            "glyph_speed_mm_s",
         )
     },
     "reward_sigma_pos_mm": ("> 0", _positive),
+    # mm/s: a value in m/s (as --speed takes) would make a glyph tens of thousands of steps
+    "glyph_speed_mm_s": ("0 or >= 1", lambda v: v == 0 or (math.isfinite(v) and v >= 1)),
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
     "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),
     "clip_epsilon": ("(0, 1)", lambda v: 0 < v < 1),

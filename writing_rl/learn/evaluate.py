@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,7 @@ from writing_rl.learn.traces import new_trace, trace_step
 from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
-from writing_rl.task.strokes import DIGITS, SHAPES, make_stroke
+from writing_rl.task.strokes import DEFAULT_SPEED, DIGITS, SHAPES, make_stroke
 from writing_rl.task.writing_task import END_CAUSES, WritingTask
 
 TABLE_I = {  # the paper's simulated results (m for the perimeter, mm for the errors)
@@ -264,6 +265,8 @@ def evaluate_checkpoint(
         raise InhandError(f"episodes = {episodes}: expected at least 1")
     actor, config, params = load_policy(path)
     if glyph_speed_mm_s is not None:
+        if not (math.isfinite(glyph_speed_mm_s) and glyph_speed_mm_s > 0):
+            raise InhandError(f"glyph speed = {glyph_speed_mm_s!r}: expected a number of mm/s > 0")
         config = dataclasses.replace(config, glyph_speed_mm_s=float(glyph_speed_mm_s))
     if not text.strip():
         raise InhandError(f"evaluate text {text!r} has nothing to write")
@@ -283,7 +286,7 @@ def evaluate_checkpoint(
     runs["line"] = line
     report["checkpoint"] = str(path)
     task = config.task()
-    report["speeds_mm_s"] = {  # shapes at Table I's pace; digits and text as trained
+    report["speeds_mm_s"] = {  # the shapes' pace; the digits' and text's (as asked or trained)
         "shapes": 1000.0 * task.speed,
         "glyphs": 1000.0 * task.stroke_speed(make_stroke(DIGITS[0])),
     }
@@ -310,8 +313,9 @@ def markdown(report: dict) -> str:
     if speeds:
         lines += [
             "",
-            f"Shapes drawn at {speeds['shapes']:.1f} mm/s (Table I's pace), digits and text at "
-            f"{speeds['glyphs']:.1f} mm/s.",
+            f"Shapes drawn at {speeds['shapes']:.1f} mm/s"
+            + (" (Table I's pace)" if abs(speeds["shapes"] - 1000 * DEFAULT_SPEED) < 1e-9 else "")
+            + f", digits and text at {speeds['glyphs']:.1f} mm/s.",
         ]
     lines += ["", *legibility_markdown(report)]
     return "\n".join(lines) + "\n"

@@ -21,8 +21,9 @@ from writing_rl.task.strokes import DIGITS
 from writing_rl.task.writing_task import WritingTask
 
 PICTURE_STROKES = ("circle_small", "heart", *DIGITS)
-MAX_STEPS = 600
-"""At most 12 s of writing per picture (a slow training speed would make strokes endless)."""
+MAX_STEPS = 3000
+"""At most 60 s of writing per picture (the longest picture stroke at the training's pace is
+drawn whole below it: a digit at 5 mm/s is about 500 steps)."""
 
 
 class TrainingPictures:

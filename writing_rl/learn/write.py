@@ -86,8 +86,8 @@ def write_text(
     [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
-    an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None), and
-    `touch_force`."""
+    an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None),
+    `touch_force`, `text`, `size_mm` and `speed_mm_s` (the glyphs' pace)."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
     if speed_mm_s is not None and not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
