@@ -227,10 +227,11 @@ def test_a_seven_without_its_bar_is_not_a_seven():
 def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is_the_rollout():
     """`inhand evaluate --episodes N`: episode k is environments k * n .. of one batch of the
     digits repeated (exactly that batch's figures); episode 0 has the seeds of the one-episode
-    rollout, but in a larger batch the closed loop does not repeat bit for bit (the policy's
-    and the estimator's batched arithmetic rounds differently: the 7's share 5.7% against
-    6.2% on two torch threads, 4.65 against 4.61% for the 1 on one), so it agrees with it
-    loosely; the other episodes differ (their own sensor noise), and the medians and counts
+    rollout: its first steps are the same to round-off (1e-8 m over 20 steps), where episode 1's
+    own sensor noise moves the tip by 0.3 mm. Over a whole digit the closed loop does not repeat
+    bit for bit in a larger batch (the policy's and the estimator's batched arithmetic rounds
+    differently, and the loop amplifies it: the shipped writer's 1 at 3.95% against 4.65%), so
+    only the first steps are compared; the other episodes differ, and the medians and counts
     are theirs."""
     from writing_rl.learn.evaluate import digit_episodes, metrics, rollout, subset
 
@@ -238,7 +239,7 @@ def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is
     digits = ("1", "7")
     report, run = digit_episodes(actor, params, config, episodes=3, digits=digits)
     batch = rollout(actor, params, config, digits * 3)
-    single = metrics(rollout(actor, params, config, digits))
+    single = rollout(actor, params, config, digits)
     for k in range(3):
         same = metrics(subset(batch, [2 * k, 2 * k + 1]))
         for d in digits:
@@ -246,7 +247,12 @@ def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is
     for d in digits:
         eps = report[d]["episodes"]
         assert report[d]["rmse_share"] == eps["rmse_share"][0]
-        assert eps["rmse_share"][0] == pytest.approx(single[d]["rmse_share"], rel=0.15)
+    for i in range(len(digits)):  # episode 0 (row i) has the single rollout's seeds; 1 not
+        first = slice(0, 20)
+        assert np.abs(batch["tip"][i, first] - single["tip"][i, first]).max() < 1e-6
+        assert np.abs(batch["tip"][i + 2, first] - single["tip"][i, first]).max() > 1e-4
+    for d in digits:
+        eps = report[d]["episodes"]
         assert len(eps["rmse_share"]) == 3 and len(set(eps["rmse_share"])) == 3
         assert report[d]["rmse_share_median"] == float(np.median(eps["rmse_share"]))
         assert report[d]["recognized_episodes"] == sum(eps["recognized"])
