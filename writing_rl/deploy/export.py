@@ -172,7 +172,7 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
         # the target's pace the policy was trained at (its observation carries the velocity)
         "target_speed_mm_s": {
             "shapes": 1000.0 * task.speed,
-            "glyphs": 1000.0 * (task.glyph_speed or task.speed),
+            "glyphs": 1000.0 * task.glyph_pace,
         },
         "params_file": "params.json",
         "params_sha256": _sha256(out / "params.json"),

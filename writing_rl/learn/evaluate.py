@@ -288,7 +288,7 @@ def evaluate_checkpoint(
     task = config.task()
     report["speeds_mm_s"] = {  # the shapes' pace; the digits' and text's (as asked or trained)
         "shapes": 1000.0 * task.speed,
-        "glyphs": 1000.0 * task.stroke_speed(make_stroke(DIGITS[0])),
+        "glyphs": 1000.0 * task.glyph_pace,
     }
     report["table_i"] = TABLE_I
     return report, runs

@@ -90,12 +90,12 @@ def write_text(
     `touch_force`, `text`, `size_mm` and `speed_mm_s` (the glyphs' pace)."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
-    if speed_mm_s is not None and not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
-        raise ParameterError(f"write speed = {speed_mm_s!r} must be a positive number of mm/s")
     glyphs = glyph_line(text, size=size_mm / 1000.0)
     strokes = tuple(g.stroke for g in glyphs)
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
     if speed_mm_s is not None:
+        if not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
+            raise ParameterError(f"write speed = {speed_mm_s!r} must be a positive number of mm/s")
         cfg = dataclasses.replace(cfg, glyph_speed=speed_mm_s / 1000.0)
     task = WritingTask(params, cfg, 1, seed=seed)
     r = task.reset(strokes=np.zeros(1, np.int64))
@@ -131,7 +131,7 @@ def write_text(
         "touch_force": cfg.touch_force,
         "text": text,
         "size_mm": size_mm,
-        "speed_mm_s": 1000.0 * cfg.stroke_speed(strokes[0]),
+        "speed_mm_s": 1000.0 * cfg.glyph_pace,
     }
 
 

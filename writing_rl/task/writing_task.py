@@ -175,9 +175,14 @@ class TaskConfig:
         for name in self.strokes:
             as_stroke(name)  # raises, naming the stroke, if unknown
 
+    @property
+    def glyph_pace(self) -> float:
+        """The speed (m/s) digits and text are drawn at: `glyph_speed`, or `speed` if unset."""
+        return self.glyph_speed or self.speed
+
     def stroke_speed(self, stroke: Stroke) -> float:
-        """The speed (m/s) `stroke` is drawn at: `glyph_speed` for a glyph, if set; else `speed`."""
-        return self.glyph_speed if self.glyph_speed and is_glyph(stroke) else self.speed
+        """The speed (m/s) `stroke` is drawn at: `glyph_pace` for a glyph, else `speed`."""
+        return self.glyph_pace if is_glyph(stroke) else self.speed
 
 
 # The policy observation, in order: name -> width. Positions in m (stroke frame), forces in N.
@@ -340,17 +345,18 @@ class WritingTask:
         # angles (as on the real hand), never through the simulator's body poses
         self.kin = HandKinematics(self.params)
         self.source = self._make_source(cfg.pose_source) if source is None else source
+        made = [as_stroke(n) for n in cfg.strokes]
         trajs = [
             sample_stroke(
-                centred(as_stroke(n)) if cfg.centre_strokes else as_stroke(n),
-                cfg.stroke_speed(as_stroke(n)),
+                centred(s) if cfg.centre_strokes else s,
+                cfg.stroke_speed(s),
                 self.params.physics.policy_hz,
                 lift_time=cfg.lift_time,
                 lower_time=cfg.lower_time,
             )
-            for n in cfg.strokes
+            for s in made
         ]
-        self.stroke_names = tuple(as_stroke(n).name for n in cfg.strokes)
+        self.stroke_names = tuple(s.name for s in made)
         self.stroke_len = np.array([len(t) for t in trajs])
         t_max = self.stroke_len.max()
         self.stroke_targets = np.zeros((len(trajs), t_max, sum(TARGET_LAYOUT.values())))
