@@ -1,6 +1,6 @@
-"""The blind protocol of `inhand gap-benchmark --blind`: each seed draws its noise and gain
-error, the workflow is told only a user's prior, and it still finds the noise it was not told
-(the hold floor) and names the effect."""
+"""The blind protocol of `inhand gap-benchmark` (its default; `--told` runs the told one): each
+seed draws its noise and gain error, the workflow is told only a user's prior, and it still
+finds the noise it was not told (the hold floor) and names the effect."""
 
 from __future__ import annotations
 
@@ -65,3 +65,14 @@ def test_the_blind_workflow_finds_the_noise_it_was_not_told_and_names_the_effect
     assert "coulomb_friction" in named
     value = next(iter(named["coulomb_friction"]["params"].values()))["value"]
     assert value == pytest.approx(STRONG["coulomb_friction"], rel=0.1)
+
+
+def test_the_benchmark_command_runs_the_blind_protocol_unless_told_otherwise():
+    from writing_rl.apps.cli import make_parser
+
+    parser = make_parser()
+    assert parser.parse_args(["gap-benchmark"]).told is False  # blind is the default
+    assert parser.parse_args(["gap-benchmark", "--blind"]).told is False
+    assert parser.parse_args(["gap-benchmark", "--told"]).told is True
+    with pytest.raises(SystemExit):
+        parser.parse_args(["gap-benchmark", "--told", "--blind"])

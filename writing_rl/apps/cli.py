@@ -462,7 +462,7 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
                 progress=not args.quiet,
                 jobs=args.jobs,
                 first_seed=args.first_seed,
-                blind=args.blind,
+                blind=not args.told,
             )
     except ValueError as e:
         raise InhandError(str(e)) from None
@@ -942,11 +942,20 @@ def _parser_gap_benchmark(sub) -> None:
     gapb.add_argument("--scenarios", nargs="+", default=None, help="(default: all)")
     gapb.add_argument("--jobs", type=int, default=1, help="processes (one per core)")
     gapb.add_argument("--quiet", action="store_true", help="no progress bar")
-    gapb.add_argument(
+    protocol = gapb.add_mutually_exclusive_group()
+    protocol.add_argument(
         "--blind",
+        dest="told",
+        action="store_false",
+        help="(the default) draw each seed's noise (1-4 mrad or mV, white or coloured) and gain "
+        "error (5-20%%), and tell the workflow only a user's 20%% prior on the gains",
+    )
+    protocol.add_argument(
+        "--told",
+        dest="told",
         action="store_true",
-        help="draw each seed's noise (1-4 mrad or mV, white or coloured) and gain error "
-        "(5-20%%), and tell the workflow only a user's 20%% prior on the gains",
+        help="the told protocol: each case's own noise and gain error (up to 10%%), both told "
+        "to the workflow (the goldens' protocol)",
     )
     gapb.add_argument("--json", action="store_true", help="one line of JSON")
     gapb.add_argument(
@@ -957,7 +966,7 @@ def _parser_gap_benchmark(sub) -> None:
         help="join earlier runs over different seeds into one table (runs nothing)",
     )
     gapb.add_argument("--markdown", metavar="MD", default=None, help="also write the table here")
-    gapb.set_defaults(func=_gap_benchmark)
+    gapb.set_defaults(func=_gap_benchmark, told=False)
 
 
 def _parser_strokes(sub) -> None:
