@@ -14,14 +14,22 @@ from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensordict.nn import TensorDictModule
 
+from writing_rl.errors import ParameterError
 from writing_rl.json_text import dumps
 from writing_rl.learn.config import make_config
 from writing_rl.learn.evaluate import SHIPPED, load_policy
 from writing_rl.learn.train import Trainer
 from writing_rl.learn.write import glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
-from writing_rl.task.legibility import legibility
-from writing_rl.task.strokes import DIGITS, glyph_line, make_stroke, sample_stroke
+from writing_rl.task.legibility import (
+    MAX_DISTANCE,
+    cloud,
+    cloud_distance,
+    legibility,
+    pen_down_stretches,
+    read_glyph,
+)
+from writing_rl.task.strokes import DIGITS, glyph_line, make_stroke, sample_stroke, text_stroke
 
 
 def _drawn(name: str) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -221,7 +229,50 @@ def test_a_seven_without_its_bar_is_not_a_seven():
     pts, paths = _drawn("7")
     diagonal = pts[pts[:, 1] < pts[:, 1].max() - 1e-4]
     check = legibility("7", diagonal, pts[: len(diagonal)], paths)
-    assert check.distance > 0.08 and not check.recognized
+    assert check.distance > MAX_DISTANCE and not check.recognized
+
+
+def _written(paths: list[np.ndarray], step: float = 5e-4) -> tuple[np.ndarray, np.ndarray]:
+    """`paths` as a pen would sample them: points every `step` (m) and their step indices, a
+    pen lift (skipped steps) between paths."""
+    pts, steps, t = [], [], 0
+    for p in paths:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        q = np.arange(0.0, s[-1] + 1e-12, step)
+        pts.append(np.stack([np.interp(q, s, p[:, i]) for i in range(2)], axis=1))
+        steps.append(np.arange(t, t + len(q)))
+        t += len(q) + 5
+    return np.concatenate(pts), np.concatenate(steps)
+
+
+@pytest.mark.parametrize("font", ["rowmans", "scripts", "cursive", "timesi", "greeks"])
+def test_digits_written_in_another_hand_are_read_as_themselves(font):
+    """Another route than the templates: the digits of other Hershey fonts (roman, script,
+    cursive, italic, Greek), drawn with their pen lifts, are each nearest their own digit."""
+    for digit in DIGITS:
+        pts, steps = _written(
+            list(text_stroke(digit, height=0.015, max_extent=1.0, font=font).paths)
+        )
+        assert read_glyph(pts, DIGITS, steps)[0] == digit, f"{font} {digit}"
+
+
+def test_a_line_drawn_either_way_is_the_same_shape():
+    bar = np.stack([np.linspace(0, 0.01, 50), np.zeros(50)], axis=1)
+    assert cloud_distance(cloud([bar]), cloud([bar[::-1]])) < 1e-9
+    steep = bar[:, ::-1]  # the same bar upright: a different shape
+    assert cloud_distance(cloud([bar]), cloud([steep])) > MAX_DISTANCE
+
+
+def test_pen_lifts_come_from_the_skipped_steps_or_from_long_jumps():
+    a = np.stack([np.linspace(0, 0.01, 20), np.zeros(20)], axis=1)
+    b = a + [0.0, 0.01]
+    drawn = np.concatenate([a, b])
+    steps = np.concatenate([np.arange(20), np.arange(30, 50)])
+    assert [len(p) for p in pen_down_stretches(drawn, steps)] == [20, 20]
+    assert [len(p) for p in pen_down_stretches(drawn)] == [20, 20]  # a 10 mm jump in 10 mm
+    assert len(pen_down_stretches(drawn, np.arange(40))) == 1  # no step skipped: one line
+    with pytest.raises(ParameterError, match="39 steps for a drawing of 40"):
+        pen_down_stretches(drawn, np.arange(39))
 
 
 def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is_the_rollout():

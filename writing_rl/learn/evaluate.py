@@ -176,7 +176,8 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
             out[name].update(grasp_metrics(run, i))
         if name in DIGITS:  # a glyph: how legible (`writing_rl.task.legibility`)
             paths = list(make_stroke(name).paths)
-            out[name].update(legibility(name, tip[:, :2], tg, paths).as_dict())
+            leg = legibility(name, tip[:, :2], tg, paths, steps=np.nonzero(m)[0])
+            out[name].update(leg.as_dict())
     return out
 
 

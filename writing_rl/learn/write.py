@@ -169,7 +169,7 @@ def glyph_metrics(run: dict) -> dict:
         tip, tg = run["tip"][k][m], run["target"][k][m]
         errs.append(tip - tg)
         paths = [p + glyph.centre for p in glyph.stroke.paths]
-        leg = legibility(glyph.char, tip, tg, paths, in_line=True)
+        leg = legibility(glyph.char, tip, tg, paths, in_line=True, steps=np.nonzero(m)[0])
         err = (tip - tg) * 1000
         per_glyph[f"{k}:{glyph.char}"] = {
             "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,

@@ -9,18 +9,31 @@ target paths (m, the same frame):
 - `recognized`: would a reader take the drawn line for its own glyph rather than another? A
   reader sees shape, not position, size or timing, so both the drawing and every candidate
   glyph are centred on their bounding boxes and scaled to unit size (the larger of height and
-  width), and compared by the symmetric chamfer distance between the point sets (the mean
-  distance from each drawn point to the nearest point of the candidate, and from each point of
-  the candidate, resampled every 1% of its size, to the nearest drawn point; the two averaged).
-  The drawing is recognized when its own glyph is the nearest candidate and is nearer than
-  `MAX_DISTANCE` (8% of the glyph's size: a reader also refuses a scrawl that is merely less
-  unlike a "7" than anything else; measured: a "7" missing its bar sits at 0.11 from the "7",
-  a 15 mm "1" tracked with 0.3 mm of jitter at 0.03, and the font's own "8" at 0.06 from its
-  "9", which is why the nearest glyph decides first); `margin` is the nearest other
-  candidate's distance over its own (> 1: its own glyph is the nearest). Candidates are the digits
-  0-9 for a digit and the digits and letters for a character of text, in the same font. Scale
-  invariance is what a reader allows: a "0" drawn half size is still a "0". An empty or
-  nearly empty drawing (under 5% of the glyph's size across) is never recognized.
+  width), and compared as clouds of `N_POINTS` points spaced evenly along their lines (shared
+  among the pen-down stretches by length), each point with its line's direction (the tangent's
+  doubled angle, so a line drawn either way is the same line, weighted `DIRECTION_WEIGHT`): the
+  distance is the mean distance of the best one-to-one matching of the two clouds (the
+  Hungarian assignment, as in the $P point-cloud recognizer of Vatavu, Anthony and Wobbrock,
+  2012). One-to-one, a drawing must have ink where the glyph has it and as much of it: a "5"
+  lacks the closed lower left of a "6" and has its bar; the direction tells a bar from a
+  curve. The drawing is recognized when its own glyph is the nearest candidate and is nearer
+  than `MAX_DISTANCE` (a reader also refuses a scrawl that is merely less unlike a "7" than
+  anything else); `margin` is the nearest other candidate's distance over its own (> 1: its
+  own glyph is the nearest). Candidates are the digits 0-9 for a digit and the digits and
+  letters for a character of text, in the same font. Scale invariance is what a reader allows:
+  a "0" drawn half size is still a "0". An empty or nearly empty drawing (under 5% of the
+  glyph's size across) is never recognized.
+
+  Measured against readers who are not this code (`runs/s21/reader/`, December 22): digits of
+  eleven other Hershey fonts (roman, script, cursive, Times, gothic, Greek; each plain and three
+  times slanted, stretched and jittered; 480 drawings) are read right by 92% (the symmetric
+  chamfer distance used before: 82%); 150 digits drawn by five shipped policies of this project,
+  read blind by a person (115 read as their digit): the nearest candidate is the person's
+  reading for all 115 (chamfer: 93: it took most "5"s for "6"s and "8"s for "6" or "9"), and
+  with `MAX_DISTANCE` at 0.12 (chosen on these labels) this check and the person agree on 123
+  of the 150 (chamfer, at its 0.08: 107): 105 of the 115 accepted, 17 of the 35 the person
+  could not read (mostly narrow "9"s the person was unsure of) accepted; of the 30 digits of
+  the policy shipped on December 16 it accepts 9, the person read 10.
 
 In a line of text a reader also reads where a glyph stands: a well-formed "w" drawn over the
 "o" beside it is not read as the "w" of that word. So a glyph of text (`in_line`) is recognized
@@ -38,7 +51,7 @@ nearer of the two against the other candidates.
 A lone digit is judged by its shape alone, as above.
 
 This is a template matcher, not a person: it can be fooled by a drawing that is close to its
-own glyph in the chamfer sense and still looks odd, so the evaluation's PNG stays the judge.
+own glyph's cloud and still looks odd, so the evaluation's PNG stays the judge.
 """
 
 from __future__ import annotations
@@ -48,6 +61,8 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
 
 from writing_rl.errors import ParameterError
 from writing_rl.task.strokes import DIGITS, text_stroke
@@ -55,17 +70,26 @@ from writing_rl.task.strokes import DIGITS, text_stroke
 LETTERS = tuple(string.ascii_letters)
 TEXT_CANDIDATES = DIGITS + LETTERS
 """Candidate glyphs for a character of text: what a reader might take it for."""
-_RESAMPLE = 0.01  # candidate resampling step, as a share of its unit size
 _MIN_EXTENT = 0.05  # a drawing smaller than this share of the glyph's size is not a glyph
-MAX_DISTANCE = 0.08
-"""The largest chamfer distance (share of the glyph's size) a recognized drawing may have."""
+N_POINTS = 64
+"""Points in a drawing's or glyph's cloud (spread along its lines by length)."""
+DIRECTION_WEIGHT = 0.1
+"""Weight of a point's line direction (cos and sin of the tangent's doubled angle) against its
+place (unit glyph size) in the cloud distance (0.1: chosen on the other fonts' digits, 92%;
+0: 90%, 0.2: 91%)."""
+PEN_LIFT_JUMP = 0.15
+"""Without the samples' steps, a jump between samples longer than this share of the drawing's
+size starts a new pen-down stretch (a pen lift)."""
+MAX_DISTANCE = 0.12
+"""The largest cloud distance (share of the glyph's size, with the direction term) a recognized
+drawing may have (the module docstring: chosen against a person's reading)."""
 MAX_OFFSET = 0.35
 """In a line: the largest distance between the drawing's box centre and its target's (share of
 the glyph's height) for a recognized glyph of text."""
-CASE_TWIN_DISTANCE = 0.045
-"""Letters whose template is this near their other case's (share of the size) are told apart by
-size in a line (measured: c 0.029, i 0.015, o 0.039, s 0.022, v 0.022, w 0.016, x 0.025,
-z 0.012; the next, p, 0.053)."""
+CASE_TWIN_DISTANCE = 0.08
+"""Letters whose template is this near their other case's (cloud distance) are told apart by
+size in a line (measured: v 0.026, x 0.036, w 0.038, z 0.041, c 0.042, o 0.048, s 0.054,
+i 0.078; the next, p, 0.085)."""
 CASE_SIZE_RATIO = 1.2
 """A letter and its capital whose sizes differ by less than this are not told apart by size."""
 SIZE_RANGE = (0.5, 2.0)
@@ -82,7 +106,7 @@ class Legibility:
     recognized: bool
     read_as: str  # the nearest candidate glyph
     margin: float  # nearest other candidate's distance / own distance (> 1: nearest)
-    distance: float  # chamfer distance to its own glyph, share of the glyph's size
+    distance: float  # cloud distance to its own glyph (`cloud_distance`), unit glyph size
     placed: bool | None = None  # in a line: at its place and size (None: not judged)
 
     def as_dict(self) -> dict:
@@ -97,16 +121,45 @@ class Legibility:
         }
 
 
-def _resample(paths: list[np.ndarray], step: float) -> np.ndarray:
-    """Points every `step` along each path [M_i, 2], ends included, concatenated [K, 2]."""
-    out = []
-    for p in paths:
-        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        n = max(2, int(np.ceil(s[-1] / step)) + 1)
-        q = np.linspace(0.0, s[-1], n)
-        out.append(np.stack([np.interp(q, s, p[:, i]) for i in range(2)], axis=1))
-    return np.concatenate(out)
+def _along(path: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`n` points evenly along `path` [M, 2], ends included, and the line's unit direction
+    there as its doubled angle (cos, sin) [n, 2]."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0.0, s[-1], n)
+    pts = np.stack([np.interp(q, s, path[:, i]) for i in range(2)], axis=1)
+    tangent = np.gradient(pts, axis=0) if n > 1 else np.zeros_like(pts)
+    angle = 2.0 * np.arctan2(tangent[:, 1], tangent[:, 0])
+    return pts, np.stack([np.cos(angle), np.sin(angle)], axis=1)
+
+
+def cloud(paths: list[np.ndarray]) -> np.ndarray:
+    """The shape of the lines `paths` (each [M_i, 2], any frame and size) as `N_POINTS`
+    points [N, 4]: places centred on the bounding box at unit size (its larger side), then
+    `DIRECTION_WEIGHT` x the line's doubled-angle direction. Points are shared among the paths
+    by length (at least two each; paths of no length are dropped unless all are)."""
+    lengths = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths])
+    if lengths.sum() > 0:
+        keep = lengths > 0
+        paths, lengths = [p for p, k in zip(paths, keep, strict=True) if k], lengths[keep]
+    else:
+        paths, lengths = paths[:1], np.ones(1)
+    share = np.maximum(2, np.round(N_POINTS * lengths / lengths.sum()).astype(int))
+    while share.sum() > N_POINTS and (share > 2).any():  # more paths than points allow
+        share[np.argmax(share)] -= 1
+    share[np.argmax(share)] += max(0, N_POINTS - share.sum())
+    parts = [_along(p, int(k)) for p, k in zip(paths, share, strict=True)]
+    pts = np.concatenate([q for q, _ in parts])[:N_POINTS]
+    direction = np.concatenate([d for _, d in parts])[:N_POINTS]
+    pts, _ = _normalized(pts)
+    return np.concatenate([pts, DIRECTION_WEIGHT * direction], axis=1)
+
+
+def cloud_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance of the best one-to-one matching of clouds a and b [N, 4]."""
+    d = cdist(a, b)
+    rows, cols = linear_sum_assignment(d)
+    return float(d[rows, cols].mean())
 
 
 def _normalized(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -116,26 +169,35 @@ def _normalized(points: np.ndarray) -> tuple[np.ndarray, float]:
     return (points - 0.5 * (lo + hi)) / max(size, 1e-12), size
 
 
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Symmetric mean nearest-point distance between point sets a [K, 2] and b [L, 2]."""
-    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
-    return 0.5 * float(d.min(axis=1).mean() + d.min(axis=0).mean())
+def pen_down_stretches(drawn: np.ndarray, steps: np.ndarray | None = None) -> list[np.ndarray]:
+    """The drawing [K, 2] cut into its pen-down stretches: where `steps` [K] (the samples' step
+    indices) skips a step, or, without them, where a sample jumps more than `PEN_LIFT_JUMP` of
+    the drawing's size."""
+    if steps is not None:
+        if len(steps) != len(drawn):
+            raise ParameterError(f"{len(steps)} steps for a drawing of {len(drawn)} samples")
+        cuts = np.nonzero(np.diff(steps) > 1)[0] + 1
+    else:
+        size = float(np.ptp(drawn, axis=0).max())
+        cuts = np.nonzero(np.linalg.norm(np.diff(drawn, axis=0), axis=1) > PEN_LIFT_JUMP * size)
+        cuts = cuts[0] + 1
+    parts = [p for p in np.split(drawn, cuts) if len(p) >= 2]
+    return parts or [np.repeat(drawn[:1], 2, axis=0)]
 
 
 @cache
 def _template(glyph: str) -> np.ndarray:
-    """A glyph of the font centred on its bounding box, at unit size, resampled [L, 2]."""
-    paths = text_stroke(glyph, height=1.0, max_extent=1e9).paths
-    allpts = np.concatenate(paths)
-    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
-    centre, size = 0.5 * (lo + hi), max(float((hi - lo).max()), 1e-12)
-    return _resample([(p - centre) / size for p in paths], _RESAMPLE)
+    """A glyph of the font as a cloud [N, 4] (`cloud`)."""
+    return cloud(list(text_stroke(glyph, height=1.0, max_extent=1e9).paths))
 
 
-def read_glyph(drawn: np.ndarray, candidates: tuple[str, ...]) -> tuple[str, dict[str, float]]:
-    """The candidate nearest to the drawing [K, 2] (any frame, m) and every distance."""
-    pts, _ = _normalized(drawn)
-    dist = {c: chamfer(pts, _template(c)) for c in candidates}
+def read_glyph(
+    drawn: np.ndarray, candidates: tuple[str, ...], steps: np.ndarray | None = None
+) -> tuple[str, dict[str, float]]:
+    """The candidate nearest to the drawing [K, 2] (any frame, m; `steps`: its samples' step
+    indices, for its pen lifts) and every distance."""
+    shape = cloud(pen_down_stretches(drawn, steps))
+    dist = {c: cloud_distance(shape, _template(c)) for c in candidates}
     return min(dist, key=dist.get), dist
 
 
@@ -146,10 +208,13 @@ def legibility(
     target_paths: list[np.ndarray],
     candidates: tuple[str, ...] | None = None,
     in_line: bool = False,
+    steps: np.ndarray | None = None,
 ) -> Legibility:
     """Legibility of one glyph: the drawn tip [K, 2] and the target of the same steps
     [K, 2] (pen-down samples, m), and the glyph's target paths (m, same frame). `in_line`: a
-    glyph of text, recognized only where it is also `placed` (the module docstring)."""
+    glyph of text, recognized only where it is also `placed` (the module docstring). `steps`
+    [K]: the samples' step indices (a skipped step is a pen lift; None: `pen_down_stretches`
+    cuts at long jumps)."""
     if drawn.shape != target_now.shape:
         raise ParameterError(
             f"legibility of {glyph!r}: drawn {drawn.shape} and target {target_now.shape} differ"
@@ -168,7 +233,7 @@ def legibility(
     rmse = float(np.sqrt(((drawn - target_now) ** 2).sum(axis=1).mean()))
     if float(np.ptp(drawn, axis=0).max()) < _MIN_EXTENT * height:
         return Legibility(glyph, height * 1000, rmse / height, False, "", 0.0, nan)
-    read_as, dist = read_glyph(drawn, candidates)
+    read_as, dist = read_glyph(drawn, candidates, steps)
     own = dist[glyph]
     rivals = {c: d for c, d in dist.items() if c != glyph}
     twin = glyph.swapcase()
@@ -194,7 +259,7 @@ def legibility(
 def _case_twins(glyph: str) -> bool:
     """Does the font draw `glyph` like its other case (`CASE_TWIN_DISTANCE`)?"""
     twin = glyph.swapcase()
-    return twin != glyph and chamfer(_template(glyph), _template(twin)) < CASE_TWIN_DISTANCE
+    return twin != glyph and cloud_distance(_template(glyph), _template(twin)) < CASE_TWIN_DISTANCE
 
 
 @cache
