@@ -28,12 +28,14 @@ target paths (m, the same frame):
   eleven other Hershey fonts (roman, script, cursive, Times, gothic, Greek; each plain and three
   times slanted, stretched and jittered; 480 drawings) are read right by 92% (the symmetric
   chamfer distance used before: 82%); 150 digits drawn by five shipped policies of this project,
-  read blind by a person (115 read as their digit): the nearest candidate is the person's
-  reading for all 115 (chamfer: 93: it took most "5"s for "6"s and "8"s for "6" or "9"), and
-  with `MAX_DISTANCE` at 0.12 (chosen on these labels) this check and the person agree on 123
-  of the 150 (chamfer, at its 0.08: 107): 105 of the 115 accepted, 17 of the 35 the person
-  could not read (mostly narrow "9"s the person was unsure of) accepted; of the 30 digits of
-  the policy shipped on December 16 it accepts 9, the person read 10.
+  read blind by eye from shuffled, unlabelled sheets (115 read as their digit; the reader was
+  the session's engineer, an AI model looking at the images, not a panel of people): the
+  nearest candidate is that reading for all 115 (chamfer: 93: it took most "5"s for "6"s and
+  "8"s for "6" or "9"), and with `MAX_DISTANCE` at 0.12 (chosen on these labels, so not a
+  held-out figure) the check and that reading agree on 123 of the 150 (chamfer, at its 0.08:
+  107): 105 of the 115 accepted, 17 of the 35 the eye could not read (mostly narrow "9"s it
+  was unsure of) accepted; of the 30 digits of the policy shipped on December 16 it accepts 9,
+  the eye read 10.
 
 In a line of text a reader also reads where a glyph stands: a well-formed "w" drawn over the
 "o" beside it is not read as the "w" of that word. So a glyph of text (`in_line`) is recognized
@@ -82,7 +84,7 @@ PEN_LIFT_JUMP = 0.15
 size starts a new pen-down stretch (a pen lift)."""
 MAX_DISTANCE = 0.12
 """The largest cloud distance (share of the glyph's size, with the direction term) a recognized
-drawing may have (the module docstring: chosen against a person's reading)."""
+drawing may have (the module docstring: chosen against a reading by eye)."""
 MAX_OFFSET = 0.35
 """In a line: the largest distance between the drawing's box centre and its target's (share of
 the glyph's height) for a recognized glyph of text."""
