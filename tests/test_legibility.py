@@ -310,3 +310,21 @@ def test_digit_episodes_repeat_each_digit_with_its_own_noise_and_episode_zero_is
     assert run["strokes"] == digits and run["tip"].shape[0] == 2
     with pytest.raises(Exception, match="episodes = 0"):
         digit_episodes(actor, params, config, episodes=0, digits=digits)
+
+
+def test_the_legibility_benchmark_reads_other_hands_and_the_eyes_labels_beside_the_chamfer():
+    """`inhand bench legibility`: the check against another font and the digits read by eye,
+    with the chamfer check it replaced measured the same way."""
+    from writing_rl.apps.bench_legibility import bench_legibility
+
+    result = bench_legibility(fonts=("scripts",), augmented=1)
+    fonts = result["other_fonts"]
+    assert fonts["drawings"] == 20 and set(fonts) == {"drawings", "cloud", "chamfer"}
+    assert fonts["cloud"]["per_font"]["scripts"] >= fonts["chamfer"]["per_font"]["scripts"]
+    eye = result["read_by_eye"]
+    assert eye["drawings"] == 150 and eye["eye_read"] == 115
+    # the check's nearest glyph is the eye's reading wherever the eye read one; the chamfer's
+    # was not (it took clear 5s for 6s)
+    assert eye["cloud"]["nearest_is_the_eyes_reading"] == 115
+    assert eye["chamfer"]["nearest_is_the_eyes_reading"] < 110
+    assert eye["cloud"]["agrees_with_the_eye"] > eye["chamfer"]["agrees_with_the_eye"]

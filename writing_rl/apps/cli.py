@@ -83,6 +83,10 @@ def _bench(args: argparse.Namespace) -> int:
         from writing_rl.apps.bench import bench_controller
 
         result = bench_controller(params)
+    elif args.target == "legibility":
+        from writing_rl.apps.bench_legibility import bench_legibility
+
+        result = bench_legibility()
     elif args.target == "calibrate":
         from calibration.commands import bench_calibrate
 
@@ -591,7 +595,8 @@ def _parser_bench(sub) -> None:
     """`inhand bench`."""
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
     bench.add_argument(
-        "target", choices=["sim", "env", "estimator", "train", "calibrate", "controller"]
+        "target",
+        choices=["sim", "env", "estimator", "train", "calibrate", "controller", "legibility"],
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)

@@ -24,18 +24,18 @@ target paths (m, the same frame):
   a "0" drawn half size is still a "0". An empty or nearly empty drawing (under 5% of the
   glyph's size across) is never recognized.
 
-  Measured against readers who are not this code (`runs/s21/reader/`, December 22): digits of
-  eleven other Hershey fonts (roman, script, cursive, Times, gothic, Greek; each plain and three
-  times slanted, stretched and jittered; 480 drawings) are read right by 92% (the symmetric
-  chamfer distance used before: 82%); 150 digits drawn by five shipped policies of this project,
-  read blind by eye from shuffled, unlabelled sheets (115 read as their digit; the reader was
-  the session's engineer, an AI model looking at the images, not a panel of people): the
-  nearest candidate is that reading for all 115 (chamfer: 93: it took most "5"s for "6"s and
-  "8"s for "6" or "9"), and with `MAX_DISTANCE` at 0.12 (chosen on these labels, so not a
-  held-out figure) the check and that reading agree on 123 of the 150 (chamfer, at its 0.08:
-  107): 105 of the 115 accepted, 17 of the 35 the eye could not read (mostly narrow "9"s it
-  was unsure of) accepted; of the 30 digits of the policy shipped on December 16 it accepts 9,
-  the eye read 10.
+  Measured against readers who are not this code (`inhand bench legibility --json`, beside the
+  chamfer check it replaced): the digits of twelve other Hershey fonts (roman, script, cursive,
+  Times, gothic, Greek; each plain and three times slanted, stretched and jittered; 480
+  drawings) are read right by 94% (the symmetric chamfer distance used before: 84%); of 150
+  digits drawn by five policies of this project, read blind by eye from shuffled, unlabelled
+  sheets (115 read as their digit; the reader was session 21's engineer, an AI model looking at
+  the images, not a panel of people), the nearest candidate is the eye's reading for all 115
+  (chamfer: 96: it took most "5"s for "6"s and "8"s for "6" or "9"), and with `MAX_DISTANCE` at
+  0.12 (chosen on these labels, so not a held-out figure) the check and the eye agree on 123 of
+  the 150 (chamfer, at its 0.08: 107): 105 of the 115 accepted, 17 of the 35 the eye could not
+  read (mostly narrow "9"s it was unsure of) accepted; of the 30 digits of the policy shipped
+  on December 16 it accepts 9, the eye read 10.
 
 In a line of text a reader also reads where a glyph stands: a well-formed "w" drawn over the
 "o" beside it is not read as the "w" of that word. So a glyph of text (`in_line`) is recognized
@@ -77,8 +77,8 @@ N_POINTS = 64
 """Points in a drawing's or glyph's cloud (spread along its lines by length)."""
 DIRECTION_WEIGHT = 0.1
 """Weight of a point's line direction (cos and sin of the tangent's doubled angle) against its
-place (unit glyph size) in the cloud distance (0.1: chosen on the other fonts' digits, 92%;
-0: 90%, 0.2: 91%)."""
+place (unit glyph size) in the cloud distance (0.1: chosen on the other fonts' digits, where
+0.0, 0.1, 0.2 and 0.3 read 90%, 92%, 91% and 89% in the first trial, `runs/s21/reader/`)."""
 PEN_LIFT_JUMP = 0.15
 """Without the samples' steps, a jump between samples longer than this share of the drawing's
 size starts a new pen-down stretch (a pen lift)."""
