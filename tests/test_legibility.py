@@ -14,6 +14,7 @@ from conftest import TINY_TRAIN
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensordict.nn import TensorDictModule
 
+from writing_rl.apps.bench_legibility import pen_samples
 from writing_rl.errors import ParameterError
 from writing_rl.json_text import dumps
 from writing_rl.learn.config import make_config
@@ -232,27 +233,13 @@ def test_a_seven_without_its_bar_is_not_a_seven():
     assert check.distance > MAX_DISTANCE and not check.recognized
 
 
-def _written(paths: list[np.ndarray], step: float = 5e-4) -> tuple[np.ndarray, np.ndarray]:
-    """`paths` as a pen would sample them: points every `step` (m) and their step indices, a
-    pen lift (skipped steps) between paths."""
-    pts, steps, t = [], [], 0
-    for p in paths:
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-        q = np.arange(0.0, s[-1] + 1e-12, step)
-        pts.append(np.stack([np.interp(q, s, p[:, i]) for i in range(2)], axis=1))
-        steps.append(np.arange(t, t + len(q)))
-        t += len(q) + 5
-    return np.concatenate(pts), np.concatenate(steps)
-
-
 @pytest.mark.parametrize("font", ["rowmans", "scripts", "cursive", "timesi", "greeks"])
 def test_digits_written_in_another_hand_are_read_as_themselves(font):
     """Another route than the templates: the digits of other Hershey fonts (roman, script,
     cursive, italic, Greek), drawn with their pen lifts, are each nearest their own digit."""
     for digit in DIGITS:
-        pts, steps = _written(
-            list(text_stroke(digit, height=0.015, max_extent=1.0, font=font).paths)
-        )
+        paths = list(text_stroke(digit, height=0.015, max_extent=1.0, font=font).paths)
+        pts, steps = pen_samples(paths, 5e-4)  # a sample every 0.5 mm, a lift between paths
         assert read_glyph(pts, DIGITS, steps)[0] == digit, f"{font} {digit}"
 
 

@@ -46,7 +46,7 @@ CHAMFER_MAX_DISTANCE = 0.08
 EYE_DATA = "data/digits_read_by_eye.npz"
 
 
-def _sampled(paths, step: float) -> tuple[np.ndarray, np.ndarray]:
+def pen_samples(paths, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every `step` (m) along each path and their step indices (a pen lift between)."""
     pts, steps, t = [], [], 0
     for p in paths:
@@ -64,7 +64,7 @@ def _another_hand(paths, rng: np.random.Generator) -> list[np.ndarray]:
     shear = np.array([[aspect, np.tan(slant)], [0.0, 1.0]])
     out = []
     for p in paths:
-        dense, _ = _sampled([p], 4e-4)
+        dense, _ = pen_samples([p], 4e-4)
         walk = rng.normal(size=dense.shape)
         kernel = np.full(min(9, len(dense)), 1.0 / min(9, len(dense)))
         walk = np.stack([np.convolve(walk[:, i], kernel, mode="same") for i in range(2)], 1)
@@ -87,7 +87,7 @@ def _chamfer_template(glyph: str) -> np.ndarray:
     """The font's glyph at unit size, sampled every 1% of it (as the old check had it)."""
     paths = text_stroke(glyph, height=1.0, max_extent=1e9).paths
     size = float(np.ptp(np.concatenate(paths), axis=0).max())
-    pts, _ = _sampled([p / size for p in paths], 0.01)
+    pts, _ = pen_samples([p / size for p in paths], 0.01)
     return _unit(pts)
 
 
@@ -110,7 +110,7 @@ def _other_fonts(fonts, augmented: int, seed: int) -> dict:
         for digit in DIGITS:
             paths = list(text_stroke(digit, height=0.015, max_extent=1.0, font=font).paths)
             for k in range(1 + augmented):
-                pts, steps = _sampled(paths if k == 0 else _another_hand(paths, rng), 4e-4)
+                pts, steps = pen_samples(paths if k == 0 else _another_hand(paths, rng), 4e-4)
                 right["cloud"][font] += read_glyph(pts, DIGITS, steps)[0] == digit
                 right["chamfer"][font] += chamfer_read(pts)[0] == digit
         n += len(DIGITS) * (1 + augmented)
