@@ -23,7 +23,7 @@ from importlib.resources import files
 
 import numpy as np
 
-from writing_rl.task.legibility import MAX_DISTANCE, legibility, read_glyph
+from writing_rl.task.legibility import MAX_DISTANCE, legibility, normalized, read_glyph
 from writing_rl.task.strokes import DIGITS, make_stroke, text_stroke
 
 OTHER_FONTS = (
@@ -77,24 +77,19 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return 0.5 * float(d.min(axis=1).mean() + d.min(axis=0).mean())
 
 
-def _unit(points: np.ndarray) -> np.ndarray:
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    return (points - 0.5 * (lo + hi)) / max(float((hi - lo).max()), 1e-12)
-
-
 @cache
 def _chamfer_template(glyph: str) -> np.ndarray:
     """The font's glyph at unit size, sampled every 1% of it (as the old check had it)."""
     paths = text_stroke(glyph, height=1.0, max_extent=1e9).paths
     size = float(np.ptp(np.concatenate(paths), axis=0).max())
     pts, _ = pen_samples([p / size for p in paths], 0.01)
-    return _unit(pts)
+    return normalized(pts)[0]
 
 
 def chamfer_read(drawn: np.ndarray) -> tuple[str, float]:
     """The check before session 21: the nearest digit by the symmetric chamfer distance between
     the drawing's samples and the font's glyph (both at unit size); and its distance."""
-    pts = _unit(drawn)
+    pts = normalized(drawn)[0]
     dist = {c: _chamfer(pts, _chamfer_template(c)) for c in DIGITS}
     best = min(dist, key=dist.get)
     return best, dist[best]

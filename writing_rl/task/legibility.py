@@ -153,7 +153,7 @@ def cloud(paths: list[np.ndarray]) -> np.ndarray:
     parts = [_along(p, int(k)) for p, k in zip(paths, share, strict=True)]
     pts = np.concatenate([q for q, _ in parts])[:N_POINTS]
     direction = np.concatenate([d for _, d in parts])[:N_POINTS]
-    pts, _ = _normalized(pts)
+    pts, _ = normalized(pts)
     return np.concatenate([pts, DIRECTION_WEIGHT * direction], axis=1)
 
 
@@ -164,7 +164,7 @@ def cloud_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(d[rows, cols].mean())
 
 
-def _normalized(points: np.ndarray) -> tuple[np.ndarray, float]:
+def normalized(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Points centred on their bounding box and divided by its larger side; and that side."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     size = float((hi - lo).max())
