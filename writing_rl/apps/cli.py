@@ -486,6 +486,14 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _average(args: argparse.Namespace) -> int:
+    from writing_rl.learn.average import save_average
+
+    out = save_average(args.checkpoints, args.out, history=args.history)
+    print(_json({"policy": str(out), "averaged": [str(c) for c in args.checkpoints]}))
+    return 0
+
+
 def _replay(args: argparse.Namespace) -> int:
     from writing_rl.deploy.controller import replay
 
@@ -903,6 +911,18 @@ def _parser_export(sub) -> None:
     exp.set_defaults(func=_export)
 
 
+def _parser_average(sub) -> None:
+    """`inhand average`."""
+    avg = sub.add_parser(
+        "average",
+        help="one policy from the mean of the weights of fine-tunes of one parent (a model soup)",
+    )
+    avg.add_argument("checkpoints", nargs="+", help="two or more checkpoints of one network")
+    avg.add_argument("--out", required=True, help="folder for policy.torchrl and config.json")
+    avg.add_argument("--history", default="", help="how the sources came to be (in config.json)")
+    avg.set_defaults(func=_average)
+
+
 def _parser_replay(sub) -> None:
     """`inhand replay`."""
     rep = sub.add_parser("replay", help="the exported controller in closed loop in simulation")
@@ -997,6 +1017,7 @@ SUBCOMMANDS = (
     _parser_record_sim,
     _parser_calibrate,
     _parser_export,
+    _parser_average,
     _parser_replay,
     _parser_gap,
     _parser_gap_benchmark,
