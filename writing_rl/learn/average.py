@@ -5,7 +5,7 @@ mean of their weights is itself a good policy and often better than each ("model
 Wortsman et al., ICML 2022). `average_actors` averages every floating-point parameter and
 buffer of the actors (the observation normalization's running mean, variance and count
 included) with equal weights; `save_average` writes the result as a shipped policy is written
-(`writing_rl.learn.evaluate.save_actor`: the actor alone, weights only, the first checkpoint's
+(`writing_rl.learn.evaluate.write_policy`, as `save_actor` does: the actor alone, weights only, the first checkpoint's
 run `config.json` beside it with `shipped_from` naming every source).
 
 The checkpoints must be the same network (the same hidden sizes and layers) reading the same
@@ -16,7 +16,6 @@ must agree, or the mean of their weights is not a policy of either task. Trainin
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -80,21 +79,12 @@ def save_average(checkpoints: list[str | Path], folder: str | Path, history: str
     """`average_actors(checkpoints)` written to `folder/policy.torchrl` (actor only, weights
     only) with the first checkpoint's run `config.json` beside it, its `shipped_from` naming
     the sources and `history`; `load_policy(folder / "policy.torchrl")` reads it back."""
-    from torchrl.checkpoint import Checkpoint
-
-    from writing_rl.learn.config import read_run_config
-    from writing_rl.learn.evaluate import run_config_path
+    from writing_rl.learn.evaluate import write_policy
 
     actor, _, _ = average_actors(checkpoints)
-    _, _, saved = read_run_config(run_config_path(Path(checkpoints[0])))
-    saved["shipped_from"] = {
+    shipped_from = {
         "checkpoint": [str(c) for c in checkpoints],
         "average": "the mean of the checkpoints' actor weights (inhand average)",
         "history": history,
     }
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    out = folder / "policy.torchrl"
-    Checkpoint(format="archive", actor=actor).save(out)
-    (folder / "config.json").write_text(json.dumps(saved, indent=2) + "\n")
-    return out
+    return write_policy(actor, checkpoints[0], folder, shipped_from)

@@ -76,14 +76,21 @@ def save_actor(checkpoint: str | Path, folder: str | Path, history: str = "") ->
     (its observation normalization included; weights only, no optimizer, critic or random
     state) and the run's `config.json` beside it, so that `load_policy` reads it back. The
     config gets `shipped_from`: the source checkpoint and `history` (how the run came to be)."""
+    actor, _, _ = load_policy(checkpoint)
+    shipped_from = {"checkpoint": str(checkpoint), "history": history}
+    return write_policy(actor, checkpoint, folder, shipped_from)
+
+
+def write_policy(actor, run_checkpoint: str | Path, folder: str | Path, shipped_from: dict) -> Path:
+    """`actor` as a shipped policy: `folder/policy.torchrl` (the actor alone, weights only)
+    and the `config.json` of `run_checkpoint`'s run beside it, with `shipped_from` added."""
     from torchrl.checkpoint import Checkpoint
 
     from writing_rl.learn.config import read_run_config
 
-    checkpoint, folder = Path(checkpoint), Path(folder)
-    actor, _, _ = load_policy(checkpoint)
-    _, _, saved = read_run_config(run_config_path(checkpoint))
-    saved["shipped_from"] = {"checkpoint": str(checkpoint), "history": history}
+    _, _, saved = read_run_config(run_config_path(Path(run_checkpoint)))
+    saved["shipped_from"] = shipped_from
+    folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "policy.torchrl"
     Checkpoint(format="archive", actor=actor).save(out)
