@@ -136,7 +136,7 @@ LIBRARY_DATA = [
         "field": "hand.command_delay",
         "subsystem": "joints",
         "hook": "command_delay",
-        "param": {"name": "tau", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.05},
+        "param": {"name": "tau", "unit": "s", "null": 0.0, "lo": 0.0, "hi": 0.1},
         "detectors": ["xcorr_lag", "phase_slope"],
         "confounds": ["servo_lag"],
         "experiment": "a chirp to 20 Hz: a delay's phase grows linearly, a lag's gain rolls off",

@@ -67,6 +67,23 @@ def test_the_blind_workflow_finds_the_noise_it_was_not_told_and_names_the_effect
     assert value == pytest.approx(STRONG["coulomb_friction"], rel=0.1)
 
 
+def test_a_delay_with_a_lag_is_named_as_both_not_as_damping():
+    """Blind seed 5 (gains 13-16% stiff): a 30 ms delay with a 40 ms lag, fitted alone, wants
+    a delay longer than 50 ms. With the delay bounded there, both single fits ended at their
+    bounds, nothing passed, and the refitted Kd was named viscous friction (sessions 21-22,
+    3 of 6 seeds); bounded as the simulator bounds it (0.1 s) the delay was accepted at 54 ms
+    and the lag then ranked out (added on top of that delay it only made things worse). A
+    confound of an accepted effect is now always fitted, and the joint fit gives the delay's
+    borrowed part back to the lag."""
+    seed = 5
+    rep = run_case({"command_delay": 0.03, "servo_lag": 0.04}, 0.0, seed, blind=True)
+    named = {e["name"]: next(iter(e["params"].values()))["value"] for e in rep["effects"]}
+    assert set(named) == {"command_delay", "servo_lag"}
+    assert named["command_delay"] == pytest.approx(0.03, rel=0.05)
+    assert named["servo_lag"] == pytest.approx(0.04, rel=0.05)
+    assert not rep["unexplained"]["structure_remains"]
+
+
 def test_the_benchmark_command_runs_the_blind_protocol_unless_told_otherwise():
     from writing_rl.apps.cli import make_parser
 

@@ -108,3 +108,67 @@ def test_an_asymmetric_servo_gain_from_outside_the_library_is_not_a_clean_fit():
     assert floor["noise_floor_rad"] == pytest.approx(math.sqrt(0.002**2 + 0.001**2 / 12), rel=0.1)
     assert joints["structure_remains"]
     assert all(e["residual_structure_remains"] for e in rep["effects"])
+
+
+def test_the_floors_upper_bound_covers_the_noise_and_narrows_with_more_holds():
+    """`noise_floor_upper_rad` (the 99.5% bound of a bootstrap over the hold segments) stands
+    above the true noise, white or coloured, in nearly every seed (measured: 97-100% of 30
+    seeds at rho 0, 0.6, 0.9), always above the floor itself, and its margin over the floor
+    shrinks as the holds grow in number (about as 1 / sqrt(segments))."""
+    margins, covered = {}, {}
+    for n_recs in (2, 8):
+        margins[n_recs], covered[n_recs] = [], 0
+        for seed in range(16):
+            rng = np.random.default_rng(100 + seed)
+            rho = 0.0 if seed % 2 == 0 else 0.6
+            cmds = [_commands("step") for _ in range(n_recs)]
+            res = [_ar1_noise(rng, c.shape, 0.002, rho) for c in cmds]
+            out = _floor(res, cmds)
+            covered[n_recs] += out["noise_floor_upper_rad"] > 0.002
+            assert out["noise_floor_upper_rad"] > out["noise_floor_rad"]
+            margins[n_recs].append(out["noise_floor_upper_rad"] / out["noise_floor_rad"] - 1)
+    assert covered[2] >= 14 and covered[8] >= 14
+    assert np.median(margins[8]) < 0.7 * np.median(margins[2])
+
+
+def _motion_misfit_case(misfit: float, seed: int = 5):
+    """Step recordings whose residual is AR(1) noise (rho 0.6, 2 mrad) plus, where `misfit`,
+    an error while the joints move that vanishes once they settle (a mimicked effect's
+    leftover): the recordings, the simulated angles and the structure test's result with a p
+    value too weak for `EXCESS_ALPHA` (what coloured noise gives)."""
+    from calibration.recordings import JointResponse
+
+    rng = np.random.default_rng(seed)
+    recs, sims = [], []
+    for _ in range(6):
+        cmd = _commands("step")
+        c = np.vstack([cmd[:1], cmd[:-1]])
+        since = np.zeros_like(c)
+        for k in range(1, len(c)):
+            since[k] = np.where(c[k] == c[k - 1], since[k - 1] + 1 / RATE, 0.0)
+        moving = misfit * np.sin(40 * since) * np.exp(-since / 0.04)
+        q = 0.01 * rng.standard_normal(c.shape)  # the angles themselves do not matter here
+        residual = _ar1_noise(rng, c.shape, 0.002, 0.6) + moving
+        t = np.arange(len(c)) / RATE
+        recs.append(JointResponse(t, cmd, q, tuple(f"j{i}" for i in range(8)), RATE, "step"))
+        sims.append(q + residual)
+    structure = {"noise_rms": [0.002] * 8, "p_value": 1e-3}
+    return recs, sims, structure
+
+
+def test_a_residual_above_the_floors_upper_bound_counts_as_structure_under_coloured_noise():
+    """The blind protocol's last open case: under AR(1) noise the motion regression's p
+    stays above `EXCESS_ALPHA`, yet a mimicked effect's leftover keeps the residual 10-20%
+    above the hold floor. Judged against the floor's own bootstrap bound it counts; noise
+    alone does not."""
+    from calibration.gap.joints import _noise_floor
+
+    recs, sims, structure = _motion_misfit_case(0.008)
+    out = _noise_floor(recs, sims, structure, RATE)
+    assert out["source"] == "hold segments"
+    assert 1.1 < out["residual_over_floor"] < 1.5
+    assert out["exceeded"]
+    recs, sims, structure = _motion_misfit_case(0.0)
+    out = _noise_floor(recs, sims, structure, RATE)
+    assert out["residual_over_floor"] < 1.1
+    assert not out["exceeded"]

@@ -17,7 +17,9 @@
    autocorrelation in time of the candidate's own residual), a 95% interval from the
    Gauss-Newton covariance inflated by n / n_eff, and the RMSE on the validation recording.
    Per round the candidates are ranked cheaply first (the best start's SSE, forward
-   simulations only) and the best `RANKED_FITS` fitted. Stiction is tried only when a fit
+   simulations only) and the best `RANKED_FITS` fitted, with every confound of an effect
+   already accepted (`_confounds_accepted`: a delay accepted first holds a lag's part, so
+   the lag added on top ranks badly, while fitted jointly the two share it out). Stiction is tried only when a fit
    recording moves a joint slowly (`SLOW_HOOKS`), else reported as not tried, with its
    experiment; where it is named, its Stribeck velocity is profiled over `STRIBECK_BANK`.
 4. Accept greedily, one effect per round, while the best candidate passes every gate
@@ -67,7 +69,12 @@ from calibration.gap.joint_refit import (
     multistart,
     observed_frames,
 )
-from calibration.gap.noise_floor import EXCESS_ALPHA, EXCESS_LIMIT, hold_noise_floor
+from calibration.gap.noise_floor import (
+    BOOTSTRAP_RHO_MAX,
+    EXCESS_ALPHA,
+    EXCESS_LIMIT,
+    hold_noise_floor,
+)
 from calibration.gap.selection import (
     BIC_GATE,
     backward_rejection,
@@ -216,12 +223,15 @@ def _forward_rounds(
             if name not in sel.model.effects
         }
         order = sorted(ranked, key=lambda nm: ranked[nm][1])
-        for name in order[RANKED_FITS:]:
+        fitted = order[:RANKED_FITS] + [
+            nm for nm in order[RANKED_FITS:] if _confounds_accepted(nm, sel.model, trials.library)
+        ]
+        for name in [nm for nm in order if nm not in fitted]:
             ratio = ranked[name][1] / ranked[order[0]][1]
             sel.rejected.append(_ranked_out(name, round_no, ratio))
-        bar.update(len(order[RANKED_FITS:]))
+        bar.update(len(order) - len(fitted))
         candidates = []
-        for name in order[:RANKED_FITS]:
+        for name in fitted:
             candidates.append(_candidate(trials, sel, name, ranked[name][0]))
             bar.update(1)
         best, entry, rejected_now = judge_round(
@@ -235,6 +245,17 @@ def _forward_rounds(
         sel.held, sel.sse, sel.k = best["held_rmse"], best["sse"], best["k"]
         sel.n_eff = best["n_eff"]
     bar.close()
+
+
+def _confounds_accepted(name: str, model: Model, library: dict[str, Effect]) -> bool:
+    """Whether effect `name` and an effect already in `model` are each other's confounds. Such
+    a candidate is always fitted, whatever its cheap rank: the rank adds it on top of the
+    accepted effect at its current value, which has absorbed this one's part (blind seed 5: a
+    30 ms delay with a 40 ms lag accepted as a 54 ms delay, the lag then ranked out), while
+    the joint fit gives that part back."""
+    return any(
+        name in library[a].confounds or a in library[name].confounds for a in model.effects
+    )
 
 
 def _ranked_out(name: str, round_no: int, ratio: float) -> dict:
@@ -454,9 +475,13 @@ def _noise_floor(
     (`hold_noise_floor`: what no model error reaches), or, where they hold too little, the
     structure regression's leftover (source `residual`: it absorbs model error, so it cannot
     show one). `exceeded`: the residual on the observed frames is more than `EXCESS_LIMIT`
-    times the hold floor while the structure test is overwhelming (p < EXCESS_ALPHA): a misfit the
-    motion features explain too little of to pass the share gate (an out-of-library effect
-    that a named one mimics) still leaves the residual above the noise."""
+    times the hold floor and either the structure test is overwhelming (p < EXCESS_ALPHA) or
+    the residual stands above the floor's own upper bound (`noise_floor_upper_rad`, a
+    bootstrap over the hold segments, where the noise's rho is at most `BOOTSTRAP_RHO_MAX`:
+    under coloured noise the regression's p is weak, while the floor's uncertainty is
+    measured): a misfit the motion features explain too little of
+    to pass the share gate (an out-of-library effect that a named one mimics) still leaves
+    the residual above the noise."""
     res = [s - r.q for r, s in zip(recs, sims, strict=True)]
     seen = [observed_frames(r) for r in recs]
     hold = hold_noise_floor(res, [r.q_cmd for r in recs], seen, rate_hz)
@@ -479,7 +504,14 @@ def _noise_floor(
         "residual_rmse_rad": rmse,
         "residual_over_floor": ratio,
         "limit": EXCESS_LIMIT,
-        "exceeded": bool(ratio > EXCESS_LIMIT and structure["p_value"] < EXCESS_ALPHA),
+        "residual_over_floor_upper": rmse / max(hold["noise_floor_upper_rad"], 1e-300),
+        "exceeded": bool(
+            ratio > EXCESS_LIMIT
+            and (
+                structure["p_value"] < EXCESS_ALPHA
+                or (hold["ar1"] <= BOOTSTRAP_RHO_MAX and rmse > hold["noise_floor_upper_rad"])
+            )
+        ),
     }
 
 

@@ -54,10 +54,13 @@ with 0.98 a position-dependent torque's hold residual read as 1.6x the true nois
 1.2-1.3x, while AR(1) noise came back within 0.98-1.10x at rho = 0.9 and 0.87-1.07x at 0.95
 (2-4 mrad, five seeds of the protocol's recordings; white noise 0.98-1.00x)."""
 EXCESS_ALPHA = 1e-6
-"""The structure test's p value the excess over the floor also needs. The floor is uncertain
-under coloured noise (0.86x the truth in one AR(1) 0.9 control seed, where the residual then
-stood 1.18x above it with p = 0.005 by chance), so the excess counts only with overwhelming
-evidence that the residual follows the motion: the mimicked asymmetric gain had p ~1e-33."""
+"""The structure test's p value with which an excess over the floor counts at once. The floor
+is uncertain under coloured noise (0.86x the truth in one AR(1) 0.9 control seed, where the
+residual then stood 1.18x above it with p = 0.005 by chance), so without that evidence the
+excess counts only where the residual also stands above the floor's own upper bound
+(`noise_floor_upper_rad`, `BOOTSTRAP_QUANTILE` of a bootstrap over the hold segments): the
+mimicked asymmetric gain had p ~1e-33 under white noise, but p > 1e-6 under AR(1) noise of
+0.59 (blind seed 9: residual 1.146x the floor, 1.097x its bound)."""
 LAGS = (0, 1, 2)
 """The deviations' lag sums the moments match: variance, lag 1, lag 2."""
 
@@ -175,6 +178,82 @@ def _detrend(r: np.ndarray, rate_hz: float) -> np.ndarray:
     return _segment_matrices(len(r), rate_hz)[0] @ r
 
 
+def _pooled_floor(
+    sums: np.ndarray, lengths: dict[int, int], rate_hz: float
+) -> tuple[float, float, float, float]:
+    """(floor RMS, rho, AR(1) variance, white variance) from detrended hold segments' lag sums
+    and lengths (`_moments`)."""
+    frames = sum(length * count for length, count in lengths.items())
+    white_part = _expected(lengths, 0.0, rate_hz)[1]
+    # white unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
+    # correlation over these frames): with little colour the AR(1) part is unidentified and
+    # its rho wanders to the bound, where the detrending removes most of it and the moments
+    # then blow it up
+    if sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames):
+        rho, var_ar, var_white = 0.0, 0.0, sums[0] / white_part[0]
+    else:
+        rho, (var_ar, var_white) = _solve(sums, lengths, rate_hz)
+    return math.sqrt(var_ar + var_white), rho, float(var_ar), float(var_white)
+
+
+BOOTSTRAP_RESAMPLES = 400
+BOOTSTRAP_QUANTILE = 0.995
+"""The floor's upper bound (`noise_floor_upper_rad`): this quantile of the floor re-estimated
+(rho included) on `BOOTSTRAP_RESAMPLES` resamples of the hold segments with replacement (the
+segments are the independent units: coloured noise is correlated within a hold, not across
+holds). How far the floor itself may be off, so that a residual above it is judged against
+its own uncertainty rather than a fixed p value of the motion regression."""
+
+
+BOOTSTRAP_RHO_MAX = 0.8
+"""The largest AR(1) coefficient (the floor's own estimate) at which the bootstrap bound is
+trusted. A bootstrap sees the floor's spread, not its bias, and at high rho the moments read
+low on the protocol's holds (blind control seed 5, AR(1) 0.9: the floor 0.85x the truth and
+its bound 1.01x below the residual of a right model); at 0.55-0.6 the floor came within 1% of
+the truth (blind seeds 4, 7, 9)."""
+
+
+def _bootstrap_upper(pooled: list[np.ndarray], rate_hz: float) -> float:
+    """`BOOTSTRAP_QUANTILE` of the pooled floor over segment resamples (a fixed seed: the same
+    recordings give the same bound). Each resample re-solves the floor as `_pooled_floor`
+    does, with rho taken on a 0.01 grid (no golden refinement): the expected lag sums per
+    segment length and grid rho are computed once, so a resample is a few matrix products."""
+    rng = np.random.default_rng(0)
+    seg_sums = np.array([_moments([d])[0] for d in pooled])  # [S, lags]
+    lengths, seg_kind = np.unique([len(d) for d in pooled], return_inverse=True)
+    rhos = np.arange(0.02, RHO_MAX + 1e-9, 0.01)
+    diag = [_diagonal_sums(int(n), rate_hz) for n in lengths]  # [lags, n] each
+    white = np.array([d[:, 0] for d in diag])  # [U, lags]
+    # [U, G, lags]: the AR(1) part's expected lag sums per segment length and grid rho
+    coloured = np.array([[d @ r ** np.arange(d.shape[1]) for r in rhos] for d in diag])
+    n = len(pooled)
+    floors = np.empty(BOOTSTRAP_RESAMPLES)
+    for b in range(BOOTSTRAP_RESAMPLES):
+        idx = rng.integers(0, n, n)
+        count = np.bincount(seg_kind[idx], minlength=len(lengths)).astype(float)
+        sums = seg_sums[idx].sum(axis=0)
+        w = count @ white  # [lags]
+        frames = float(count @ lengths)
+        if sums[1] / sums[0] - w[1] / w[0] < 3.0 / math.sqrt(frames):
+            floors[b] = math.sqrt(sums[0] / w[0])
+            continue
+        ar = np.einsum("u,ugk->gk", count, coloured)  # [G, lags]
+        # (AR(1) variance, white variance) matching lags 0 and 1 at each grid rho (Cramer)
+        det = ar[:, 0] * w[1] - ar[:, 1] * w[0]
+        v_ar = (sums[0] * w[1] - sums[1] * w[0]) / det
+        v_w = (ar[:, 0] * sums[1] - ar[:, 1] * sums[0]) / det
+        bad = (v_ar < 0) | (v_w < 0)  # one part alone: the one that fits lags 0 and 1 best
+        only_ar, only_w = sums[0] / ar[:, 0], sums[0] / w[0]
+        miss_ar = (ar[:, 1] * only_ar - sums[1]) ** 2
+        miss_w = (w[1] * only_w - sums[1]) ** 2
+        v_ar = np.where(bad, np.where(miss_ar < miss_w, only_ar, 0.0), v_ar)
+        v_w = np.where(bad, np.where(miss_ar < miss_w, 0.0, only_w), v_w)
+        miss = np.abs(v_ar * ar[:, 2] + v_w * w[2] - sums[2])
+        g = int(np.argmin(miss))
+        floors[b] = math.sqrt(v_ar[g] + v_w[g])
+    return float(np.quantile(floors, BOOTSTRAP_QUANTILE))
+
+
 def hold_noise_floor(
     residuals: list[np.ndarray], commands: list[np.ndarray], observed: list[np.ndarray],
     rate_hz: float,
@@ -197,17 +276,7 @@ def hold_noise_floor(
     frames = sum(len(d) for d in pooled)
     if frames < MIN_FRAMES:
         return None
-    sums, lengths = _moments(pooled)
-    white_part = _expected(lengths, 0.0, rate_hz)[1]
-    # white unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
-    # correlation over these frames): with little colour the AR(1) part is unidentified and
-    # its rho wanders to the bound, where the detrending removes most of it and the moments
-    # then blow it up
-    if sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames):
-        rho, var_ar, var_white = 0.0, 0.0, sums[0] / white_part[0]
-    else:
-        rho, (var_ar, var_white) = _solve(sums, lengths, rate_hz)
-    floor = math.sqrt(var_ar + var_white)
+    floor, rho, var_ar, var_white = _pooled_floor(*_moments(pooled), rate_hz)
     joint_floor = []
     for devs in per_joint:
         if sum(len(d) for d in devs) < MIN_FRAMES:
@@ -224,6 +293,7 @@ def hold_noise_floor(
         "per_joint_rad": joint_floor,
         "ar1": rho,
         "coloured_share": var_ar / max(var_ar + var_white, 1e-300),
+        "noise_floor_upper_rad": _bootstrap_upper(pooled, rate_hz),
         "frames": frames,
         "segments": len(pooled),
         "source": "hold segments",
@@ -246,5 +316,6 @@ def taxel_hold_noise_floor(
     if out is None:
         return None
     out["noise_floor_V"] = out.pop("noise_floor_rad")
+    out["noise_floor_upper_V"] = out.pop("noise_floor_upper_rad")
     out["per_taxel_V"] = out.pop("per_joint_rad")
     return out
