@@ -19,9 +19,10 @@
    Per round the candidates are ranked cheaply first (the best start's SSE, forward
    simulations only) and the best `RANKED_FITS` fitted, with every confound of an effect
    already accepted (`_confounds_accepted`: a delay accepted first holds a lag's part, so
-   the lag added on top ranks badly, while fitted jointly the two share it out). Stiction is tried only when a fit
-   recording moves a joint slowly (`SLOW_HOOKS`), else reported as not tried, with its
-   experiment; where it is named, its Stribeck velocity is profiled over `STRIBECK_BANK`.
+   the lag added on top ranks badly, while fitted jointly the two share it out). Stiction
+   is tried only when a fit recording moves a joint slowly (`SLOW_HOOKS`), else reported
+   as not tried, with its experiment; where it is named, its Stribeck velocity is profiled
+   over `STRIBECK_BANK`.
 4. Accept greedily, one effect per round, while the best candidate passes every gate
    (`calibration.gap.selection`): dBIC <= -10, its interval excludes the null value, held-out
    RMSE improves by >= 10%, not at a bound. A confounded runner-up within dBIC 6 makes the
@@ -253,9 +254,7 @@ def _confounds_accepted(name: str, model: Model, library: dict[str, Effect]) -> 
     accepted effect at its current value, which has absorbed this one's part (blind seed 5: a
     30 ms delay with a 40 ms lag accepted as a 54 ms delay, the lag then ranked out), while
     the joint fit gives that part back."""
-    return any(
-        name in library[a].confounds or a in library[name].confounds for a in model.effects
-    )
+    return any(name in library[a].confounds or a in library[name].confounds for a in model.effects)
 
 
 def _ranked_out(name: str, round_no: int, ratio: float) -> dict:

@@ -5,8 +5,8 @@ mean of their weights is itself a good policy and often better than each ("model
 Wortsman et al., ICML 2022). `average_actors` averages every floating-point parameter and
 buffer of the actors (the observation normalization's running mean, variance and count
 included) with equal weights; `save_average` writes the result as a shipped policy is written
-(`writing_rl.learn.evaluate.write_policy`, as `save_actor` does: the actor alone, weights only, the first checkpoint's
-run `config.json` beside it with `shipped_from` naming every source).
+(`writing_rl.learn.evaluate.write_policy`, as `save_actor` does: the actor alone, weights
+only, the first checkpoint's run `config.json` beside it with `shipped_from` naming every source).
 
 The checkpoints must be the same network (the same hidden sizes and layers) reading the same
 observation with the same action interface: the run configurations' task and network fields
