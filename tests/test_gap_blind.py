@@ -93,3 +93,41 @@ def test_the_benchmark_command_runs_the_blind_protocol_unless_told_otherwise():
     assert parser.parse_args(["gap-benchmark", "--told"]).told is True
     with pytest.raises(SystemExit):
         parser.parse_args(["gap-benchmark", "--told", "--blind"])
+
+
+def _rows(n: int, truth: dict, named: dict, unexplained_seeds: set) -> list[dict]:
+    return [
+        {"seed": s, "named": named, "truth": truth, "shrink_median": 1.0,
+         "after_over_floor_median": 1.0, "unexplained": s in unexplained_seeds}
+        for s in range(n)
+    ]  # fmt: skip
+
+
+def test_the_goals_are_read_off_the_table_and_need_ten_seeds():
+    from calibration.gap.benchmark import goals, markdown, scenario_row, scenarios
+
+    cases = scenarios()
+    table = {
+        "outside_asymmetric_kp": scenario_row(
+            cases["outside_asymmetric_kp"],
+            _rows(10, {"asymmetric_kp": 0.15}, {}, set(range(9))),  # marked in 9 of 10
+        ),
+        "out_of_library": scenario_row(
+            cases["out_of_library"], _rows(10, {"command_gain": 0.8}, {}, set(range(10)))
+        ),
+        "control_white": scenario_row(cases["control_white"], _rows(10, {}, {}, {3})),
+    }
+    g = goals({"scenarios": table})
+    assert g["out_of_library_marked"]["met"]
+    assert g["out_of_library_marked"]["scenarios"] == ["out_of_library", "outside_asymmetric_kp"]
+    assert not g["controls_clean"]["met"] and g["controls_clean"]["failing"] == ["control_white"]
+    assert not g["creep_time"]["met"]  # no such scenario in the table: nothing to meet
+    table["outside_asymmetric_kp"] = scenario_row(
+        cases["outside_asymmetric_kp"], _rows(10, {"asymmetric_kp": 0.15}, {}, set(range(8)))
+    )
+    assert not goals({"scenarios": table})["out_of_library_marked"]["met"]  # 8 of 10
+    few = {"out_of_library": scenario_row(
+        cases["out_of_library"], _rows(4, {"command_gain": 0.8}, {}, set(range(4))))}  # fmt: skip
+    g = goals({"scenarios": few})["out_of_library_marked"]
+    assert not g["met"] and not g["failing"] and g["seeds_min"] == 4  # all marked, too few seeds
+    assert "- controls_clean: not met" in markdown({"scenarios": table})

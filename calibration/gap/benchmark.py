@@ -541,6 +541,70 @@ def merge(runs: list[dict]) -> dict:
     return {"scenarios": table, "seeds": all_seeds, "protocol": protocols.pop() if runs else "told"}
 
 
+GOAL_SEEDS = 10
+"""Seeds a goal needs before it counts as met (the issue's: ten seeds)."""
+GOAL_MARKED = 0.9
+"""The share of seeds an out-of-library scenario must be marked unexplained in."""
+GOAL_CREEP_ERROR = 0.2
+"""Creep's time constant and share, relative error at most."""
+
+
+def goals(result: dict) -> dict:
+    """The issue's goals read off a table (`benchmark` or `merge`), each with `met` (False
+    until every scenario it reads has `GOAL_SEEDS` seeds) and what it read:
+
+    - `out_of_library_marked`: every scenario whose truth holds no library effect (an effect
+      outside the library, by the library's route or another) marked unexplained (structure
+      remains, so every effect it names is marked `residual_structure_remains`) in at least
+      `GOAL_MARKED` of its seeds;
+    - `controls_clean`: no control names an effect or calls structure unexplained;
+    - `creep_time`: creep named in every seed at each time constant, its time constant and share
+      within `GOAL_CREEP_ERROR`;
+    - `stiction`: the strong stiction and the LuGre friction (0.15 over 0.05 N m) named in at
+      least 9 of 10 seeds, nothing outside the truth named in more than 1 of 10;
+    - `strong_effects`: every strong library effect named in every seed (the protocol's own
+      goal)."""
+    table = result.get("scenarios", {})
+
+    def outside(row: dict) -> bool:
+        truths = [r["truth"] for r in row["per_seed"]]
+        return bool(truths) and all(t and not any(k in STRONG for k in t) for t in truths)
+
+    def enough(rows: dict) -> bool:
+        return bool(rows) and all(r["seeds"] >= GOAL_SEEDS for r in rows.values())
+
+    picks = {
+        "out_of_library_marked": {n: r for n, r in table.items() if outside(r)},
+        "controls_clean": {n: r for n, r in table.items() if "control" in n},
+        "creep_time": {n: r for n, r in table.items() if n.startswith("taxel_creep_time_")},
+        "stiction": {
+            n: r for n, r in table.items() if n in ("stiction_strong", "outside_lugre_stiction")
+        },  # fmt: skip
+        "strong_effects": {n: r for n, r in table.items() if n.endswith("_strong")},
+    }
+    checks = {
+        "out_of_library_marked": lambda r: r["unexplained_rate"] >= GOAL_MARKED,
+        "controls_clean": lambda r: r["false_positive_rate"] == 0 and r["unexplained_rate"] == 0,
+        "creep_time": lambda r: (
+            r["detection_rate"] == 1.0
+            and (r.get("creep_time_rel_err_max") or 0.0) <= GOAL_CREEP_ERROR
+            and (r["param_rel_err_max"] or 0.0) <= GOAL_CREEP_ERROR
+        ),
+        "stiction": lambda r: r["detection_rate"] >= 0.9 and r["false_positive_rate"] <= 0.1,
+        "strong_effects": lambda r: r["detection_rate"] == 1.0,
+    }
+    out = {}
+    for goal, rows in picks.items():
+        failing = sorted(n for n, r in rows.items() if not checks[goal](r))
+        out[goal] = {
+            "met": enough(rows) and not failing,
+            "scenarios": sorted(rows),
+            "failing": failing,
+            "seeds_min": min((r["seeds"] for r in rows.values()), default=0),
+        }
+    return out
+
+
 def markdown(result: dict) -> str:
     """The table as Markdown: one line per scenario (rates with their Wilson 95% intervals)."""
 
@@ -575,4 +639,10 @@ def markdown(result: dict) -> str:
             f"| {num(r['shrink_median'])} | {num(r['after_over_noise_floor_median'])} "
             f"| {num(r['unexplained_rate'])} |"
         )
+    lines += ["", "Goals (met only with ten seeds of each scenario they read):", ""]
+    for goal, g in goals(result).items():
+        state = "met" if g["met"] else "not met"
+        failing = f"; failing: {', '.join(g['failing'])}" if g["failing"] else ""
+        lines.append(f"- {goal}: {state} ({len(g['scenarios'])} scenarios, at least "
+                     f"{g['seeds_min']} seeds{failing})")  # fmt: skip
     return "\n".join(lines) + "\n"
