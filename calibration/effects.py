@@ -106,7 +106,6 @@ LIBRARY_DATA = [
     },
     {
         "name": "stiction",
-        "field": "hand.joint_stiction",
         "subsystem": "joints",
         "hook": "static_friction",
         "param": {"name": "dFs", "unit": "N m", "null": 0.0, "lo": 0.0, "hi": 0.3},
@@ -117,7 +116,7 @@ LIBRARY_DATA = [
         "Coulomb friction lags by its level alone, backlash by an angle at any speed",
         "description": "static friction above the kinetic level: a stuck joint breaks away at "
         "Fc + dFs (Fc: coulomb_friction's, else 0), then slides at Fc "
-        "(`writing_rl.sim.stiction`, the simulator's and the replays' one model)",
+        "(`calibration.static_friction`; the simulator has no such effect yet)",
     },
     {
         "name": "viscous_friction",

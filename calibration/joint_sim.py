@@ -6,7 +6,7 @@ reach. `replay(q_cmd, q0, kp, kd)` runs every simulation through the same 250 Hz
 sequence in one `Batch.rollout` call and returns the joint angles: row k is the state after k
 control cycles, so q[0] = q0 and q[k] follows commands 0 .. k-1 (recordings use the same
 convention). Unstable simulations (MuJoCo's warning counters) are reported, not absorbed.
-With static friction (`hooks["static_friction"]`, `writing_rl.sim.stiction`) the replay
+With static friction (`hooks["static_friction"]`, `calibration.static_friction`) the replay
 steps the batch one physics step at a time instead, the breakaway torque computed between steps.
 """
 
@@ -16,9 +16,9 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
+from calibration.static_friction import STRIBECK_VELOCITY, StaticFriction
 from writing_rl.sim.model import ModelIndex, make_model
 from writing_rl.sim.params import SimParams
-from writing_rl.sim.stiction import STRIBECK_VELOCITY, StaticFriction
 
 
 class JointReplay:
@@ -73,7 +73,7 @@ class JointReplay:
         `hooks` also takes `applied_torque` ([n] or a number, N m on every finger joint) and
         `static_friction` ([n] or a number: the static excess above `frictionloss`, N m) with
         `stribeck_velocity` (a number, rad/s: its curve's velocity scale; default
-        `writing_rl.sim.stiction.STRIBECK_VELOCITY`)."""
+        `calibration.static_friction.STRIBECK_VELOCITY`)."""
         idx, n = self.index, self.num_sims
         hooks = hooks or {}
         self.set_gains(np.broadcast_to(kp, (n, 8)), np.broadcast_to(kd, (n, 8)), hooks)

@@ -1,4 +1,4 @@
-"""Stiction (issue 22): the library's static friction (`writing_rl.sim.stiction`, Karnopp's
+"""Stiction (issue 22): the library's static friction (`calibration.static_friction`, Karnopp's
 switch on MuJoCo's frictionloss), checked against a LuGre model stepped by another route
 (`calibration.gap.outside`), its breakaway detector and the protocol's bookkeeping."""
 
@@ -23,8 +23,8 @@ from calibration.gap.report import calibration_update
 from calibration.joint_sim import JointReplay
 from calibration.record_sim import joint_commands
 from calibration.recordings import JointResponse
+from calibration.static_friction import StaticFriction
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
-from writing_rl.sim.stiction import StaticFriction
 
 P = SimParams()
 KP, KD = np.asarray(P.hand.kp), np.asarray(P.hand.kd)
@@ -155,66 +155,22 @@ def test_stiction_is_tried_only_where_a_recording_moves_slowly():
     assert slow_motion_seconds([_ramp(0.0, 1.2)]) == 0.0  # a hold is not slow motion
 
 
-def test_a_named_stiction_goes_into_the_simulator_with_its_curve():
+def test_stiction_is_in_the_library_but_not_carried_into_the_simulator():
     lib = load_library()
     st = lib["stiction"]
-    assert st.hook == "static_friction" and st.field == "hand.joint_stiction"
+    assert st.hook == "static_friction" and not st.field
     assert set(st.confounds) == {"coulomb_friction", "backlash"}
     assert "stiction" in lib["coulomb_friction"].confounds
     assert "stiction" in lib["backlash"].confounds
     effects = {"stiction": 0.1, "coulomb_friction": 0.05}
-    assert params_update(effects, lib) == {"hand": {"joint_friction": 0.05, "joint_stiction": 0.1}}
-    assert not_in_simulator(effects, lib) == []
+    assert params_update(effects, lib) == {"hand": {"joint_friction": 0.05}}
+    assert not_in_simulator(effects, lib) == ["stiction"]
     fitted = {"joints": {"kp": [30.0] * 8, "kd": [2.6] * 8, "effects": effects,
                          "stribeck_velocity_rad_s": 0.1}}  # fmt: skip
     update, details = calibration_update(fitted)
-    assert update["hand"]["joint_stiction"] == 0.1
-    assert update["hand"]["stiction_velocity"] == 0.1  # the excess means something only with it
-    assert "not_in_simulator" not in details
-    assert SimParams().replace(**update).hand.joint_stiction == 0.1
-
-
-def _simulated_hand_in_free_air(params: SimParams, q_cmd: np.ndarray) -> np.ndarray:
-    """The writing simulator's fingers [T, 8] through commands q_cmd [T, 8] at 250 Hz, the pen
-    released and moved out of reach as `JointReplay` moves it (row k follows commands
-    0 .. k-1)."""
-    from writing_rl.sim.simulator import HandSim
-
-    sim = HandSim(params, 1)
-    sim.reset()
-    idx = sim.index
-    sim.eq_active[:, idx.pen_hold_eq] = 0.0
-    qpos = sim.qpos.copy()
-    qpos[:, idx.finger_qpos] = q_cmd[0]
-    qpos[:, idx.pen_qpos : idx.pen_qpos + 7] = [0.5, 0.0, 0.05, 1, 0, 0, 0]
-    sim.qpos[:] = qpos
-    sim.qvel[:] = 0.0
-    sim.set_finger_targets(q_cmd[:1])
-    sim.batch.forward()
-    out = [sim.qpos[0, idx.finger_qpos].copy()]
-    for k in range(len(q_cmd) - 1):
-        sim.set_finger_targets(q_cmd[k : k + 1])
-        sim.control_step(wrist=False)
-        out.append(sim.qpos[0, idx.finger_qpos].copy())
-    return np.array(out)
-
-
-def test_the_simulated_hand_sticks_as_the_gap_workflows_replay_does():
-    """The oracle: the simulator's stiction (stepped in `HandSim.physics_step`, on MuJoCo's
-    own position servo) against the calibration replay's (`JointReplay`, its drive computed
-    from the gains it was given) on a slow triangle with reversals: the same joint angles,
-    and stiction's own mark on them (the joints wait at each reversal)."""
-    _, _, q_cmd = joint_commands(P, "slow", 2.0, 0.15, 0.0)
-    hand = {"joint_friction": 0.05, "joint_stiction": 0.1, "stiction_velocity": 0.05}
-    params = P.replace(hand=hand)
-    ours = _simulated_hand_in_free_air(params, q_cmd)
-    replay = JointReplay(P, 1)
-    hooks = {"frictionloss": 0.05, "static_friction": 0.1, "stribeck_velocity": 0.05}
-    theirs, unstable = replay.replay(q_cmd, ours[0], KP, KD, hooks)
-    assert not unstable.any()
-    np.testing.assert_allclose(ours, theirs[0], atol=2e-6)
-    plain = _simulated_hand_in_free_air(P.replace(hand={"joint_friction": 0.05}), q_cmd)
-    assert np.abs(ours - plain).max() > 2e-3  # stiction moves them (3.4 mrad), as noise does
+    assert "stiction" not in str(update)
+    assert details["not_in_simulator"] == ["stiction"]
+    assert details["stribeck_velocity_rad_s"] == 0.1  # the excess means something only with it
 
 
 def test_the_stiction_scenarios_use_slow_triangles_and_judge_the_kinetic_level_optional():
@@ -263,10 +219,6 @@ def test_the_report_shows_the_profiled_stribeck_velocity():
 
 
 def test_the_report_says_what_the_simulator_cannot_carry():
-    """Every library effect has a simulator field now (stiction since 23 December), so the
-    report's line appears for none of them; an effect without one is still said."""
-    import dataclasses
-
     from calibration.gap.report import _calibration_lines
 
     report = {
@@ -275,8 +227,4 @@ def test_the_report_says_what_the_simulator_cannot_carry():
         "fitted": {"joints": {"effects": {"stiction": 0.1}}},
     }  # fmt: skip
     lines = _calibration_lines(report)
-    assert lines and not any("no field for" in line for line in lines)
-    lib = load_library()
-    assert all(e.field for e in lib.values())
-    lib["stiction"] = dataclasses.replace(lib["stiction"], field="")
-    assert not_in_simulator({"stiction": 0.1, "backlash": 0.01}, lib) == ["stiction"]
+    assert any("no field for stiction" in line for line in lines)

@@ -29,9 +29,9 @@ from calibration.errors import CalibrationError
 from calibration.joint_fit import GROUPINGS
 from calibration.joint_sim import JointReplay
 from calibration.recordings import JointResponse, held_frames
+from calibration.static_friction import STRIBECK_VELOCITY
 from estimation.lm import LMConfig, solve
 from writing_rl.sim.params import SimParams
-from writing_rl.sim.stiction import STRIBECK_VELOCITY
 
 GROUPS = GROUPINGS["per_group"]
 START_SSE_RATIO = 1.5

@@ -215,9 +215,6 @@ def calibration_update(fitted: dict, withheld: set[str] = frozenset()) -> tuple[
         details["joint_effects"] = j["effects"]
         if "stribeck_velocity_rad_s" in j:  # the velocity stiction's excess was fitted at
             details["stribeck_velocity_rad_s"] = j["stribeck_velocity_rad_s"]
-            if "stiction" in j["effects"]:  # the simulator's curve is the fitted one
-                velocity = {"stiction_velocity": float(j["stribeck_velocity_rad_s"])}
-                update = _merge_update(update, {"hand": velocity})
         missing = not_in_simulator(j["effects"], library)
         if missing:  # named, but the simulator cannot carry them: here for the record only
             details["not_in_simulator"] = missing

@@ -157,12 +157,6 @@ class HandParams(_Validated):
     # 0 = absent (`writing_rl.sim.servo` applies the command ones)
     joint_friction: float = _p(0.0, 0.0, 1.0, "N m")
     """Coulomb friction (MuJoCo frictionloss)."""
-    joint_stiction: float = _p(0.0, 0.0, 1.0, "N m")
-    """Static friction above joint_friction: a stuck joint breaks away at joint_friction plus
-    this (`writing_rl.sim.stiction`; the physics then steps one substep at a time)."""
-    stiction_velocity: float = _p(0.05, 1e-3, 1.0, "rad/s")
-    """The Stribeck curve's velocity scale: a sliding joint's excess friction falls as
-    exp(-|v| / this)."""
     joint_viscous: float = _p(0.0, 0.0, 10.0, "N m s/rad")
     """Viscous friction on top of the servo's Kd."""
     joint_load_torque: float = _p(0.0, -1.0, 1.0, "N m")

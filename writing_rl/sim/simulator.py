@@ -41,7 +41,6 @@ from writing_rl.sim.model import (
 from writing_rl.sim.params import FINGER_JOINTS, SimParams
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.servo import ServoCommand
-from writing_rl.sim.stiction import HandStiction
 from writing_rl.sim.tactile import TactileSignalModel, taxel_forces
 from writing_rl.sim.wrist import CompliantWrist
 
@@ -131,10 +130,6 @@ class HandSim:
         self._models: list[mujoco.MjModel] = [self.model] * num_envs
         self._quiet: list[mujoco.MjModel] = [_without_sensors(self.model)] * num_envs
         self._open_q = np.tile(open_hand_q(params, 0.0), (num_envs, 1))  # + open angle
-        # stiction (a calibration names it): the physics steps one substep at a time with the
-        # friction torque between steps (`writing_rl.sim.stiction`); None: off, as by default
-        self._stiction: HandStiction | None = None
-        self.qfrc_applied = b.bind("qfrc_applied")
         if variants is not None:
             if len(variants) != num_envs:
                 raise ValueError(f"{len(variants)} variants for {num_envs} simulations")
@@ -142,8 +137,6 @@ class HandSim:
             self.assign_models(
                 np.arange(num_envs), models, [_without_sensors(m) for m in models], variants
             )
-        else:
-            self._set_stiction(np.arange(num_envs))
 
     def assign_models(
         self,
@@ -160,31 +153,6 @@ class HandSim:
             stage = "wrist_x_stage"
             self._stage_offset[i] = m.body(stage).pos - self.model.body(stage).pos
         self.batch.set_models(self._models)
-        self._set_stiction(np.asarray(ids))
-
-    def _set_stiction(self, ids: np.ndarray) -> None:
-        """Stiction's rows for simulations `ids` from their variants' hands and models (made
-        on the first simulation that has stiction; nothing while none has)."""
-        excess = np.array([self.variant_params[i].hand.joint_stiction for i in ids])
-        if self._stiction is None:
-            if not (excess > 0).any():
-                return
-            self._stiction = HandStiction(self.num_envs, self.params.hand.stiction_velocity)
-            ids = np.arange(self.num_envs)  # every row, the others at 0 (no stiction)
-            excess = np.array([v.hand.joint_stiction for v in self.variant_params])
-        act = self.index.finger_ctrl
-        models = [self._models[i] for i in ids]
-        self._stiction.set_rows(
-            ids,
-            excess,
-            [self.variant_params[i].hand.joint_friction for i in ids],
-            np.array([m.actuator_gainprm[act, 0] for m in models]),
-            np.array([m.actuator_biasprm[act, 0] for m in models]),
-            np.array([np.where(m.actuator_forcelimited[act, None] > 0,
-                               m.actuator_forcerange[act], [-np.inf, np.inf]) for m in models]),
-            np.array([np.where(m.actuator_ctrllimited[act, None] > 0,
-                               m.actuator_ctrlrange[act], [-np.inf, np.inf]) for m in models]),
-        )  # fmt: skip
 
     # --- state -----------------------------------------------------------------------------
 
@@ -217,8 +185,6 @@ class HandSim:
         self.eq_active[ids, idx.pen_hold_eq] = 1.0
         self.batch.forward(ids)
         self._warnings_seen[ids] = self._warning_counts()[ids]
-        if self._stiction is not None:
-            self._stiction.reset(ids)
         self.tactile.reset(ids)
         self.wrist.reset(ids, 0.0, self.z_touch - p.wrist.target_depth)
 
@@ -259,8 +225,6 @@ class HandSim:
         )
         self.batch.forward(ids)
         self._warnings_seen[ids] = self._warning_counts()[ids]
-        if self._stiction is not None:
-            self._stiction.reset(ids)
         self.tactile.reset(ids)
         command = self.ctrl[ids][:, self.index.finger_ctrl]
         self._command[ids] = command
@@ -277,23 +241,8 @@ class HandSim:
     # --- stepping --------------------------------------------------------------------------
 
     def physics_step(self, nstep: int, ids: np.ndarray | None = None) -> np.ndarray:
-        """Advance `nstep` substeps with the current controls; [N] bool, True where unstable.
-        With stiction (every simulation then, `ids` None) one substep at a time, the friction
-        torque written to the finger joints before each."""
-        if self._stiction is None:
-            self.batch.step(ids, nstep=nstep)
-        else:
-            if ids is not None:
-                raise ValueError("physics_step(ids=...) is not supported with stiction")
-            idx = self.index
-            for _ in range(nstep):
-                torque = self._stiction.applied(
-                    self.ctrl[:, idx.finger_ctrl],
-                    self.qpos[:, idx.finger_qpos],
-                    self.qvel[:, idx.finger_qvel],
-                )
-                self.qfrc_applied[:, idx.finger_qvel] = torque
-                self.batch.step(None, nstep=1)
+        """Advance `nstep` substeps with the current controls; [N] bool, True where unstable."""
+        self.batch.step(ids, nstep=nstep)
         counts = self._warning_counts()
         unstable = counts > self._warnings_seen
         self._warnings_seen = counts

@@ -1,7 +1,4 @@
-"""Static friction above the kinetic level (stiction), for the simulated hand
-(`HandParams.joint_stiction`, `writing_rl.sim.simulator`) and the gap workflow's joint replays
-(`calibration.joint_sim`): one model, so a stiction the workflow names is the one the
-simulator then runs.
+"""Static friction above the kinetic level (stiction), for the gap workflow's joint replays.
 
 MuJoCo's dry friction (`dof_frictionloss`, the library's `coulomb_friction`) is a soft
 constraint: under a load below its level a light finger joint creeps (7.4 mrad in 0.5 s at the
@@ -68,19 +65,12 @@ class StaticFriction:
         self.stuck = np.ones((len(excess), joints), dtype=bool)
         self._drive_before: np.ndarray | None = None
 
-    def reset(self, ids: np.ndarray) -> None:
-        """Simulations `ids` start again at rest: every joint stuck, no drive before."""
-        self.stuck[ids] = True
-        if self._drive_before is not None:
-            self._drive_before[ids] = np.nan
-
     def torque(self, drive: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """The friction [n, J] (N m, in the direction of the drive it resists: apply minus it)
         for this physics step, from each joint's drive and velocity [n, J] (rad/s) at its
         start; updates the stuck/sliding state."""
         level = self.breakaway
         before = drive if self._drive_before is None else self._drive_before
-        before = np.where(np.isnan(before), drive, before)  # rows `reset` since the last step
         self._drive_before = drive.copy()
         below = np.abs(drive) <= level
         slow = (np.abs(velocity) < V_STICK) | (velocity * drive < 0)
@@ -97,39 +87,3 @@ class StaticFriction:
         crossing = drive - share * np.sign(drive) * above - np.sign(drive) * (level - self.excess)
         out = np.where(self.stuck, drive, sliding)
         return np.where(self.excess > 0, np.where(breaks, crossing, out), 0.0)
-
-
-class HandStiction:
-    """Stiction on the simulated hand's finger joints: per simulation its static excess [n]
-    (`HandParams.joint_stiction`, N m) over its kinetic level (`joint_friction`, MuJoCo's
-    frictionloss), the Stribeck velocity shared (`stiction_velocity`), and each joint's
-    position servo, whose torque is the drive the friction holds: clip(kp (clip(u) - q) + b0,
-    force range), MuJoCo's own position actuator (b0: a load torque in the actuator's bias)."""
-
-    def __init__(self, num_sims: int, stribeck_velocity: float, joints: int = 8):
-        zeros = np.zeros(num_sims)
-        self.friction = StaticFriction(zeros, zeros, joints, stribeck_velocity)
-        shape = (num_sims, joints)
-        self.kp, self.bias = np.zeros(shape), np.zeros(shape)
-        self.force_lo, self.force_hi = np.full(shape, -np.inf), np.full(shape, np.inf)
-        self.ctrl_lo, self.ctrl_hi = np.full(shape, -np.inf), np.full(shape, np.inf)
-
-    def set_rows(self, ids, excess, kinetic, kp, bias, force_range, ctrl_range) -> None:
-        """Simulations `ids` [m]: excess and kinetic level [m] (N m), the servos' kp and bias
-        b0 [m, J], force and control ranges [m, J, 2]."""
-        f = self.friction
-        f.excess[ids] = np.asarray(excess, dtype=float)[:, None]
-        f.breakaway[ids] = (np.asarray(excess) + np.asarray(kinetic))[:, None]
-        self.kp[ids], self.bias[ids] = kp, bias
-        self.force_lo[ids], self.force_hi[ids] = force_range[..., 0], force_range[..., 1]
-        self.ctrl_lo[ids], self.ctrl_hi[ids] = ctrl_range[..., 0], ctrl_range[..., 1]
-
-    def reset(self, ids: np.ndarray) -> None:
-        self.friction.reset(ids)
-
-    def applied(self, ctrl: np.ndarray, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
-        """The torque [n, J] (N m) to apply on the joints for the next physics step, from the
-        servo commands, angles and velocities [n, J] at its start (0 where no stiction)."""
-        target = np.clip(ctrl, self.ctrl_lo, self.ctrl_hi)
-        drive = np.clip(self.kp * (target - q) + self.bias, self.force_lo, self.force_hi)
-        return -self.friction.torque(drive, qdot)
