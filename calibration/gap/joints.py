@@ -211,8 +211,9 @@ def _forward_rounds(
     progress: bool,
 ) -> None:
     """Up to `max_effects` rounds: rank every effect not yet in the model cheaply (the best
-    start's SSE, forward simulations only), fit the best `RANKED_FITS`, and accept the best that
-    passes every gate (`judge_round`); stop at a round where none does."""
+    start's SSE, forward simulations only), fit the best `RANKED_FITS` and every confound of an
+    accepted effect (`_confounds_accepted`), and accept the best that passes every gate
+    (`judge_round`); stop at a round where none does."""
     from tqdm import tqdm
 
     bar = tqdm(total=max_effects * len(names), desc="gap", disable=not progress)

@@ -266,7 +266,11 @@ def hold_noise_floor(
     (bool, `joint_refit.observed_frames`), one per recording. Returns `noise_floor_rad` (all
     joints pooled), `per_joint_rad` [J] (a joint with fewer than `MIN_FRAMES` of its own gets
     the pooled value), `ar1` (the noise's lag-1 coefficient, one for all joints), `frames`
-    and `segments` (counted) and `source`."""
+    and `segments` (counted), `coloured_share` (the AR(1) part's share of the variance),
+    `noise_floor_upper_rad` (the pooled floor's bootstrap bound, `_bootstrap_upper`) and
+    `source`. With white noise the bound stands 2-4% above the floor, under `EXCESS_LIMIT`,
+    so there an excess over 1.10x counts without the regression's p (the white floor is
+    known to about 1%: a right model stands 10 sd below that excess)."""
     joints = residuals[0].shape[1]
     per_joint: list[list[np.ndarray]] = [[] for _ in range(joints)]
     for r, cmd, obs in zip(residuals, commands, observed, strict=True):
