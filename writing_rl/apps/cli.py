@@ -445,7 +445,7 @@ def _gap(args: argparse.Namespace) -> int:
 
 
 def _gap_benchmark(args: argparse.Namespace) -> int:
-    from calibration.gap.benchmark import benchmark, markdown, merge
+    from calibration.gap.benchmark import benchmark, goals, markdown, merge
 
     _at_least("--seeds", args.seeds, 1)
     _at_least("--first-seed", args.first_seed, 0)
@@ -470,6 +470,7 @@ def _gap_benchmark(args: argparse.Namespace) -> int:
             )
     except ValueError as e:
         raise InhandError(str(e)) from None
+    result["goals"] = goals(result)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(result))
