@@ -172,3 +172,28 @@ def test_a_residual_above_the_floors_upper_bound_counts_as_structure_under_colou
     out = _noise_floor(recs, sims, structure, RATE)
     assert out["residual_over_floor"] < 1.1
     assert not out["exceeded"]
+
+
+def test_the_floors_bound_counts_only_where_the_noise_is_not_too_coloured(monkeypatch):
+    """Above `BOOTSTRAP_RHO_MAX` the moments read low on short holds (a bias the bootstrap
+    does not see), so there a residual over the bound counts only with p < `EXCESS_ALPHA`."""
+    from calibration.gap import joints
+    from calibration.gap.noise_floor import BOOTSTRAP_RHO_MAX
+
+    recs, sims, structure = _motion_misfit_case(0.008)
+    real = joints.hold_noise_floor
+
+    def floor_with(rho):
+        def fake(*args, **kwargs):
+            out = real(*args, **kwargs)
+            return {**out, "ar1": rho}
+
+        return fake
+
+    for rho, counts in ((BOOTSTRAP_RHO_MAX, True), (BOOTSTRAP_RHO_MAX + 0.05, False)):
+        monkeypatch.setattr(joints, "hold_noise_floor", floor_with(rho))
+        out = joints._noise_floor(recs, sims, structure, RATE)
+        assert out["residual_over_floor"] > 1.1 and out["residual_over_floor_upper"] > 1.0
+        assert out["exceeded"] is counts
+    structure = {**structure, "p_value": 1e-9}  # overwhelming: counts whatever the colour
+    assert joints._noise_floor(recs, sims, structure, RATE)["exceeded"]
