@@ -190,8 +190,11 @@ def record(
     return str(save_recording(rec, out))
 
 
-def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
-    """Wall time of each fit on simulated recordings, in one run.
+def bench_calibrate(params: SimParams, threads: int = 2, repeats: int = 3) -> dict:
+    """Wall time of each fit on simulated recordings, in one run: each fit `repeats` times,
+    the fits taking turns (so that a drift of the machine's speed reaches every row alike), and
+    the median wall time reported (`wall_s`; every one in `wall_s_runs`): one run of a 1-3 s
+    fit moved 30% between two calls on an idle machine.
 
     Tactile: `fit_tactile` on one press. Joints: two 2 s recordings (a step, a sine) of a hand
     whose shared gains are Kp 30, Kd 3.0, the two shared unknowns fitted from the configured
@@ -219,24 +222,34 @@ def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
         "cma": {"threads": threads},
         "cma_polish_lm": {"threads": threads, "polish": "lm"},
     }
-    rows = {}
-    for name, kw in settings.items():
-        fit = fit_joints(recs, params, grouping="shared", progress=False, **kw)
-        rows[name] = _joint_row(fit["groups"]["all"], fit["fit_error"], fit["wall_s"], truth)
-        keys = ("generations", "evaluations", "popsize", "stopped_by", "simulated_s_per_wall_s")
-        rows[name] |= {k: fit[k] for k in keys}
-    # the peer: least squares alone from the configured gains, through the same simulation
+    if repeats < 1:
+        raise ValueError(f"repeats = {repeats}: expected at least 1")
+    rows: dict[str, dict] = {}
+    walls: dict[str, list[float]] = {name: [] for name in [*settings, "least_squares_peer"]}
     every = list(range(8))
-    cost = JointCost(recs, params, [every], every, 2, threads)
-    x, peer = least_squares_fit(cost, cost.start_point())
-    rmse = float(np.sqrt(cost.costs(x[None])[0] / cost.samples))
-    gains = {"kp": float(np.exp(x[0])), "kd": float(np.exp(x[1]))}
-    rows["least_squares_peer"] = _joint_row(gains, rmse, peer["wall_s"], truth) | {
-        "iterations": peer["iterations"],
-        "rollouts": peer["rollouts"],
-    }
-    for row in rows.values():
-        row["ratio_to_peer"] = row["wall_s"] / peer["wall_s"]
+    for _ in range(repeats):
+        for name, kw in settings.items():
+            fit = fit_joints(recs, params, grouping="shared", progress=False, **kw)
+            walls[name].append(fit["wall_s"])
+            rows[name] = _joint_row(fit["groups"]["all"], fit["fit_error"], fit["wall_s"], truth)
+            keys = ("generations", "evaluations", "popsize", "stopped_by",
+                    "simulated_s_per_wall_s")  # fmt: skip
+            rows[name] |= {k: fit[k] for k in keys}
+        # the peer: least squares alone from the configured gains, through the same simulation
+        cost = JointCost(recs, params, [every], every, 2, threads)
+        x, peer = least_squares_fit(cost, cost.start_point())
+        walls["least_squares_peer"].append(peer["wall_s"])
+        rmse = float(np.sqrt(cost.costs(x[None])[0] / cost.samples))
+        gains = {"kp": float(np.exp(x[0])), "kd": float(np.exp(x[1]))}
+        rows["least_squares_peer"] = _joint_row(gains, rmse, peer["wall_s"], truth) | {
+            "iterations": peer["iterations"],
+            "rollouts": peer["rollouts"],
+        }
+    peer_wall = float(np.median(walls["least_squares_peer"]))
+    for name, row in rows.items():
+        row["wall_s"] = float(np.median(walls[name]))
+        row["wall_s_runs"] = walls[name]
+        row["ratio_to_peer"] = row["wall_s"] / peer_wall
     bare = JointCost(recs, params, [every], every, 16, threads)
     x16 = np.tile(bare.start_point(), (16, 1))
     bare.residuals(x16)  # warm
@@ -250,6 +263,7 @@ def bench_calibrate(params: SimParams, threads: int = 2) -> dict:
         "joints": rows,
         "raw_simulated_s_per_wall_s": 16 * sum(r.t[-1] - r.t[0] for r in recs) / raw,
         "threads": threads,
+        "repeats": repeats,
     }
 
 

@@ -118,10 +118,13 @@ NOISE_STOP = 0.1
 generations: what is still being gained is a tenth of what one standard error of the gains
 is worth (the SSE rises by one sigma^2 at one standard error from the optimum), and further
 generations only chase the noise."""
-POLISH_SPREAD = 0.02
+POLISH_SPREAD = 0.05
 """With `--polish lm`, CMA-ES also stops once its search has narrowed to this standard
-deviation in every log-gain (2%): it has found the basin, and least squares, which converges
-there in a few steps, finishes."""
+deviation in every log-gain (5%): it has found the basin, and least squares, which converges
+there in a few steps, finishes. Measured (`inhand bench calibrate`, medians of 3, idle, 23
+December): at 2% CMA-ES ran 20 generations and the whole fit took 3.07x the least-squares
+peer; at 5% 13 generations, 2.48x, at the same optimum (Kp, Kd 0.0169% / 0.0195% from the
+truth, as the peer's)."""
 STALL_GENERATIONS = 8
 PRIOR_LOG_SD = 0.3
 """CMA-ES's initial step in log-gain: the configured gains are taken as known to about 30%."""
