@@ -178,6 +178,14 @@ def _detrend(r: np.ndarray, rate_hz: float) -> np.ndarray:
     return _segment_matrices(len(r), rate_hz)[0] @ r
 
 
+def _looks_white(sums: np.ndarray, white_part: np.ndarray, frames: float) -> bool:
+    """White unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
+    correlation over these frames): with little colour the AR(1) part is unidentified and its
+    rho wanders to the bound, where the detrending removes most of it and the moments then
+    blow it up. `white_part`: the white part's expected lag sums per unit variance."""
+    return bool(sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames))
+
+
 def _pooled_floor(
     sums: np.ndarray, lengths: dict[int, int], rate_hz: float
 ) -> tuple[float, float, float, float]:
@@ -185,11 +193,7 @@ def _pooled_floor(
     and lengths (`_moments`)."""
     frames = sum(length * count for length, count in lengths.items())
     white_part = _expected(lengths, 0.0, rate_hz)[1]
-    # white unless the lag-1 sum says otherwise (3 standard errors of a white lag-1
-    # correlation over these frames): with little colour the AR(1) part is unidentified and
-    # its rho wanders to the bound, where the detrending removes most of it and the moments
-    # then blow it up
-    if sums[1] / sums[0] - white_part[1] / white_part[0] < 3.0 / math.sqrt(frames):
+    if _looks_white(sums, white_part, frames):
         rho, var_ar, var_white = 0.0, 0.0, sums[0] / white_part[0]
     else:
         rho, (var_ar, var_white) = _solve(sums, lengths, rate_hz)
@@ -234,7 +238,7 @@ def _bootstrap_upper(pooled: list[np.ndarray], rate_hz: float) -> float:
         sums = seg_sums[idx].sum(axis=0)
         w = count @ white  # [lags]
         frames = float(count @ lengths)
-        if sums[1] / sums[0] - w[1] / w[0] < 3.0 / math.sqrt(frames):
+        if _looks_white(sums, w, frames):
             floors[b] = math.sqrt(sums[0] / w[0])
             continue
         ar = np.einsum("u,ugk->gk", count, coloured)  # [G, lags]
