@@ -171,7 +171,7 @@ def record(
         if kind == "joint":
             rec = record_joint_response(params, signal=signal, seed=seed, effects=effects, ar1=ar1)
         else:
-            gap = pattern == "gap"
+            gap = pattern in ("gap", "point")
             rec = record_tactile_press(
                 params,
                 seed=seed,

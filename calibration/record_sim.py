@@ -187,7 +187,7 @@ def measure(
     return out
 
 
-PATTERNS = ("even", "gap")
+PATTERNS = ("even", "gap", "point")
 
 
 def press_profile(
@@ -204,16 +204,27 @@ def press_profile(
     `even`: `presses` raised-cosine presses of every taxel to `max_force`. `gap` (the gap
     workflow's excitation): presses of rising amplitude (35% to 100% of `max_force`), each a
     0.4 s ramp, a `hold_s` hold (1 s), a 0.4 s release and a 0.4 s rest; every other press
-    loads a 2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones)."""
+    loads a 2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones). `point`:
+    the `gap` presses, every other through a pin array instead of the patch (a point indenter
+    under one taxel in every 3 x 3 cell, the cell's other eight unloaded; the pins shift by
+    one row and one column from one pin press to the next): what a neighbour reads there is
+    crosstalk alone."""
     duration = max(float(t[-1]), 1e-9)
     k = rows * cols
     if pattern == "even":
         profile = max_force * (0.5 - 0.5 * np.cos(2 * math.pi * presses * t / duration))
         return np.repeat(profile[:, None], k, axis=1)
-    if pattern != "gap":
+    if pattern not in PATTERNS:
         raise CalibrationError(f"unknown press pattern {pattern!r}: expected one of {PATTERNS}")
     r, c = np.divmod(np.arange(k), cols)
     patch = ((r // 2 + c // 2) % 2 == 0).astype(float)
+
+    def partial(i: int) -> np.ndarray:  # the taxels the i-th press (odd i) loads
+        if pattern == "gap":
+            return patch
+        shift = i // 2
+        return (((r - shift) % 3 == 0) & ((c - shift) % 3 == 0)).astype(float)
+
     released = hold_s + 0.8  # s into a press: ramp 0.4, hold, release 0.4
     period = released + 0.4  # and a 0.4 s rest
     force = np.zeros((len(t), k))
@@ -221,7 +232,7 @@ def press_profile(
         u = t - i * period
         shape = np.clip(u / 0.4, 0, 1) * np.clip((released - u) / 0.4, 0, 1)
         shape = np.where((u >= 0) & (u < period), shape, 0.0)
-        force += amp * shape[:, None] * (patch if i % 2 else np.ones(k))
+        force += amp * shape[:, None] * (partial(i) if i % 2 else np.ones(k))
     return force
 
 

@@ -71,15 +71,89 @@ def test_outside_taxel_effects_refuse_what_they_are_not():
         record_outside_press(PARAMS, "rate_term", -0.01)
 
 
-@pytest.mark.parametrize("name", ["rate_term", "smooth_hysteresis"])
+@pytest.mark.parametrize("name", ["rate_term", "smooth_hysteresis", "voltage_crosstalk"])
 def test_an_outside_taxel_effect_is_not_a_clean_fit(name):
-    """A rate term (nothing in the library reads high while loading) and a hysteresis with
-    rounded corners (the library's play operator mimics part of it): structure remains, and
-    every effect named beside it says so."""
-    from calibration.gap.benchmark import OUTSIDE_TAXELS, run_case
+    """A rate term (nothing in the library reads high while loading), a hysteresis with
+    rounded corners (the library's play operator mimics part of it) and a crosstalk of the
+    voltages through a point indenter (the library's, of the forces, mimics the full presses
+    and not the pins' neighbours): structure remains, and every effect named beside it says
+    so."""
+    from calibration.gap.benchmark import OUTSIDE_TAXELS, POINT_SCENARIOS, run_case
 
-    rep = run_case({}, 0.0, 0, "taxels", outside={name: OUTSIDE_TAXELS[name]})
+    protocol = "point" if f"taxel_outside_{name}" in POINT_SCENARIOS else "default"
+    rep = run_case({}, 0.0, 0, "taxels", outside={name: OUTSIDE_TAXELS[name]}, protocol=protocol)
     assert rep["unexplained"]["structure_remains"]
     assert all(e["residual_structure_remains"] for e in rep["effects"])
     if name == "rate_term":
         assert rep["effects"] == []
+
+
+def test_a_point_press_loads_one_taxel_in_every_three_by_three_cell():
+    """The `point` pattern: every other press through a pin array, each pin's eight
+    neighbours unloaded, the pins shifted from one pin press to the next."""
+    from calibration.record_sim import press_profile
+
+    t = np.arange(0, 4 * 2.2, 0.02)
+    force = press_profile("point", t, 0.6, 4)
+    gap = press_profile("gap", t, 0.6, 4)
+    pins = []
+    for i in range(4):
+        frame = force[int(round((i * 2.2 + 1.0) / 0.02))]  # mid-hold of press i
+        if i % 2 == 0:
+            np.testing.assert_array_equal(frame, gap[int(round((i * 2.2 + 1.0) / 0.02))])
+            continue
+        grid = (frame > 0).reshape(8, 16)
+        rows, cols = np.nonzero(grid)
+        assert len(rows) >= 15
+        for r, c in zip(rows, cols, strict=True):
+            cell = grid[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2]
+            assert cell.sum() == 1  # the pin alone in its 3 x 3 neighbourhood
+        pins.append(set(zip(rows, cols, strict=True)))
+    assert not pins[0] & pins[1]  # shifted
+
+
+def test_voltage_crosstalk_lights_a_pressed_taxels_neighbours():
+    """Through a point indenter a pressed taxel reads as without the crosstalk and its
+    unloaded 4-neighbours read value x their neighbours' mean voltage (value / 4 of the pin's
+    inside the grid); in a full press every inside taxel reads (1 + value) x its voltage."""
+    base = record_outside_press(PARAMS, "voltage_crosstalk", 0.0, noise_std=0.0, pattern="point")
+    xt = record_outside_press(PARAMS, "voltage_crosstalk", 0.08, noise_std=0.0, pattern="point")
+    k = int(round((2.2 + 1.0) * base.rate_hz))  # mid-hold of the first pin press
+    v0, v1 = base.voltage[k].reshape(8, 16), xt.voltage[k].reshape(8, 16)
+    pin = (base.force[k] > 0).reshape(8, 16)
+    r, c = next((r, c) for r, c in zip(*np.nonzero(pin), strict=True) if 0 < r < 7 and 0 < c < 15)
+    assert v0[r, c] > 0.5 and abs(v1[r, c] - v0[r, c]) <= 0.0005
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        inside = 0 < r + dr < 7 and 0 < c + dc < 15
+        expected = 0.08 * v0[r, c] / 4 if inside else None
+        assert v0[r + dr, c + dc] == 0.0
+        if expected is not None:
+            assert abs(v1[r + dr, c + dc] - expected) <= 0.0005 + 1e-12
+    full = int(round(1.0 * base.rate_hz))  # mid-hold of the first (full) press
+    inside = base.voltage[full].reshape(8, 16)[1:7, 1:15]
+    lifted = xt.voltage[full].reshape(8, 16)[1:7, 1:15]
+    np.testing.assert_allclose(lifted, 1.08 * inside, atol=0.0005 + 1e-12)
+
+
+def test_the_workflow_counts_a_pressed_taxels_neighbours_that_read():
+    """The samples a taxel model is judged on: the loaded ones, and the unloaded neighbours of
+    a loaded taxel that read a voltage; not an unloaded taxel reading 0 V, nor one away from
+    the load."""
+    from calibration.gap.taxel_refit import counted_samples
+
+    use = np.ones(128, bool)
+    base = record_outside_press(PARAMS, "voltage_crosstalk", 0.0, noise_std=0.0, pattern="point")
+    xt = record_outside_press(PARAMS, "voltage_crosstalk", 0.08, noise_std=0.0, pattern="point")
+    loaded = base.force > 0
+    np.testing.assert_array_equal(counted_samples(base, use, (8, 16)), loaded)
+    counted = counted_samples(xt, use, (8, 16))
+    extra = counted & ~loaded
+    k = int(round((2.2 + 1.0) * base.rate_hz))
+    pin = np.flatnonzero(loaded[k])
+    nb = set()
+    for p in pin:
+        r, c = divmod(int(p), 16)
+        nb |= {(r + dr) * 16 + c + dc for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))
+               if 0 <= r + dr < 8 and 0 <= c + dc < 16}  # fmt: skip
+    assert set(np.flatnonzero(extra[k])) == nb  # each neighbour reads, no other taxel counts
+    assert np.all(xt.voltage[extra] > 0)

@@ -15,9 +15,11 @@ the confusable ones (delay with servo lag, Coulomb with backlash, hysteresis wit
 spread with crosstalk); no-effect controls with white and with coloured (AR(1), rho = 0.9)
 noise; an effect outside the library (a command gain of 0.8; a taxel voltage drift of
 5 mV/s), two joint effects outside it simulated by another route (`OUTSIDE`: an
-asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`) and two taxel
+asymmetric servo gain, a position-dependent torque; `calibration.gap.outside`) and three taxel
 effects outside it computed by another route (`OUTSIDE_TAXELS`: a rate term, a hysteresis
-with rounded corners; `calibration.gap.outside_taxels`). Stiction shows only where joints
+with rounded corners, a crosstalk of the voltages seen through a point indenter;
+`calibration.gap.outside_taxels`); the library's crosstalk through the point indenter too
+(`POINT_SCENARIOS`: every other press through a pin array). Stiction shows only where joints
 move slowly, so its scenarios (the library's `stiction`, strong and weak; static friction of
 0.15 N m over a kinetic 0.05 as a LuGre model, `outside_lugre_stiction`; and on the same
 recordings a control and Coulomb friction alone) use `JOINT_PROTOCOL_SLOW`, whose slow
@@ -91,11 +93,20 @@ stronger for positive errors (the issue's blind spot: once named `encoder_bias` 
 fit), a position-dependent torque of 0.3 N m amplitude (~9 mrad at Kp 34); and a LuGre friction
 of 0.15 N m static over 0.05 kinetic, which the library should name as Coulomb friction with
 stiction (`outside.library_truth`)."""
-OUTSIDE_TAXELS = {"rate_term": 0.01, "smooth_hysteresis": 0.04}
+OUTSIDE_TAXELS = {"rate_term": 0.01, "smooth_hysteresis": 0.04, "voltage_crosstalk": 0.08}
 """Taxel effects outside the library, computed by another route (`calibration.gap.outside_taxels`):
 a rate term of 10 mV per N/s (up to 15 mV on the presses' ramps, 7.5x the noise), and a
 hysteresis with rounded corners of the library's strong half-height (0.04 N), which the
-library's play operator mimics in part."""
+library's play operator mimics in part; and a crosstalk of 8% of the neighbours' mean
+voltage seen through a point indenter (`POINT_SCENARIOS`), where the library's crosstalk (of
+forces, before the curve) mimics the full presses only."""
+TAXEL_PROTOCOLS = {"default": "gap", "point": "point"}
+"""Taxel protocols: the press pattern of their recordings (`calibration.record_sim.
+press_profile`)."""
+POINT_SCENARIOS = ("taxel_outside_voltage_crosstalk", "taxel_crosstalk_point")
+"""Scenarios pressed through a point indenter every other press (the `point` protocol): the
+outside crosstalk, and the library's strong crosstalk the same way (named from the pressed
+taxels, which read 1 - chi of their force)."""
 GAIN_PERTURBATION = 0.1
 """The truth's per-group Kp is the given one times U(1 - 0.1, 1 + 0.1); the workflow is told the
 gains are known to that (`run_gap`'s `gain_prior_sd`), as a user who measured them would be:
@@ -188,6 +199,9 @@ def scenarios() -> dict[str, dict]:
     for name, value in OUTSIDE_TAXELS.items():  # computed by another route (`outside_taxels`)
         out[f"taxel_outside_{name}"] = {"effects": {}, "outside": {name: value}, "ar1": 0.0,
                                         "subsystem": "taxels"}  # fmt: skip
+    out["taxel_crosstalk_point"] = case({"taxel_crosstalk": STRONG["taxel_crosstalk"]})
+    for name in POINT_SCENARIOS:
+        out[name]["protocol"] = "point"
     return out
 
 
@@ -213,12 +227,18 @@ def run_case(
     time constant and the presses' holds. `blind`: the seed's noise and gain perturbation are
     drawn (`blind_measurement`; `ar1` kept where `control`) and the workflow is told
     `USER_GAIN_PRIOR_SD` instead of `gain_prior_sd`; `_measurement` holds the draws.
-    `protocol` (joints): `default` (`JOINT_PROTOCOL`) or `slow` (`JOINT_PROTOCOL_SLOW`)."""
+    `protocol`: joints `default` (`JOINT_PROTOCOL`) or `slow` (`JOINT_PROTOCOL_SLOW`); taxels
+    `default` (the `gap` presses) or `point` (`TAXEL_PROTOCOLS`)."""
     drawn = blind_measurement(seed, ar1 if control else None) if blind else None
     noise = drawn["noise"] if drawn else None
     ar1 = drawn["ar1"] if drawn else ar1
     if subsystem == "taxels":
-        report = run_taxel_case(effects, ar1, seed, creep_time, hold_s, outside, noise)
+        pattern = TAXEL_PROTOCOLS.get(protocol)
+        if pattern is None:
+            raise CalibrationError(
+                f"unknown taxel protocol {protocol!r}: expected one of {list(TAXEL_PROTOCOLS)}"
+            )
+        report = run_taxel_case(effects, ar1, seed, creep_time, hold_s, outside, noise, pattern)
         if drawn:
             report["_measurement"] = {k: drawn[k] for k in ("noise", "ar1")}
         return report
@@ -289,13 +309,16 @@ def run_taxel_case(
     hold_s: float = 1.0,
     outside: dict | None = None,
     noise: float | None = None,
+    pattern: str = "gap",
 ) -> dict:
     """Taxels: the shared curve (a, b, c) perturbed by up to 10% (refitted by the workflow),
     the scenario's effects on one sensor (sensor seed = seed), four press recordings at 50 Hz
     (four presses with `hold_s` holds, every other on a patch, 8.8 s with the protocol's 1 s
     holds; 2 mV noise, 0.5 mV rounding); `creep_time`: creep's time constant (s); `outside`
     ({name: value}): the recordings come from `calibration.gap.outside_taxels` instead;
-    `noise`: the voltage noise's sd (V; None: the protocol's 2 mV)."""
+    `noise`: the voltage noise's sd (V; None: the protocol's 2 mV); `pattern`: the presses'
+    (`calibration.record_sim.press_profile`: `gap`, or `point`, every other press through a
+    pin array)."""
     noise = 0.002 if noise is None else noise
     rng = np.random.default_rng(seed)
     nominal = SimParams()
@@ -310,7 +333,14 @@ def run_taxel_case(
         ((name, value),) = outside.items()
         recs = [
             record_outside_press(
-                truth, name, value, seed * 10 + i, hold_s=hold_s, noise_std=noise, ar1=ar1
+                truth,
+                name,
+                value,
+                seed * 10 + i,
+                hold_s=hold_s,
+                noise_std=noise,
+                ar1=ar1,
+                pattern=pattern,
             )  # fmt: skip
             for i in range(TAXEL_RECORDINGS)
         ]
@@ -321,7 +351,7 @@ def run_taxel_case(
         record_tactile_press(
             truth,
             seed=seed * 10 + i,
-            pattern="gap",
+            pattern=pattern,
             presses=4,
             duration=4 * (hold_s + 1.2),
             rate_hz=50.0,

@@ -133,13 +133,14 @@ def _maps(recs, sims, r_all: np.ndarray, flat: np.ndarray) -> dict[str, float]:
 
 
 def taxel_diagnostics(data: PressData, voltages: list[np.ndarray], params: SimParams) -> dict:
-    """Residual statistics pooled over the recordings' loaded samples (see the module doc; V)."""
+    """Residual statistics pooled over the recordings' counted samples (`PressData.rows`: the
+    loaded ones and their neighbours that read; see the module doc; V)."""
     from writing_rl.sim.tactile import neighbour_matrix
 
     t = params.tactile
     nb = neighbour_matrix(t.rows, t.cols)
     rs, dfs, fs, vs, holds, nbd, tax = [], [], [], [], [], [], []
-    for r, v, m in zip(data.recs, voltages, data.loaded, strict=True):
+    for r, v, m in zip(data.recs, voltages, data.rows, strict=True):
         res = (v - r.voltage)[:, data.use]
         f = r.force[:, data.use]
         df = np.gradient(r.force, axis=0)[:, data.use]
@@ -183,7 +184,7 @@ def taxel_diagnostics(data: PressData, voltages: list[np.ndarray], params: SimPa
         "light_load_residual_V": _mean(r[light]),
         "noise_floor_V": independent_floor(
             [(vv - rr.voltage)[:, data.use] for rr, vv in zip(data.recs, voltages, strict=True)],
-            data.loaded,
+            data.rows,
         ),
     }
 

@@ -14,7 +14,13 @@ effect the library has no hook for:
 - `smooth_hysteresis`: the force read is F - `value` z with a Duhem state z that moves towards
   sign(dF/dt) at a rate set by the force travelled, dz = (|dF| / `SMOOTH_TRAVEL_N`)
   (sign(dF) - z): a hysteresis loop with rounded corners, where the library's play operator
-  has sharp ones, so the library mimics part of it.
+  has sharp ones, so the library mimics part of it;
+- `voltage_crosstalk`: each taxel's voltage gains `value` x the mean voltage of its
+  4-neighbours (coupling between the taxels' lines, after the curve): under a point indenter
+  (`press_profile`'s `point` pattern) the pressed taxel reads as without it and its unloaded
+  neighbours read `value` / 4 of its voltage. The library's crosstalk mixes forces before the
+  curve (the pressed taxel reads less, a neighbour reads only above the curve's c), so it can
+  mimic the full presses' rise and not the neighbours.
 
 The measurement is drawn here too (Gaussian voltage noise, white or AR(1), 0.5 mV rounding,
 0 V where no force is read).
@@ -34,6 +40,7 @@ from writing_rl.sim.params import SimParams
 OUTSIDE_TAXEL_EFFECTS = {
     "rate_term": "a loaded taxel's voltage rises by value x dF/dt (V per N/s)",
     "smooth_hysteresis": "a Duhem hysteresis of half-height value (N) with rounded corners",
+    "voltage_crosstalk": "a taxel's voltage gains value x its 4-neighbours' mean voltage",
 }
 SMOOTH_TRAVEL_N = 0.1
 """N: the force travel over which `smooth_hysteresis`'s state covers 1 - 1/e of its way."""
@@ -44,6 +51,23 @@ def _voltage(force: np.ndarray, a: float, b: float, c: float, v_max: float) -> n
     0 V at or below c, at most v_max."""
     excess = np.maximum(force - c, 0.0)
     return np.minimum(excess / (b * (a + excess)), v_max)
+
+
+def _neighbour_mean(v: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """[T, rows * cols]: each taxel's mean over its 4-neighbours on the grid (row-major),
+    fewer at the edges."""
+    grid = v.reshape(len(v), rows, cols)
+    total = np.zeros_like(grid)
+    count = np.zeros((rows, cols))
+    total[:, 1:] += grid[:, :-1]
+    total[:, :-1] += grid[:, 1:]
+    total[:, :, 1:] += grid[:, :, :-1]
+    total[:, :, :-1] += grid[:, :, 1:]
+    count[1:] += 1
+    count[:-1] += 1
+    count[:, 1:] += 1
+    count[:, :-1] += 1
+    return (total / count).reshape(len(v), rows * cols)
 
 
 def _duhem(force: np.ndarray, half: float) -> np.ndarray:
@@ -71,10 +95,12 @@ def record_outside_press(
     noise_std: float = 0.002,
     ar1: float = 0.0,
     finger: str = "f1",
+    pattern: str = "gap",
 ) -> TactilePress:
     """A press recording of fingertip `finger` with the curve of `params.tactile` and the
     outside `effect` at `value`, under the gap protocol's presses (`press_profile`'s `gap`
-    pattern: `presses` presses with `hold_s` holds, the duration the protocol gives them)."""
+    pattern, or `point`: `presses` presses with `hold_s` holds, the duration the protocol gives
+    them)."""
     if effect not in OUTSIDE_TAXEL_EFFECTS:
         raise CalibrationError(
             f"unknown outside taxel effect {effect!r}: expected one of "
@@ -84,12 +110,14 @@ def record_outside_press(
         raise CalibrationError(f"outside taxel effect {effect}={value}: expected a value >= 0")
     tp = params.tactile
     t = np.arange(int(round(presses * (hold_s + 1.2) * rate_hz)) + 1) / rate_hz
-    force = press_profile("gap", t, max_force, presses, tp.rows, tp.cols, hold_s)
+    force = press_profile(pattern, t, max_force, presses, tp.rows, tp.cols, hold_s)
     read = _duhem(force, value) if effect == "smooth_hysteresis" else force
     clean = _voltage(read, tp.curve_a, tp.curve_b, tp.curve_c, tp.v_max)
     if effect == "rate_term":
         rate = np.vstack([np.zeros((1, force.shape[1])), np.diff(force, axis=0) * rate_hz])
         clean = np.where(clean > 0, np.clip(clean + value * rate, 0.0, tp.v_max), 0.0)
+    if effect == "voltage_crosstalk":
+        clean = np.minimum(clean + value * _neighbour_mean(clean, tp.rows, tp.cols), tp.v_max)
     rng = np.random.default_rng(seed)
     noise = rng.standard_normal(clean.shape)
     for k in range(1, len(noise)) if ar1 > 0 else ():
@@ -102,7 +130,7 @@ def record_outside_press(
         "noise_std": noise_std,
         "quantization": 0.0005,
         "ar1": ar1,
-        "pattern": "gap",
+        "pattern": pattern,
         "dead": [],
         "stuck": [],
     }

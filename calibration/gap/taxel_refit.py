@@ -1,8 +1,9 @@
 """The taxels' refit: the fingertip's shared curve (a, b, c) with the taxel effects of the
 library, against tactile-press recordings (`calibration.taxel_model`).
 
-`PressData` holds the recordings' loaded samples on the usable taxels (dead and stuck ones,
-flagged as in `calibration.tactile_fit`, are left out; `usable_taxels`); `TaxelFit` simulates
+`PressData` holds the recordings' counted samples (`counted_samples`: the loaded ones and their
+neighbours that read) on the usable taxels (dead and stuck ones, flagged as in
+`calibration.tactile_fit`, are left out; `usable_taxels`); `TaxelFit` simulates
 them for a parameter vector [log a, log b, c, effects..., (log gains [K])] and fits it
 (Levenberg-Marquardt on finite differences; `taxel_gain_spread` fits one gain per taxel, its
 Jacobian block taken from one simultaneous perturbation since each taxel's reading depends on
@@ -20,6 +21,7 @@ import numpy as np
 from calibration.recordings import TactilePress
 from calibration.taxel_model import CREEP_TIME, TaxelModel, press_voltage
 from writing_rl.sim.params import SimParams
+from writing_rl.sim.tactile import neighbour_matrix
 
 GAIN_BOUNDS = (0.5, 2.0)
 CURVE_PRIOR_SD = 0.2
@@ -34,17 +36,18 @@ CURVE_RANGE_SD = 3.0
 
 
 class PressData:
-    """The recordings' platform forces and voltages on the usable taxels, and the rows that
-    count (loaded samples)."""
+    """The recordings' platform forces and voltages on the usable taxels, and the samples that
+    count (`rows`: [T, K] bool per recording, `counted_samples`) on a `grid` of rows x cols
+    taxels."""
 
-    def __init__(self, recs: list[TactilePress], use: np.ndarray):
+    def __init__(self, recs: list[TactilePress], use: np.ndarray, grid: tuple[int, int]):
         self.recs = recs
         self.use = use
-        self.loaded = [r.force[:, use] > 0 for r in recs]
+        self.rows = [counted_samples(r, use, grid) for r in recs]
         # the rows' flat indices into each recording's [T, taxels] array, and their voltages
         columns = np.flatnonzero(use)
         self._flat = []
-        for r, m in zip(recs, self.loaded, strict=True):
+        for r, m in zip(recs, self.rows, strict=True):
             t, k = np.nonzero(m)
             self._flat.append(t * r.voltage.shape[1] + columns[k])
         self._measured = np.concatenate(
@@ -52,14 +55,27 @@ class PressData:
         )
 
     def residual(self, voltages: list[np.ndarray]) -> np.ndarray:
-        """Simulated minus measured voltage (V) on the loaded samples of the usable taxels, the
-        rows in `taxel_of_rows`' order (time-major per recording)."""
+        """Simulated minus measured voltage (V) on the counted samples of the usable taxels,
+        the rows in `taxel_of_rows`' order (time-major per recording)."""
         simulated = [np.ravel(v)[i] for v, i in zip(voltages, self._flat, strict=True)]
         return np.concatenate(simulated) - self._measured
 
     def taxel_of_rows(self) -> np.ndarray:
         """The usable-taxel index (0..K-1) of every residual row."""
-        return np.concatenate([np.nonzero(m)[1] for m in self.loaded])
+        return np.concatenate([np.nonzero(m)[1] for m in self.rows])
+
+
+def counted_samples(rec: TactilePress, use: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """[T, K] bool on the usable taxels `use`: the samples a taxel model is judged on. The
+    loaded ones (platform force > 0), and the unloaded ones beside a loaded 4-neighbour that
+    read a voltage (> 0 V): a pressed taxel's unloaded neighbours are where crosstalk shows
+    (through a point indenter only there: a neighbour read at 0.08 of its neighbours' mean
+    voltage was never fitted while these samples were left out), and a model that reads them
+    at 0 V is wrong there. An unloaded taxel reading 0 V tells nothing (the curve reads 0 V
+    below its c whatever the effects) and is left out, as is one away from any load."""
+    loaded = rec.force > 0
+    beside = (loaded.astype(float) @ neighbour_matrix(*grid).T) > 0
+    return (loaded | (beside & (rec.voltage > 0)))[:, use]
 
 
 def usable_taxels(recs: list[TactilePress]) -> tuple[np.ndarray, list[str]]:

@@ -4,8 +4,9 @@
 
 1. The nominal model is the simulator's: one shared curve (a, b, c) for the fingertip, refitted
    to the fit recordings (dead and stuck taxels, flagged as in `calibration.tactile_fit`, are
-   left out). Residuals are model minus measured voltage on every loaded sample (platform force
-   > 0) of every taxel.
+   left out). Residuals are model minus measured voltage on every counted sample of every
+   taxel (`taxel_refit.counted_samples`: platform force > 0, and the unloaded neighbours of a
+   loaded taxel that read a voltage, where crosstalk shows).
 2. Diagnostics, before and after (`calibration.gap.diagnostics`): bias, lag-1
    autocorrelation, the residual while loading minus while unloading (hysteresis, creep), its
    trend during holds (creep), the spread of the per-taxel residual-vs-force slopes (gain
@@ -68,8 +69,9 @@ class TaxelTrials:
     def __init__(self, recs: list[TactilePress], params: SimParams, library: dict[str, Effect]):
         self.fit, self.held, self.test = split_trials(recs, "tactile")
         self.use, self.flags = usable_taxels(recs)
-        self.fit_data = PressData(self.fit, self.use)
-        self.held_data = PressData(self.held, self.use)
+        grid = (params.tactile.rows, params.tactile.cols)
+        self.fit_data = PressData(self.fit, self.use, grid)
+        self.held_data = PressData(self.held, self.use, grid)
         # every recording once: the fit trials, the validation trial, the test trial if distinct
         self.all = every_trial(self.fit, self.held, self.test)
         self.extra = self.all[len(self.fit) :]
@@ -78,6 +80,10 @@ class TaxelTrials:
         self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`profile_creep_time`)
         self.prior: CurvePrior | None = None
         """The given curve's prior in every fit (set once the noise is known)."""
+
+    def data(self, recs: list[TactilePress]) -> PressData:
+        """`recs`' counted samples on the usable taxels."""
+        return PressData(recs, self.use, (self.params.tactile.rows, self.params.tactile.cols))
 
     def fitter(self, free: list[str]) -> TaxelFit:
         """A fit of the curve with the effects `free` on the fit recordings (per-taxel gains
@@ -99,7 +105,7 @@ class TaxelTrials:
         return effective_n(self.n, residuals)
 
     def held_rmse(self, f: TaxelFit, x: np.ndarray) -> float:
-        """The model's RMSE (V) on the validation trial's loaded samples."""
+        """The model's RMSE (V) on the validation trial's counted samples."""
         r = self.held_data.residual(f.simulate(x, self.held))
         return float(np.sqrt(np.mean(r**2)))
 
@@ -141,7 +147,7 @@ def run_tactile_gap(
     tp = params.tactile
     x_given = np.array([math.log(tp.curve_a), math.log(tp.curve_b), tp.curve_c])
     before_all = trials.simulate_all(trials.fitter([]), x_given)
-    diag_before = taxel_diagnostics(PressData(trials.all, trials.use), before_all, params)
+    diag_before = taxel_diagnostics(trials.data(trials.all), before_all, params)
     # every fit keeps the curve near the given one (`CURVE_PRIOR_SD`), weighed by the noise
     # (the holds' floor under the given curve, `_noise_floor`): a wider dead zone cannot hide
     # in c
@@ -357,12 +363,12 @@ def _taxel_report(
     common-mode test on every recording and the gap on the untouched test trial."""
     use, test = trials.use, trials.test
     after_all = trials.simulate_all(sel.fit, sel.x)
-    all_data = PressData(trials.all, use)
+    all_data = trials.data(trials.all)
     diag_after = taxel_diagnostics(all_data, after_all, trials.params)
     before_test, after_test, measured = before_all[-1], after_all[-1], test[0].voltage
     common = common_mode_ratio(
         [(v - r.voltage)[:, use] for r, v in zip(trials.all, after_all, strict=True)],
-        all_data.loaded,
+        all_data.rows,
     )
     floor = _noise_floor(trials, after_all, diag_after["noise_floor_V"])
     model = sel.fit.model(sel.x)
@@ -427,9 +433,9 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
     `TAXEL_ABOVE_SHARE`."""
     use = trials.use
     res = [(v - r.voltage)[:, use] for r, v in zip(trials.all, sims, strict=True)]
-    loaded = [r.force[:, use] > 0 for r in trials.all]
+    counted = trials.data(trials.all).rows
     rmse = float(
-        np.sqrt(np.mean(np.concatenate([x[m] for x, m in zip(res, loaded, strict=True)]) ** 2))
+        np.sqrt(np.mean(np.concatenate([x[m] for x, m in zip(res, counted, strict=True)]) ** 2))
     )
     hold = taxel_hold_noise_floor(res, [r.force[:, use] for r in trials.all], trials.all[0].rate_hz)
     if hold is None:
@@ -442,9 +448,9 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
             "exceeded": False,
         }
     floor_v = hold["noise_floor_V"]
-    per = [np.concatenate([x[m[:, k], k] for x, m in zip(res, loaded, strict=True)])
+    per = [np.concatenate([x[m[:, k], k] for x, m in zip(res, counted, strict=True)])
            for k in range(int(use.sum()))]  # fmt: skip
-    per = np.array([np.sqrt(np.mean(p**2)) for p in per if len(p)])  # taxels ever loaded
+    per = np.array([np.sqrt(np.mean(p**2)) for p in per if len(p)])  # taxels ever counted
     above = float(np.mean(per > TAXEL_ABOVE_FACTOR * floor_v)) if len(per) else 0.0
     ratio = rmse / max(floor_v, 1e-300)
     return {
@@ -460,11 +466,10 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
 
 
 def _test_gap(trials: TaxelTrials, before: np.ndarray, after: np.ndarray, floor: float) -> dict:
-    """The test trial's RMSE (V, loaded samples of the usable taxels) before and after, their
+    """The test trial's RMSE (V, counted samples of the usable taxels) before and after, their
     ratio and the noise floor (`_noise_floor`'s), as one channel `<finger>:taxels`."""
     use, test = trials.use, trials.test[0]
-    test_loaded = PressData(trials.test, use).loaded
-    m = test_loaded[0]
+    m = trials.data(trials.test).rows[0]
     res_b = (before - test.voltage)[:, use][m]
     res_a = (after - test.voltage)[:, use][m]
     rmse_b, rmse_a = float(np.sqrt(np.mean(res_b**2))), float(np.sqrt(np.mean(res_a**2)))

@@ -867,8 +867,10 @@ def _parser_record_sim(sub) -> None:
     rec.add_argument(
         "--pattern",
         default="even",
-        choices=["even", "gap"],
-        help="tactile: even presses, or the gap workflow's presses with holds and patches",
+        choices=["even", "gap", "point"],
+        help="tactile: even presses, the gap workflow's presses with holds and patches, or "
+        "those with a point indenter's pins instead of the patches (crosstalk alone lights "
+        "a pin's neighbours)",
     )
     rec.add_argument(
         "--sensor-seed", type=int, default=0, help="tactile: the sensor's per-taxel draws"
