@@ -206,9 +206,9 @@ def press_profile(
     0.4 s ramp, a `hold_s` hold (1 s), a 0.4 s release and a 0.4 s rest; every other press
     loads a 2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones). `point`:
     the `gap` presses, every other through a pin array instead of the patch (a point indenter
-    under one taxel in every 3 x 3 cell, the cell's other eight unloaded; the pins shift by
-    one row and one column from one pin press to the next): what a neighbour reads there is
-    crosstalk alone."""
+    under one taxel in every 3 x 3 cell, the cell's other eight unloaded; from one pin press
+    to the next the pins step through the cell's nine places, a column at a time): what a
+    neighbour reads there is crosstalk alone."""
     duration = max(float(t[-1]), 1e-9)
     k = rows * cols
     if pattern == "even":
@@ -222,8 +222,8 @@ def press_profile(
     def partial(i: int) -> np.ndarray:  # the taxels the i-th press (odd i) loads
         if pattern == "gap":
             return patch
-        shift = i // 2
-        return (((r - shift) % 3 == 0) & ((c - shift) % 3 == 0)).astype(float)
+        dr, dc = divmod((i // 2) % 9, 3)
+        return (((r - dr) % 3 == 0) & ((c - dc) % 3 == 0)).astype(float)
 
     released = hold_s + 0.8  # s into a press: ramp 0.4, hold, release 0.4
     period = released + 0.4  # and a 0.4 s rest

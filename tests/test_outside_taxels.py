@@ -135,11 +135,20 @@ def test_voltage_crosstalk_lights_a_pressed_taxels_neighbours():
     np.testing.assert_allclose(lifted, 1.08 * inside, atol=0.0005 + 1e-12)
 
 
-def test_the_workflow_counts_a_pressed_taxels_neighbours_that_read():
-    """The samples a taxel model is judged on: the loaded ones, and the unloaded neighbours of
-    a loaded taxel that read a voltage; not an unloaded taxel reading 0 V, nor one away from
-    the load."""
-    from calibration.gap.taxel_refit import counted_samples
+def test_the_neighbour_mean_is_the_simulators_over_the_grid_edges_included():
+    from calibration.gap.outside_taxels import _neighbour_mean
+    from writing_rl.sim.tactile import neighbour_matrix
+
+    v = np.random.default_rng(0).random((5, 128))
+    np.testing.assert_allclose(_neighbour_mean(v, 8, 16), v @ neighbour_matrix(8, 16).T)
+
+
+def test_the_workflow_counts_a_pressed_taxels_lit_neighbours_whole():
+    """The samples a taxel model is judged on: the loaded ones, and the stretches beside a
+    press in which the unloaded taxel reads (counted whole, their 0 V frames too); not a
+    stretch that stays dark or reads once by chance, nor a taxel away from the load; on the
+    usable taxels only."""
+    from calibration.gap.taxel_refit import PressData, counted_samples
 
     use = np.ones(128, bool)
     base = record_outside_press(PARAMS, "voltage_crosstalk", 0.0, noise_std=0.0, pattern="point")
@@ -149,11 +158,25 @@ def test_the_workflow_counts_a_pressed_taxels_neighbours_that_read():
     counted = counted_samples(xt, use, (8, 16))
     extra = counted & ~loaded
     k = int(round((2.2 + 1.0) * base.rate_hz))
-    pin = np.flatnonzero(loaded[k])
     nb = set()
-    for p in pin:
+    for p in np.flatnonzero(loaded[k]):
         r, c = divmod(int(p), 16)
         nb |= {(r + dr) * 16 + c + dc for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))
                if 0 <= r + dr < 8 and 0 <= c + dc < 16}  # fmt: skip
-    assert set(np.flatnonzero(extra[k])) == nb  # each neighbour reads, no other taxel counts
-    assert np.all(xt.voltage[extra] > 0)
+    assert set(np.flatnonzero(extra[k])) == nb  # each neighbour counts, no other taxel
+    first = (base.t >= 2.2) & (base.t < 4.4)  # the first pin press
+    pressed = np.flatnonzero(first & loaded.any(axis=1))
+    j = min(nb)
+    np.testing.assert_array_equal(extra[pressed, j], True)  # the whole press, 0 V frames too
+    assert (xt.voltage[pressed, j] == 0).any()
+    # a stray reading beside a press does not bring the press in
+    stray = record_outside_press(PARAMS, "voltage_crosstalk", 0.0, noise_std=0.0, pattern="point")
+    stray.voltage[pressed[len(pressed) // 2], j] = 0.01
+    np.testing.assert_array_equal(counted_samples(stray, use, (8, 16)), loaded)
+    # on the usable taxels: the columns follow `use`, and the data's rows with them
+    use = np.arange(128) != j
+    sub = counted_samples(xt, use, (8, 16))
+    np.testing.assert_array_equal(sub, counted[:, use])
+    data = PressData([xt], use, (8, 16))
+    assert len(data.residual([xt.voltage])) == sub.sum() and not data.residual([xt.voltage]).any()
+    assert data.row_loaded.sum() == loaded[:, use].sum()

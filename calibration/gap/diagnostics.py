@@ -134,13 +134,16 @@ def _maps(recs, sims, r_all: np.ndarray, flat: np.ndarray) -> dict[str, float]:
 
 def taxel_diagnostics(data: PressData, voltages: list[np.ndarray], params: SimParams) -> dict:
     """Residual statistics pooled over the recordings' counted samples (`PressData.rows`: the
-    loaded ones and their neighbours that read; see the module doc; V)."""
+    loaded ones and their lit neighbours; see the module doc; V): the RMSE, bias and the
+    neighbour correlation on all of them, what is binned by force or load (hysteresis, creep,
+    the slopes, saturation, light load) on the loaded ones, and the independent floor on the
+    loaded ones (a noise estimate: a lit neighbour's misfit is not noise)."""
     from writing_rl.sim.tactile import neighbour_matrix
 
     t = params.tactile
     nb = neighbour_matrix(t.rows, t.cols)
-    rs, dfs, fs, vs, holds, nbd, tax = [], [], [], [], [], [], []
-    for r, v, m in zip(data.recs, voltages, data.rows, strict=True):
+    rs, dfs, fs, vs, holds, nbd, tax, los = [], [], [], [], [], [], [], []
+    for r, v, m, lo in zip(data.recs, voltages, data.rows, data.loaded, strict=True):
         res = (v - r.voltage)[:, data.use]
         f = r.force[:, data.use]
         df = np.gradient(r.force, axis=0)[:, data.use]
@@ -156,9 +159,13 @@ def taxel_diagnostics(data: PressData, voltages: list[np.ndarray], params: SimPa
         holds.append(since[:, data.use][m])
         nbd.append(((r.force @ nb.T) - r.force)[:, data.use][m])
         tax.append(np.nonzero(m)[1])
+        los.append(lo[m])
+    flat = np.concatenate(rs)
+    nbdiff_all = np.concatenate(nbd)
+    rs, dfs, fs, vs, holds, tax = ([x[lo] for x, lo in zip(a, los, strict=True)]
+                                   for a in (rs, dfs, fs, vs, holds, tax))  # fmt: skip
     r, df, f, v = (np.concatenate(a) for a in (rs, dfs, fs, vs))
-    hold, nbdiff, tax = np.concatenate(holds), np.concatenate(nbd), np.concatenate(tax)
-    flat = np.concatenate([x for x in rs])
+    hold, tax = np.concatenate(holds), np.concatenate(tax)
     rho1 = lag1([(vv - rr.voltage)[:, data.use] for rr, vv in zip(data.recs, voltages,
                                                                     strict=True)])  # fmt: skip
     loading, unloading = df > 1e-9, df < -1e-9
@@ -179,12 +186,12 @@ def taxel_diagnostics(data: PressData, voltages: list[np.ndarray], params: SimPa
         if in_hold.sum() > 3
         else 0.0,
         "taxel_slope_spread_V_per_N": float(np.std(slopes)) if slopes else 0.0,
-        "neighbour_correlation": _corr(r, nbdiff),
+        "neighbour_correlation": _corr(flat, nbdiff_all),
         "high_voltage_residual_V": _mean(r[hi_v]),
         "light_load_residual_V": _mean(r[light]),
         "noise_floor_V": independent_floor(
             [(vv - rr.voltage)[:, data.use] for rr, vv in zip(data.recs, voltages, strict=True)],
-            data.rows,
+            data.loaded,
         ),
     }
 

@@ -18,9 +18,10 @@ effect the library has no hook for:
 - `voltage_crosstalk`: each taxel's voltage gains `value` x the mean voltage of its
   4-neighbours (coupling between the taxels' lines, after the curve): under a point indenter
   (`press_profile`'s `point` pattern) the pressed taxel reads as without it and its unloaded
-  neighbours read `value` / 4 of its voltage. The library's crosstalk mixes forces before the
-  curve (the pressed taxel reads less, a neighbour reads only above the curve's c), so it can
-  mimic the full presses' rise and not the neighbours.
+  neighbours read `value` / 4 of its voltage (inside the grid; / 3, / 2 at its edges). The
+  library's crosstalk mixes forces before the curve (the pressed taxel reads less, a
+  neighbour reads only above the curve's c), so it can mimic the full presses' rise and not
+  the neighbours.
 
 The measurement is drawn here too (Gaussian voltage noise, white or AR(1), 0.5 mV rounding,
 0 V where no force is read).

@@ -36,14 +36,16 @@ CURVE_RANGE_SD = 3.0
 
 
 class PressData:
-    """The recordings' platform forces and voltages on the usable taxels, and the samples that
+    """The recordings' platform forces and voltages on the usable taxels, the samples that
     count (`rows`: [T, K] bool per recording, `counted_samples`) on a `grid` of rows x cols
-    taxels."""
+    taxels, and the loaded ones among them (`loaded`: [T, K] per recording, platform force
+    > 0; what noise floors, common-mode and force-binned diagnostics read)."""
 
     def __init__(self, recs: list[TactilePress], use: np.ndarray, grid: tuple[int, int]):
         self.recs = recs
         self.use = use
         self.rows = [counted_samples(r, use, grid) for r in recs]
+        self.loaded = [r.force[:, use] > 0 for r in recs]
         # the rows' flat indices into each recording's [T, taxels] array, and their voltages
         columns = np.flatnonzero(use)
         self._flat = []
@@ -53,6 +55,9 @@ class PressData:
         self._measured = np.concatenate(
             [r.voltage.ravel()[i] for r, i in zip(recs, self._flat, strict=True)]
         )
+        self.row_loaded = np.concatenate(
+            [lo[m] for lo, m in zip(self.loaded, self.rows, strict=True)]
+        )  # [rows]: the residual row's own taxel is loaded
 
     def residual(self, voltages: list[np.ndarray]) -> np.ndarray:
         """Simulated minus measured voltage (V) on the counted samples of the usable taxels,
@@ -65,17 +70,33 @@ class PressData:
         return np.concatenate([np.nonzero(m)[1] for m in self.rows])
 
 
+LIT_SHARE = 0.5
+"""An unloaded taxel's stretch beside a loaded neighbour counts where it reads a voltage in at
+least this share of its samples."""
+
+
 def counted_samples(rec: TactilePress, use: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """[T, K] bool on the usable taxels `use`: the samples a taxel model is judged on. The
-    loaded ones (platform force > 0), and the unloaded ones beside a loaded 4-neighbour that
-    read a voltage (> 0 V): a pressed taxel's unloaded neighbours are where crosstalk shows
-    (through a point indenter only there: a neighbour read at 0.08 of its neighbours' mean
-    voltage was never fitted while these samples were left out), and a model that reads them
-    at 0 V is wrong there. An unloaded taxel reading 0 V tells nothing (the curve reads 0 V
-    below its c whatever the effects) and is left out, as is one away from any load."""
+    loaded ones (platform force > 0), and the lit stretches beside a load: a stretch is a
+    run of frames in which a taxel is unloaded and a 4-neighbour loaded (a press of that
+    neighbour); it counts whole, its 0 V frames included, where the taxel reads a voltage
+    (> 0 V) in at least `LIT_SHARE` of them. A pressed taxel's unloaded neighbours are where
+    crosstalk shows (through a point indenter only there: a neighbour read at 0.08 of its
+    neighbours' mean voltage was never fitted while they were left out). A stretch is chosen
+    by what the taxel read over the whole press, not sample by sample, so that a model reading
+    a voltage where the taxel read 0 V within it is penalised and a stray reading does not
+    bring in a stretch; a stretch that stays dark is left out (the curve reads 0 V below its c,
+    so it tells little, and its exact zeros would count as data)."""
     loaded = rec.force > 0
-    beside = (loaded.astype(float) @ neighbour_matrix(*grid).T) > 0
-    return (loaded | (beside & (rec.voltage > 0)))[:, use]
+    beside = ((loaded.astype(float) @ neighbour_matrix(*grid).T) > 0) & ~loaded
+    reads = rec.voltage > 0
+    lit = np.zeros_like(loaded)
+    for k in np.flatnonzero(beside.any(axis=0)):
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], beside[:, k].astype(int), [0]])))
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            if reads[start:stop, k].mean() >= LIT_SHARE:
+                lit[start:stop, k] = True
+    return (loaded | lit)[:, use]
 
 
 def usable_taxels(recs: list[TactilePress]) -> tuple[np.ndarray, list[str]]:
@@ -265,6 +286,8 @@ class TaxelFit:
             xp = x.copy()
             xp[g:] += h
             jd = (self.residual(xp)[:nd] - rd) / h  # row i: d r_i / d log g_(taxel of row i)
+            # an unloaded row reads only its neighbours' forces: its own gain has no part in it
+            jd = np.where(self.data.row_loaded, jd, 0.0)
             tax = self.rows_taxel
             jtj[g:, g:] = np.diag(np.bincount(tax, jd * jd, self.k))
             jtr[g:] = np.bincount(tax, jd * rd, self.k)

@@ -368,7 +368,7 @@ def _taxel_report(
     before_test, after_test, measured = before_all[-1], after_all[-1], test[0].voltage
     common = common_mode_ratio(
         [(v - r.voltage)[:, use] for r, v in zip(trials.all, after_all, strict=True)],
-        all_data.rows,
+        all_data.loaded,
     )
     floor = _noise_floor(trials, after_all, diag_after["noise_floor_V"])
     model = sel.fit.model(sel.x)
@@ -433,7 +433,8 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
     `TAXEL_ABOVE_SHARE`."""
     use = trials.use
     res = [(v - r.voltage)[:, use] for r, v in zip(trials.all, sims, strict=True)]
-    counted = trials.data(trials.all).rows
+    data = trials.data(trials.all)
+    counted, loaded = data.rows, data.loaded
     rmse = float(
         np.sqrt(np.mean(np.concatenate([x[m] for x, m in zip(res, counted, strict=True)]) ** 2))
     )
@@ -448,9 +449,11 @@ def _noise_floor(trials: TaxelTrials, sims: list[np.ndarray], independent_v: flo
             "exceeded": False,
         }
     floor_v = hold["noise_floor_V"]
-    per = [np.concatenate([x[m[:, k], k] for x, m in zip(res, counted, strict=True)])
+    # each taxel's own residual on its loaded samples (a lit neighbour's misfit is crosstalk's,
+    # not the taxel's curve)
+    per = [np.concatenate([x[m[:, k], k] for x, m in zip(res, loaded, strict=True)])
            for k in range(int(use.sum()))]  # fmt: skip
-    per = np.array([np.sqrt(np.mean(p**2)) for p in per if len(p)])  # taxels ever counted
+    per = np.array([np.sqrt(np.mean(p**2)) for p in per if len(p)])  # taxels ever loaded
     above = float(np.mean(per > TAXEL_ABOVE_FACTOR * floor_v)) if len(per) else 0.0
     ratio = rmse / max(floor_v, 1e-300)
     return {
