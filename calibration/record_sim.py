@@ -207,8 +207,9 @@ def press_profile(
     loads a 2 x 2-block checkerboard patch only (loaded taxels next to unloaded ones). `point`:
     the `gap` presses, every other through a pin array instead of the patch (a point indenter
     under one taxel in every 3 x 3 cell, the cell's other eight unloaded; from one pin press
-    to the next the pins step through the cell's nine places, a column at a time): what a
-    neighbour reads there is crosstalk alone."""
+    to the next the pins move to the cell's next place, a column at a time, the nine places
+    in nine pin presses: the protocol's four presses pin two places, 33 of the 128 taxels):
+    what a neighbour reads there is crosstalk alone."""
     duration = max(float(t[-1]), 1e-9)
     k = rows * cols
     if pattern == "even":

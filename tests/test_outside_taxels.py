@@ -110,6 +110,13 @@ def test_a_point_press_loads_one_taxel_in_every_three_by_three_cell():
             assert cell.sum() == 1  # the pin alone in its 3 x 3 neighbourhood
         pins.append(set(zip(rows, cols, strict=True)))
     assert not pins[0] & pins[1]  # shifted
+    places = []  # over nine pin presses the pins take each of the cell's nine places
+    t9 = np.arange(0, 18 * 2.2, 0.02)
+    force9 = press_profile("point", t9, 0.6, 18)
+    for i in range(1, 18, 2):
+        frame = force9[int(round((i * 2.2 + 1.0) / 0.02))].reshape(8, 16)
+        places.append(tuple(np.argwhere(frame[:3, :3] > 0)[0]))
+    assert sorted(places) == [(r, c) for r in range(3) for c in range(3)]
 
 
 def test_voltage_crosstalk_lights_a_pressed_taxels_neighbours():
@@ -179,4 +186,6 @@ def test_the_workflow_counts_a_pressed_taxels_lit_neighbours_whole():
     np.testing.assert_array_equal(sub, counted[:, use])
     data = PressData([xt], use, (8, 16))
     assert len(data.residual([xt.voltage])) == sub.sum() and not data.residual([xt.voltage]).any()
-    assert data.row_loaded.sum() == loaded[:, use].sum()
+    assert len(data.row_loaded) == len(data.residual([xt.voltage]))
+    np.testing.assert_array_equal(data.row_loaded, loaded[:, use][sub])  # rows in the same order
+    np.testing.assert_array_equal(data.taxel_of_rows(), np.nonzero(sub)[1])

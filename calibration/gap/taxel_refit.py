@@ -1,8 +1,8 @@
 """The taxels' refit: the fingertip's shared curve (a, b, c) with the taxel effects of the
 library, against tactile-press recordings (`calibration.taxel_model`).
 
-`PressData` holds the recordings' counted samples (`counted_samples`: the loaded ones and their
-neighbours that read) on the usable taxels (dead and stuck ones, flagged as in
+`PressData` holds the recordings' counted samples (`counted_samples`: the loaded ones and the
+lit stretches beside them) on the usable taxels (dead and stuck ones, flagged as in
 `calibration.tactile_fit`, are left out; `usable_taxels`); `TaxelFit` simulates
 them for a parameter vector [log a, log b, c, effects..., (log gains [K])] and fits it
 (Levenberg-Marquardt on finite differences; `taxel_gain_spread` fits one gain per taxel, its
@@ -86,7 +86,10 @@ def counted_samples(rec: TactilePress, use: np.ndarray, grid: tuple[int, int]) -
     by what the taxel read over the whole press, not sample by sample, so that a model reading
     a voltage where the taxel read 0 V within it is penalised and a stray reading does not
     bring in a stretch; a stretch that stays dark is left out (the curve reads 0 V below its c,
-    so it tells little, and its exact zeros would count as data)."""
+    so it tells little, and its exact zeros would count as data). The premise is the taxel
+    model's own (and the hold floor's): an unloaded taxel reads 0 V. A sensor whose unloaded
+    taxels read a noisy baseline would need the stretch's mean tested against that baseline
+    instead (about half of a clipped noise's samples read > 0 V)."""
     loaded = rec.force > 0
     beside = ((loaded.astype(float) @ neighbour_matrix(*grid).T) > 0) & ~loaded
     reads = rec.voltage > 0

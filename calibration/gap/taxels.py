@@ -5,8 +5,8 @@
 1. The nominal model is the simulator's: one shared curve (a, b, c) for the fingertip, refitted
    to the fit recordings (dead and stuck taxels, flagged as in `calibration.tactile_fit`, are
    left out). Residuals are model minus measured voltage on every counted sample of every
-   taxel (`taxel_refit.counted_samples`: platform force > 0, and the unloaded neighbours of a
-   loaded taxel that read a voltage, where crosstalk shows).
+   taxel (`taxel_refit.counted_samples`: platform force > 0, and the lit stretches of a
+   loaded taxel's unloaded neighbours, where crosstalk shows).
 2. Diagnostics, before and after (`calibration.gap.diagnostics`): bias, lag-1
    autocorrelation, the residual while loading minus while unloading (hysteresis, creep), its
    trend during holds (creep), the spread of the per-taxel residual-vs-force slopes (gain
