@@ -25,8 +25,10 @@ train: $(STAMP)
 		$(VENV)/bin/inhand train --run runs/train-default; \
 	fi
 
+# the suite on every core (pytest-xdist); `make test TEST_JOBS=0` runs it in one process
+TEST_JOBS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
