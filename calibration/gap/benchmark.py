@@ -341,7 +341,7 @@ def run_taxel_case(
                 noise_std=noise,
                 ar1=ar1,
                 pattern=pattern,
-            )  # fmt: skip
+            )
             for i in range(TAXEL_RECORDINGS)
         ]
         report = run_gap(recs, nominal, max_effects=2, progress=False)
