@@ -18,6 +18,7 @@ inhand bench train --collectors 1 2 [--ray local --workers 1 2] [--json]
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
+inhand bench gap-cost [--durations S ...]     the taxel gap workflow's time against frames
 inhand gap REC... --out DIR                   name the effect the simulator is missing
 inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
 inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
@@ -91,6 +92,10 @@ def _bench(args: argparse.Namespace) -> int:
         from calibration.commands import bench_calibrate
 
         result = bench_calibrate(params)
+    elif args.target == "gap-cost":
+        from calibration.gap.cost import bench_gap_cost
+
+        result = bench_gap_cost(params, durations_s=tuple(args.durations))
     elif args.target == "train" and args.workers and not args.ray:
         raise InhandError("--workers counts Ray workers: give --ray ADDRESS (or local) too")
     elif args.target == "train" and (args.collectors or args.ray):
@@ -600,12 +605,17 @@ def _parser_grasp_probe(sub) -> None:
     probe.set_defaults(func=_grasp_probe)
 
 
+BENCH_TARGETS = (
+    "sim env estimator train calibrate controller legibility gap-cost".split()
+)  # `inhand bench`'s targets (`_bench`)
+
+
 def _parser_bench(sub) -> None:
     """`inhand bench`."""
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
     bench.add_argument(
         "target",
-        choices=["sim", "env", "estimator", "train", "calibrate", "controller", "legibility"],
+        choices=BENCH_TARGETS,
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
@@ -632,6 +642,13 @@ def _parser_bench(sub) -> None:
         "--workers", type=int, nargs="+", default=None, help="train, with --ray: worker counts"
     )
     bench.add_argument("--batches", type=int, default=5, help="train: timed batches per setting")
+    bench.add_argument(
+        "--durations",
+        type=float,
+        nargs="+",
+        default=[15.0, 30.0, 60.0],
+        help="gap-cost: recording lengths, s (four 100 Hz presses of each; default: %(default)s)",
+    )
     bench.set_defaults(func=_bench)
 
 
