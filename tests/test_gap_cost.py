@@ -13,10 +13,10 @@ import pytest
 
 from calibration.errors import CalibrationError
 from calibration.gap.cost import (
-    PRESSES_PER_MINUTE,
     bench_gap_cost,
     gap_cost_recordings,
     loglog_slope,
+    presses_in,
 )
 from writing_rl.apps.cli import main
 from writing_rl.sim.params import SimParams
@@ -43,7 +43,7 @@ def test_recordings_grow_with_the_duration_at_the_issues_press_density():
     assert len(short) == len(long) == 2
     assert len(short[0].t) == 401 and len(long[0].t) == 801  # 100 Hz, both ends
     # the issue's minute holds 27 presses; shorter recordings keep the density (at least 2)
-    assert max(2, round(PRESSES_PER_MINUTE * 8.0 / 60.0)) == 4
+    assert [presses_in(d) for d in (60.0, 30.0, 8.0, 2.0)] == [27, 14, 4, 2]
     # the recordings differ (their own noise), the profile is the gap pattern's
     assert (short[0].voltage != short[1].voltage).any()
 

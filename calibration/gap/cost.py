@@ -28,13 +28,18 @@ HIDDEN = {"taxel_creep": 0.2, "taxel_hysteresis": 0.04}
 CASES = {"control": {}, "creep_hysteresis": HIDDEN}
 
 
+def presses_in(duration_s: float) -> int:
+    """The presses of a recording of `duration_s`: `PRESSES_PER_MINUTE`, at least two."""
+    return max(2, round(PRESSES_PER_MINUTE * duration_s / 60.0))
+
+
 def gap_cost_recordings(
-    params: SimParams, duration_s: float, effects: dict, recordings: int = 4, rate_hz=100.0
+    params: SimParams, duration_s: float, effects: dict, recordings: int = 4, rate_hz: float = 100.0
 ) -> list:
     """`recordings` tactile presses of `duration_s` at `rate_hz` (frames: duration x rate + 1),
-    `PRESSES_PER_MINUTE` presses a minute (at least two), `effects` hidden, the curve the
-    configured one (no per-taxel spread: the cost, not the fit, is measured)."""
-    presses = max(2, round(PRESSES_PER_MINUTE * duration_s / 60.0))
+    `presses_in(duration_s)` presses, `effects` hidden, the curve the configured one (no
+    per-taxel spread: the cost, not the fit, is measured)."""
+    presses = presses_in(duration_s)
     return [
         record_tactile_press(
             params,
@@ -96,7 +101,7 @@ def bench_gap_cost(
                 {
                     "duration_s": d,
                     "frames": frames,
-                    "presses": max(2, round(PRESSES_PER_MINUTE * d / 60.0)),
+                    "presses": presses_in(d),
                     "run_gap_s": wall,
                     "s_per_kframe": 1000.0 * wall / (frames * recordings),
                     "named": sorted(e["name"] for e in report["effects"]),

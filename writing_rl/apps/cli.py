@@ -605,17 +605,21 @@ def _parser_grasp_probe(sub) -> None:
     probe.set_defaults(func=_grasp_probe)
 
 
-BENCH_TARGETS = (
-    "sim env estimator train calibrate controller legibility gap-cost".split()
-)  # `inhand bench`'s targets (`_bench`)
-
-
 def _parser_bench(sub) -> None:
     """`inhand bench`."""
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
     bench.add_argument(
         "target",
-        choices=BENCH_TARGETS,
+        choices=[
+            "sim",
+            "env",
+            "estimator",
+            "train",
+            "calibrate",
+            "controller",
+            "legibility",
+            "gap-cost",
+        ],
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
