@@ -31,6 +31,10 @@ from writing_rl.sim.tactile import (
 )
 
 CREEP_TIME = 1.0  # s: creep's time constant where none was fitted (the simulator's default)
+BLOCK_FRAMES = 512
+"""Frames per block of `press_voltage`'s frame-wise stages (the curve, the dead zone, the
+saturation): 512 x 128 taxels is 0.5 MB, inside the cache; whole 60 s presses (6 MB an
+array) cost about 40% more per frame than 15 s ones (`inhand bench gap-cost`)."""
 
 
 @dataclass
@@ -69,11 +73,15 @@ def press_voltage(
         e.get("taxel_hysteresis", 0.0),
         1.0 / rate_hz,
     )
-    v = curve_voltage(f, model.a, model.b, model.c)
     delta = e.get("taxel_dead_zone", 0.0)
-    if delta:
-        v = np.where(f > model.c + delta, v, 0.0)
-    v = np.minimum(v, e.get("taxel_saturation", v_max))
+    v_sat = e.get("taxel_saturation", v_max)
+    v = np.empty(f.shape)
+    for s in range(0, len(f), BLOCK_FRAMES):  # the frame-wise stages, a cache-sized block at once
+        fb = f[s : s + BLOCK_FRAMES]
+        vb = curve_voltage(fb, model.a, model.b, model.c)
+        if delta:
+            vb = np.where(fb > model.c + delta, vb, 0.0)
+        np.minimum(vb, v_sat, out=v[s : s + BLOCK_FRAMES])
     if drift:
         v = v + drift * (np.arange(len(v)) / rate_hz)[:, None]
     return v

@@ -49,15 +49,24 @@ def test_recordings_grow_with_the_duration_at_the_issues_press_density():
 
 
 def test_a_tiny_run_reports_each_length_and_its_slope():
-    out = bench_gap_cost(SimParams(), durations_s=(2.0, 4.0), recordings=2, cases={"control": {}})
+    out = bench_gap_cost(
+        SimParams(), durations_s=(2.0, 4.0), recordings=2, cases={"control": {}}, repeats=2
+    )
     case = out["cases"]["control"]
     rows = case["rows"]
     assert [r["frames"] for r in rows] == [201, 401]
     assert [r["presses"] for r in rows] == [2, 2]
     for r in rows:
-        assert r["run_gap_s"] > 0
+        assert len(r["run_gap_s_all"]) == 2
+        assert r["run_gap_s"] == pytest.approx(sum(r["run_gap_s_all"]) / 2)  # the median of 2
         assert r["s_per_kframe"] == pytest.approx(1000 * r["run_gap_s"] / (2 * r["frames"]))
         assert r["named"] == []  # a control: nothing hidden, nothing named
+        # the fits ran the model over the recordings many times (every candidate, every start)
+        assert r["passes"] > 10
+        simulated = r["passes"] * 2 * r["frames"]
+        assert r["us_per_simulated_frame"] == pytest.approx(1e6 * r["run_gap_s"] / simulated)
+    work = math.log(rows[1]["passes"] * 401 / (rows[0]["passes"] * 201)) / math.log(401 / 201)
+    assert case["work_slope"] == pytest.approx(work)
     want = math.log(rows[1]["run_gap_s"] / rows[0]["run_gap_s"]) / math.log(401 / 201)
     assert case["slope"] == pytest.approx(want)
     assert case["linear_or_better"] == (case["slope"] <= 1.05)
@@ -72,6 +81,11 @@ def test_a_tiny_run_reports_each_length_and_its_slope():
 def test_bad_settings_are_refused_before_any_work(durations, recordings, match):
     with pytest.raises(CalibrationError, match=match):
         bench_gap_cost(SimParams(), durations_s=durations, recordings=recordings)
+
+
+def test_no_repeats_is_refused():
+    with pytest.raises(CalibrationError, match="repeats = 0"):
+        bench_gap_cost(SimParams(), durations_s=(2.0, 4.0), repeats=0)
 
 
 def test_the_command_refuses_a_single_duration(capsys):

@@ -7,7 +7,10 @@ density, `PRESSES_PER_MINUTE`), once with nothing hidden (a control) and once wi
 hysteresis hidden (the expensive path: both are named, creep's time constant profiled). The
 cost grows no faster than linearly where the log-log slope of wall time against frames
 (`slope`, a least-squares line through the durations' points) is at most 1; `s_per_kframe`
-says what a given recording length costs.
+says what a given recording length costs. The workflow's own count of the frames its fits
+simulated (`passes`: over the recordings' frames, `work_slope`) tells a search that grows with
+the length (more fits, more iterations: a slope above 1 in work) from a simulation that costs
+more per frame (a slope above 1 in `us_per_simulated_frame` alone).
 """
 
 from __future__ import annotations
@@ -70,13 +73,17 @@ def bench_gap_cost(
     recordings: int = 4,
     rate_hz: float = 100.0,
     cases: dict[str, dict] | None = None,
+    repeats: int = 1,
 ) -> dict:
     """`run_gap`'s wall time (s) on `recordings` presses of each duration, per case (`CASES`:
     a control, creep with hysteresis hidden). Per case and duration: `frames` (one
     recording's), `presses`, `run_gap_s`, `s_per_kframe` (wall time over every recording's
-    frames, per thousand), `named`; per case the log-log `slope` of wall time against frames
-    and `linear_or_better` (slope <= 1.05: one run per point, a few percent of timing noise);
-    `within_5_min_at_60s` where 60 s is among the durations (the issue's goal)."""
+    frames, per thousand), `named`, `passes` (the frames the taxel fits simulated over the
+    recordings' frames) and `us_per_simulated_frame`; per case the log-log `slope` of wall time
+    against frames, `linear_or_better` (slope <= 1.05: a few percent of timing noise), the
+    `work_slope` of the simulated frames against frames, and `within_5_min_at_60s` where 60 s
+    is among the durations (the issue's goal). Each point is timed `repeats` times; the
+    median is reported (`run_gap_s`), every run in `run_gap_s_all`."""
     from calibration.gap.workflow import run_gap
 
     durations = [float(d) for d in durations_s]
@@ -84,31 +91,44 @@ def bench_gap_cost(
         raise CalibrationError(f"durations {durations_s}: expected two or more, each >= 2 s")
     if sorted(set(durations)) != durations:
         raise CalibrationError(f"durations {durations_s}: expected increasing, no repeats")
+    if repeats < 1:
+        raise CalibrationError(f"repeats = {repeats}: expected at least 1")
     if recordings < 2:
         raise CalibrationError(
             f"recordings = {recordings}: the workflow holds the last one out (at least 2)"
         )
-    out: dict = {"recordings": recordings, "rate_hz": rate_hz, "cases": {}}
+    out: dict = {"recordings": recordings, "rate_hz": rate_hz, "repeats": repeats, "cases": {}}
     for name, effects in (CASES if cases is None else cases).items():
         rows = []
         for d in durations:
             recs = gap_cost_recordings(params, d, effects, recordings, rate_hz)
-            t0 = time.perf_counter()
-            report = run_gap(recs, params, 2, progress=False)
-            wall = time.perf_counter() - t0
+            walls = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                report = run_gap(recs, params, 2, progress=False)
+                walls.append(time.perf_counter() - t0)
+            wall = float(np.median(walls))
             frames = int(len(recs[0].t))
+            work = report["taxel_work"]
             rows.append(
                 {
                     "duration_s": d,
                     "frames": frames,
                     "presses": presses_in(d),
                     "run_gap_s": wall,
+                    "run_gap_s_all": walls,
                     "s_per_kframe": 1000.0 * wall / (frames * recordings),
+                    "passes": work["passes"],
+                    "us_per_simulated_frame": 1e6 * wall / max(work["simulated_frames"], 1),
                     "named": sorted(e["name"] for e in report["effects"]),
                 }
             )
         slope = loglog_slope([r["frames"] for r in rows], [r["run_gap_s"] for r in rows])
-        case = {"rows": rows, "slope": slope, "linear_or_better": slope <= 1.05}
+        work_slope = loglog_slope(
+            [r["frames"] for r in rows], [r["passes"] * r["frames"] for r in rows]
+        )
+        case = {"rows": rows, "slope": slope, "linear_or_better": slope <= 1.05,
+                "work_slope": work_slope}  # fmt: skip
         at60 = [r for r in rows if r["duration_s"] == 60.0]
         if at60:
             case["within_5_min_at_60s"] = at60[0]["run_gap_s"] <= 300.0

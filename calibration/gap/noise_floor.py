@@ -75,10 +75,10 @@ def hold_segments(q_cmd: np.ndarray, observed: np.ndarray, rate_hz: float) -> li
     same = np.zeros((t_len, joints), dtype=bool)
     same[1:] = q_cmd[1:] == q_cmd[:-1]  # command k equals command k - 1
     out: list[list[slice]] = []
+    frames = np.arange(t_len)
     for j in range(joints):
-        run = np.zeros(t_len, dtype=int)  # run[k]: commands k - run .. k all equal
-        for k in range(1, t_len):
-            run[k] = run[k - 1] + 1 if same[k, j] else 0
+        # run[k]: commands k - run .. k all equal (frames since the last change)
+        run = frames - np.maximum.accumulate(np.where(same[:, j], 0, frames))
         good = np.zeros(t_len, dtype=bool)
         good[1:] = run[:-1] >= settle  # frame k follows command k - 1
         good &= observed

@@ -177,6 +177,8 @@ class TaxelFit:
         self.v_max = t.v_max
         self.rows_taxel = data.taxel_of_rows()
         self.creep_time = CREEP_TIME  # s: held in the LM; `profile_creep_time` profiles it
+        self.simulated_frames = 0
+        """Frames simulated so far (every recording of every `simulate`): the fit's work."""
 
     def model(self, x: np.ndarray) -> TaxelModel:
         x = np.clip(x, self.lo, self.hi)
@@ -193,6 +195,7 @@ class TaxelFit:
     def simulate(self, x: np.ndarray, recs: list[TactilePress] | None = None) -> list[np.ndarray]:
         m, t = self.model(x), self.params.tactile
         recs = self.data.recs if recs is None else recs
+        self.simulated_frames += sum(len(r.force) for r in recs)
         return [press_voltage(r.force, r.rate_hz, m, t.rows, t.cols, self.v_max) for r in recs]
 
     def residual(self, x: np.ndarray) -> np.ndarray:
@@ -222,9 +225,16 @@ class TaxelFit:
         keep = None if only is None else np.isin(np.arange(len(x)), only)
         for _ in range(iterations):
             jtj, jtr = self._normal_equations(x, r, only)
-            if keep is not None:  # the other entries held: unit rows, no gradient
-                jtj = np.where(keep[:, None] & keep[None, :], jtj, np.diag(~keep * 1.0))
-                jtr = np.where(keep, jtr, 0.0)
+            # an entry at a bound that the gradient pushes outward is held this iteration (an
+            # active set): solving for it and clipping the step afterwards bends the others'
+            # step, and the fit crawls along the bound (a curve's c at its prior bound took
+            # 30 iterations at 1e-4 of the SSE each, the cap every time)
+            free = ~(((x <= self.lo) & (jtr > 0)) | ((x >= self.hi) & (jtr < 0)))
+            if keep is not None:
+                free &= keep
+            if not free.all():  # the other entries held: unit rows, no gradient
+                jtj = np.where(free[:, None] & free[None, :], jtj, np.diag(~free * 1.0))
+                jtr = np.where(free, jtr, 0.0)
             accepted = False
             for _ in range(6):
                 a = jtj + lam * np.diag(np.maximum(np.diag(jtj), 1e-12))
@@ -267,7 +277,7 @@ class TaxelFit:
         g = 3 + len(self.names)
         nd = len(self.rows_taxel)  # data rows (the pin, if any, is the last entry)
         rd = r[:nd]
-        jg = np.zeros((nd, g))
+        jg = np.zeros((nd, g), order="F")  # column by column: each one contiguous
         for i in self.free_globals:
             if only is not None and i not in only:
                 continue

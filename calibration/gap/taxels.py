@@ -80,6 +80,8 @@ class TaxelTrials:
         self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`profile_creep_time`)
         self.prior: CurvePrior | None = None
         """The given curve's prior in every fit (set once the noise is known)."""
+        self.fitters: list[TaxelFit] = []
+        """Every fit made (`fitter`), for the workflow's work (`work`)."""
 
     def data(self, recs: list[TactilePress]) -> PressData:
         """`recs`' counted samples on the usable taxels."""
@@ -92,7 +94,17 @@ class TaxelTrials:
         f = TaxelFit(self.fit_data, self.params, free, self.library,
                      "taxel_gain_spread" in free, self.prior)  # fmt: skip
         f.creep_time = self.creep_time
+        self.fitters.append(f)
         return f
+
+    def work(self) -> dict:
+        """What the workflow's fits cost so far: the frames they simulated, and that over the
+        recordings' frames (`passes`: how many times the model ran over every recording; a
+        workflow whose cost is linear in the frames keeps it as the recordings grow)."""
+        simulated = sum(f.simulated_frames for f in self.fitters)
+        frames = sum(len(r.force) for r in self.all)
+        return {"simulated_frames": int(simulated), "recording_frames": int(frames),
+                "passes": simulated / max(frames, 1)}  # fmt: skip
 
     def simulate_all(self, f: TaxelFit, x: np.ndarray) -> list[np.ndarray]:
         """Voltages [T, taxels] for every recording (`all`), for parameters x of `f`."""
@@ -399,6 +411,7 @@ def _taxel_report(
         "fitted": fitted,
         "taxel_flags": {f: int(sum(x == f for x in trials.flags)) for f in ("ok", "dead", "stuck")},
         "recordings": trial_counts(trials.fit, trials.held, test),
+        "work": trials.work(),
         "_traces": {
             "before": before_test[:, use],
             "after": after_test[:, use],

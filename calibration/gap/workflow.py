@@ -52,7 +52,8 @@ def run_gap(
     subsystem on its own recordings, at least two of its kind: the last is held out), merged
     into one report: `effects`, `rejected`, `gap` (per channel), `unexplained` (any subsystem;
     each under `subsystems`), `calibration` (per subsystem: whether its refit is written,
-    `held_out_verdict`), `diagnostics` and `fitted` per subsystem. `gain_prior_sd`: how
+    `held_out_verdict`), `diagnostics` and `fitted` per subsystem (and with presses
+    `taxel_flags` and `taxel_work`: the frames the taxel fits simulated). `gain_prior_sd`: how
     well the given servo gains are known (1 sd, log scale: 0.1 = about 10%)."""
     library = load_library() if library is None else library
     joints = [r for r in recs if isinstance(r, JointResponse)]
@@ -89,5 +90,6 @@ def run_gap(
         "recordings": {k: p["recordings"] for k, p in parts.items()},
         **({"unstable_simulations": parts["joints"]["unstable_simulations"]} if joints else {}),
         **({"taxel_flags": parts["taxels"]["taxel_flags"]} if taxels else {}),
+        **({"taxel_work": parts["taxels"]["work"]} if taxels else {}),
         "_traces": {k: p["_traces"] for k, p in parts.items()},
     }

@@ -18,7 +18,7 @@ inhand bench train --collectors 1 2 [--ray local --workers 1 2] [--json]
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
-inhand bench gap-cost [--durations S ...]     the taxel gap workflow's time against frames
+inhand bench gap-cost [--durations S ...] [--repeats N]  taxel gap time vs frames
 inhand gap REC... --out DIR                   name the effect the simulator is missing
 inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
 inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
@@ -79,7 +79,9 @@ def _bench(args: argparse.Namespace) -> int:
     if args.target == "sim":
         from writing_rl.apps.bench import bench_sim
 
-        result = bench_sim(params, policy_steps=args.steps, repeats=args.repeats)
+        result = bench_sim(
+            params, policy_steps=args.steps, repeats=7 if args.repeats is None else args.repeats
+        )
     elif args.target == "controller":
         from writing_rl.apps.bench import bench_controller
 
@@ -95,7 +97,11 @@ def _bench(args: argparse.Namespace) -> int:
     elif args.target == "gap-cost":
         from calibration.gap.cost import bench_gap_cost
 
-        result = bench_gap_cost(params, durations_s=tuple(args.durations))
+        result = bench_gap_cost(
+            params,
+            durations_s=tuple(args.durations),
+            repeats=1 if args.repeats is None else args.repeats,
+        )
     elif args.target == "train" and args.workers and not args.ray:
         raise InhandError("--workers counts Ray workers: give --ray ADDRESS (or local) too")
     elif args.target == "train" and (args.collectors or args.ray):
@@ -126,7 +132,7 @@ def _bench(args: argparse.Namespace) -> int:
             params,
             num_envs=tuple(args.num_envs),
             env_steps=args.env_steps,
-            repeats=args.repeats,
+            repeats=7 if args.repeats is None else args.repeats,
             pool_size=args.pool_size,
             progress=not args.json,
         )
@@ -624,7 +630,12 @@ def _parser_bench(sub) -> None:
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--params", default=None)
     bench.add_argument("--steps", type=int, default=200, help="policy steps per timed block")
-    bench.add_argument("--repeats", type=int, default=7)
+    bench.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed repeats per setting, the median reported (default 7; gap-cost 1: minutes each)",
+    )
     bench.add_argument(
         "--num-envs", type=int, nargs="+", default=[1, 12, 64, 256], help="env: batch sizes"
     )

@@ -48,8 +48,14 @@ def curve_force(voltage: np.ndarray, a: float, b: float, c: float) -> np.ndarray
 
 def curve_voltage(force: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
     """The curve's inverse: v = y / (b (1 + y)), y = (F - c) / a; forces <= c give 0 V."""
-    y = np.maximum(force - c, 0.0) / a
-    return y / (b * (1.0 + y))
+    y = np.asarray(force - c)  # in place from here: two arrays, not five (a 60 s press: 6 MB each)
+    if not np.issubdtype(y.dtype, np.floating):
+        y = y.astype(np.float64)
+    np.maximum(y, 0.0, out=y)
+    y /= a
+    d = y + 1.0
+    d *= b
+    return np.divide(y, d, out=y)
 
 
 def neighbour_matrix(rows: int, cols: int) -> np.ndarray:
@@ -129,19 +135,22 @@ def creep_play_series(
 
 @numba.njit(cache=True)
 def _creep_play(f: np.ndarray, creep: float, alpha: float, h: float) -> np.ndarray:
+    # frame by frame over the taxels (the arrays are [T, K] row-major: a taxel-by-taxel pass
+    # strides a cache line per sample, and its cost per frame grew 50% from 15 to 60 s)
     out = np.empty_like(f)
-    for k in range(f.shape[1]):
-        lagged, play = f[0, k], f[0, k]
-        for t in range(f.shape[0]):
+    lagged = f[0].copy()
+    play = f[0].copy()
+    for t in range(f.shape[0]):
+        for k in range(f.shape[1]):
             x = f[t, k]
             if t > 0:
-                lagged = lagged + alpha * (x - lagged)
-            y = (1.0 - creep) * x + creep * lagged
+                lagged[k] = lagged[k] + alpha * (x - lagged[k])
+            y = (1.0 - creep) * x + creep * lagged[k]
             if t == 0:
-                play = y
+                play[k] = y
             else:
-                play = min(max(play, y - h), y + h)
-            out[t, k] = play
+                play[k] = min(max(play[k], y - h), y + h)
+            out[t, k] = play[k]
     return out
 
 
