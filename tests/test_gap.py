@@ -84,6 +84,11 @@ taxel_out_of_library seed 2's rejected `taxel_saturation` came back at 2.367 V f
 2.466 (4%) while its delta_bic and held-out RMSE agreed to 1e-5. Everything the report
 concludes (the accepted effects, every gate's figure) keeps `GOLDEN_RTOL`."""
 _REJECTED_VALUE = re.compile(r"\.report\.rejected\[\d+\]\.value")
+WORK_RTOL = 0.25
+"""How close the taxel fits' work (`.report.taxel_work`: frames simulated, passes) must stay:
+it counts every residual the search evaluated, so one more LM step or line-search point on
+another CPU's digits moves it while every figure of the fit agrees."""
+_WORK = re.compile(r"\.report\.taxel_work\.(simulated_frames|passes)")
 
 
 def _digest(a: np.ndarray) -> dict:
@@ -104,8 +109,8 @@ def _digest(a: np.ndarray) -> dict:
 
 def _close(new, old, path: str = "") -> list[str]:
     """Where two golden bodies differ: structure, strings, integers and booleans exactly,
-    floats to `GOLDEN_RTOL` (a rejected candidate's value to `REJECTED_VALUE_RTOL`); [] if
-    they agree."""
+    floats to `GOLDEN_RTOL` (a rejected candidate's value to `REJECTED_VALUE_RTOL`, the taxel
+    fits' work to `WORK_RTOL`); [] if they agree."""
     if isinstance(old, dict):
         if not isinstance(new, dict) or list(new) != list(old):
             return [f"{path}: keys {list(new) if isinstance(new, dict) else new!r} != {list(old)}"]
@@ -115,6 +120,8 @@ def _close(new, old, path: str = "") -> list[str]:
             return [f"{path}: {new!r} != {old!r}"]
         pairs = enumerate(zip(new, old, strict=True))
         return [d for i, (a, b) in pairs for d in _close(a, b, f"{path}[{i}]")]
+    if _WORK.fullmatch(path) and all(isinstance(v, (int, float)) for v in (new, old)):
+        return [] if math.isclose(new, old, rel_tol=WORK_RTOL) else [f"{path}: {new!r} != {old!r}"]
     if isinstance(old, float) and isinstance(new, float):
         rtol = REJECTED_VALUE_RTOL if _REJECTED_VALUE.fullmatch(path) else GOLDEN_RTOL
         return (
@@ -555,6 +562,13 @@ def test_the_golden_comparison_tolerates_rounding_and_nothing_else():
     assert _close(moved, report) == []
     moved["report"]["rejected"][0]["value"] = 2.0
     assert _close(moved, report)
+    # the fits' work: a few more evaluations pass, twice as many do not
+    work = {"report": {"taxel_work": {"simulated_frames": 1000000, "passes": 800.0}}}
+    moved = copy.deepcopy(work)
+    moved["report"]["taxel_work"].update(simulated_frames=1030000, passes=824.0)
+    assert _close(moved, work) == []
+    moved["report"]["taxel_work"].update(simulated_frames=2000000)
+    assert _close(moved, work)
     moved = copy.deepcopy(report)
     moved["report"]["rejected"][0]["delta_bic"] = 6.6764
     assert _close(moved, report)

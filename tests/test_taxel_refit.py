@@ -61,3 +61,24 @@ def test_the_fit_counts_the_frames_it_simulates(misfit):
     assert f.simulated_frames - before == frames  # one residual: every fit recording once
     f.simulate(x0, f.data.recs[:1])
     assert f.simulated_frames - before == frames + len(f.data.recs[0].force)
+
+
+def test_the_workflow_reports_every_frame_its_fits_simulated(monkeypatch):
+    import calibration.gap.taxel_refit as refit
+    from calibration.gap.taxels import run_tactile_gap
+
+    frames = []
+    real = refit.press_voltage
+
+    def counting(force, *args, **kwargs):
+        frames.append(len(force))
+        return real(force, *args, **kwargs)
+
+    monkeypatch.setattr(refit, "press_voltage", counting)
+    p = SimParams()
+    recs = gap_cost_recordings(p, 3.0, {}, 2)
+    report = run_tactile_gap(recs, p, load_library(), max_effects=1, progress=False)
+    work = report["work"]
+    assert work["simulated_frames"] == sum(frames) > 0  # every simulation, counted by another route
+    assert work["recording_frames"] == sum(len(r.force) for r in recs)
+    assert work["passes"] == pytest.approx(sum(frames) / work["recording_frames"])

@@ -9,8 +9,9 @@ cost grows no faster than linearly where the log-log slope of wall time against 
 (`slope`, a least-squares line through the durations' points) is at most 1; `s_per_kframe`
 says what a given recording length costs. The workflow's own count of the frames its fits
 simulated (`passes`: over the recordings' frames, `work_slope`) tells a search that grows with
-the length (more fits, more iterations: a slope above 1 in work) from a simulation that costs
-more per frame (a slope above 1 in `us_per_simulated_frame` alone).
+the length (more fits, more iterations: `work_slope` above 1) from a simulation that costs more
+per frame (`us_per_simulated_frame` growing with the length: the wall `slope` above
+`work_slope`).
 """
 
 from __future__ import annotations

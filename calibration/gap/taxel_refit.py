@@ -232,6 +232,8 @@ class TaxelFit:
             free = ~(((x <= self.lo) & (jtr > 0)) | ((x >= self.hi) & (jtr < 0)))
             if keep is not None:
                 free &= keep
+            if not free.any():  # every entry held: no step can lower the cost
+                break
             if not free.all():  # the other entries held: unit rows, no gradient
                 jtj = np.where(free[:, None] & free[None, :], jtj, np.diag(~free * 1.0))
                 jtr = np.where(free, jtr, 0.0)

@@ -18,7 +18,8 @@ inhand bench train --collectors 1 2 [--ray local --workers 1 2] [--json]
 inhand record-sim joint|tactile --out FILE    a recording from the simulator (known answers)
 inhand calibrate tactile|joints REC... --out FILE   fit the taxel curve (LM) / gains (CMA-ES)
 inhand bench calibrate [--json]               fit wall times, CMA-ES sim speed vs raw
-inhand bench gap-cost [--durations S ...] [--repeats N]  taxel gap time vs frames
+inhand bench gap-cost [--durations S ...] [--repeats N]
+                                              the taxel gap workflow's time against frames
 inhand gap REC... --out DIR                   name the effect the simulator is missing
 inhand export [CKPT] --out DIR                the policy as ONNX + TorchScript + manifest
 inhand replay EXPORT_DIR --stroke NAME        the controller step driving the simulated hand
