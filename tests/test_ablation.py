@@ -262,6 +262,10 @@ def test_an_episode_that_ended_early_is_not_completed_while_another_runs_on():
     m = metrics(run)
     assert m["line"]["end_cause"] in ("slid", "tilted", "grip lost", "off paper")
     assert m["circle_small"]["end_cause"] == ""
+    # the fingers shaking the pen slide on it; a grasp held still carries it, under its cones
+    assert m["line"]["pad_on_cone_share"] > 0.5
+    assert m["circle_small"]["pad_on_cone_share"] == 0.0
+    assert m["circle_small"]["pad_cone_use_median"] < 0.5
 
 
 def test_the_ordering_is_separated_only_by_seeds_whose_spreads_do_not_overlap():
@@ -297,3 +301,21 @@ def test_ablation_variants_can_all_start_from_one_checkpoint(ablation_root, tmp_
         saved = json.loads((ablation.run_folder(tmp_path, preset, 3) / "config.json").read_text())
         assert saved["init_from"] == str(donor), preset
         assert saved["train"]["preset"] == preset and saved["train"]["seed"] == 3
+
+
+def test_the_grasp_metrics_read_the_pads_cone_use_over_the_running_steps():
+    from writing_rl.learn.evaluate import ON_CONE, grasp_metrics
+
+    use = np.array([[[0.2, 0.1, 0.3], [1.0, 0.2, 0.1], [0.4, ON_CONE, 0.1], [1.0, 1.0, 1.0]]])
+    run = {
+        "active": np.array([[True, True, True, False]]),  # the last step is after the end
+        "slide": np.zeros((1, 4)),
+        "tilt_deg": np.zeros((1, 4)),
+        "end_cause": np.zeros((1, 4), dtype=int),
+        "cone_use": use,
+    }
+    m = grasp_metrics(run, 0)
+    assert m["pad_on_cone_share"] == pytest.approx(2 / 3)  # steps 1 and 2 (at the threshold)
+    assert m["pad_cone_use_median"] == pytest.approx(ON_CONE)  # of 0.3, 1.0, 0.99
+    del run["cone_use"]  # a trace without it (an older one): no such keys
+    assert "pad_on_cone_share" not in grasp_metrics(run, 0)

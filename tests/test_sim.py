@@ -142,3 +142,66 @@ def test_a_calibration_file_puts_servo_effects_into_the_simulator():
             np.testing.assert_allclose(drive, start)
         else:
             np.testing.assert_allclose(drive, plain.ctrl[0, plain.index.finger_ctrl])
+
+
+def _cone_use_by_mujoco(sim: HandSim) -> np.ndarray:
+    """[3] per pad the most any of its pen contacts uses of its friction cone, by another route:
+    MuJoCo's own contact list, `mj_contactForce` and the friction MuJoCo mixed per contact."""
+    import mujoco
+
+    model = sim.models_of(0)[0]
+    data = sim.batch.get_data(0)
+    mujoco.mj_forward(model, data)
+    pen = sim.index.pen_body
+    out, f6 = np.zeros(3), np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        for k, pad in enumerate(sim.index.pad_geom):
+            other = c.geom2 if c.geom1 == pad else c.geom1 if c.geom2 == pad else None
+            if other is None or model.geom_bodyid[other] != pen:
+                continue
+            mujoco.mj_contactForce(model, data, i, f6)
+            use = np.linalg.norm(f6[1:] / c.friction) / f6[0]
+            out[k] = max(out[k], use)
+    return out
+
+
+def test_the_pads_cone_use_is_mujocos_own(grasped):
+    sim = grasped
+    q = sim.finger_targets().copy()
+    fl = sim.index.flexion
+    q[0, fl[0]] += 0.02  # two fingers pushed against each other along the pen: they shear it
+    q[0, fl[2]] -= 0.02
+    sim.set_finger_targets(q)
+    seen = []
+    for _ in range(5):
+        for _ in range(5):
+            sim.policy_step()
+        sim.batch.forward(np.array([0]))  # the sensors at the state MuJoCo's route reads
+        use = sim.pad_cone_use()[0]
+        np.testing.assert_allclose(use, _cone_use_by_mujoco(sim), rtol=1e-6, atol=1e-9)
+        seen.append(use)
+    assert np.max(seen) > 0.3  # the case loads the cones (not only a grasp at rest)
+
+
+def test_an_axial_pull_puts_the_pads_on_their_friction_cones(grasped):
+    sim = grasped
+    pull = sim.batch.bind("xfrc_applied")
+    pen = sim.index.pen_body
+    weight = sim.params.pen.mass * 9.81
+    mu = sim.params.pen.pad_friction
+    for force, holds in ((1.0, True), (6.0, False)):  # 6 N > mu x the grasp's 3 x 1.3 N
+        row = pull[0]
+        row[pen] = 0.0
+        row[pen, 2] = -force
+        pull[0] = row
+        start = sim.pen_in_hand()[0].copy()
+        for _ in range(10):
+            sim.policy_step()
+        use, normal = sim.pad_cone_use()[0], sim.pad_forces()[0]
+        slip = np.linalg.norm(sim.pen_in_hand()[0] - start)
+        if holds:  # the three pads share the load: about (pull + weight) / (mu x sum of normals)
+            np.testing.assert_allclose(use, (force + weight) / (mu * normal.sum()), rtol=0.15)
+            assert slip < 1e-4
+        else:  # more than friction can hold: every pad on its cone, the pen slides
+            assert (use > 0.99).all() and slip > 1e-3

@@ -191,16 +191,32 @@ def metrics(run: dict) -> dict[str, dict[str, float]]:
 def grasp_metrics(run: dict, i: int) -> dict:
     """Episode `i`'s grasp (a trace recorded with the task): `max_slide_mm` (the grasp's
     furthest slide on the pen), `max_tilt_deg` (the pen's largest tilt from its start), over
-    the running steps, and `end_cause` (`END_CAUSES`: why it ended early, "unstable" included;
-    "" if it ran to its end)."""
+    the running steps, `end_cause` (`END_CAUSES`: why it ended early, "unstable" included;
+    "" if it ran to its end), and where the trace has the pads' cone use: `pad_on_cone_share`
+    (the share of running steps with some pad at `ON_CONE` or more of its friction cone: the
+    fingers slide on the pen rather than carry it) and `pad_cone_use_median` (the median over
+    those steps of the most-loaded pad's use)."""
     running = run["active"][i]
     if not running.any():
-        return {"max_slide_mm": float("nan"), "max_tilt_deg": float("nan"), "end_cause": ""}
-    return {
+        out = {"max_slide_mm": float("nan"), "max_tilt_deg": float("nan"), "end_cause": ""}
+        if "cone_use" in run:
+            out.update(pad_on_cone_share=float("nan"), pad_cone_use_median=float("nan"))
+        return out
+    out = {
         "max_slide_mm": float(1000 * run["slide"][i][running].max()),
         "max_tilt_deg": float(run["tilt_deg"][i][running].max()),
         "end_cause": END_CAUSES[int(run["end_cause"][i][running][-1])],
     }
+    if "cone_use" in run:
+        most = run["cone_use"][i][running].max(axis=-1)  # [steps]: the most-loaded pad
+        out["pad_on_cone_share"] = float(np.mean(most >= ON_CONE))
+        out["pad_cone_use_median"] = float(np.median(most))
+    return out
+
+
+ON_CONE = 0.99
+"""A pad using this much of its friction cone or more slides (or spins, or rolls) on the pen
+(`HandSim.pad_cone_use`; MuJoCo's soft contacts reach 1 only while slipping)."""
 
 
 def subset(run: dict, rows: list[int]) -> dict:

@@ -21,15 +21,17 @@ def new_trace() -> dict[str, list]:
 
 
 STEP_KEYS = ("tip", "estimate", "target", "pen_down", "force", "active")
-GRASP_KEYS = ("slide", "tilt_deg", "end_cause")
-"""The grasp's state per step, from the task (`WritingTask.slide`, `.tilt_deg`, `.end_cause`)."""
+GRASP_KEYS = ("slide", "tilt_deg", "end_cause", "cone_use")
+"""The grasp's state per step, from the task (`WritingTask.slide`, `.tilt_deg`, `.end_cause`)
+and its simulator (`HandSim.pad_cone_use`: how much of its friction cone each pad uses)."""
 
 
 def trace_step(rec: dict[str, list], r, now: np.ndarray, active: np.ndarray, task=None) -> None:
     """Append one step of a `WritingTask` result `r`: the true tip, the tip the policy observes
     (its pose source's estimate, stroke frame), the target now (`now` [n, 6]), the pen state,
     the tip force and which environments are still running; with the `WritingTask` `task`,
-    also the grasp's slide (m) and the pen's tilt (deg) since the start, and the end cause."""
+    also the grasp's slide (m) and the pen's tilt (deg) since the start, the end cause and
+    each pad's friction-cone use ([n, 3], 1 = sliding on the pen)."""
     rec["tip"].append(r.truth["tip_pos"].copy())
     estimate = r.observation[:, OBS["ext_pos"]].copy()
     if task is not None and not task.config.observe_extrinsic:
@@ -43,3 +45,4 @@ def trace_step(rec: dict[str, list], r, now: np.ndarray, active: np.ndarray, tas
         rec["slide"].append(task.slide.copy())
         rec["tilt_deg"].append(task.tilt_deg.copy())
         rec["end_cause"].append(task.end_cause.copy())
+        rec["cone_use"].append(task.sim.pad_cone_use())

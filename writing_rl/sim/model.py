@@ -384,7 +384,7 @@ def _add_sensors(spec: mujoco.MjSpec) -> None:
             objname=f"{name}_pad",
             reftype=mujoco.mjtObj.mjOBJ_BODY,
             refname="pen",
-            intprm=[_FOUND_FORCE, 2, CONTACT_SLOTS],
+            intprm=[_PAD_CONTACT_BITS, 2, CONTACT_SLOTS],
         )
     spec.add_sensor(
         name="tip_contact",
@@ -401,8 +401,10 @@ _PAD_CONDIM = 6
 _PAD_ROLLING = 0.002  # m: the soft pad's contact patch resists rolling (a ~2 mm lever)
 _PAD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)  # stiffer than default: less grasp creep
 _FOUND_FORCE = 1 | 2  # contact sensor data bits: found, force
+_PAD_CONTACT_BITS = 1 | 2 | 4  # the pads' also torque: how much of its friction cone each uses
 CONTACT_SLOTS = 4  # contacts reported per contact sensor (reduce: largest force first)
-CONTACT_SLOT_SIZE = 4  # found + force(3)
+CONTACT_SLOT_SIZE = 4  # found + force(3), in the contact frame (normal first)
+PAD_CONTACT_SLOT_SIZE = 7  # found + force(3) + torque(3), in the contact frame
 
 
 def make_model(params: SimParams) -> mujoco.MjModel:

@@ -33,6 +33,7 @@ import numpy as np
 from writing_rl.sim.model import (
     CONTACT_SLOT_SIZE,
     CONTACT_SLOTS,
+    PAD_CONTACT_SLOT_SIZE,
     ModelIndex,
     grasp_pose,
     make_model,
@@ -45,12 +46,38 @@ from writing_rl.sim.tactile import TactileSignalModel, taxel_forces
 from writing_rl.sim.wrist import CompliantWrist
 
 
-def _contact_normal_sum(sensordata: np.ndarray, adr: int) -> np.ndarray:
+def _contact_slots(sensordata: np.ndarray, adr: int, size: int) -> np.ndarray:
+    """A contact sensor's slots [N, CONTACT_SLOTS, size] (found, then its data)."""
+    return sensordata[:, adr : adr + CONTACT_SLOTS * size].reshape(-1, CONTACT_SLOTS, size)
+
+
+def _contact_normal_sum(sensordata: np.ndarray, adr: int, size: int = CONTACT_SLOT_SIZE):
     """Sum of the normal components of a contact sensor's slots ([N] N)."""
-    block = sensordata[:, adr : adr + CONTACT_SLOTS * CONTACT_SLOT_SIZE].reshape(
-        -1, CONTACT_SLOTS, CONTACT_SLOT_SIZE
-    )
-    return np.abs(block[:, :, 1]).sum(axis=1)
+    return np.abs(_contact_slots(sensordata, adr, size)[:, :, 1]).sum(axis=1)
+
+
+def pad_friction(model: mujoco.MjModel, index: ModelIndex) -> np.ndarray:
+    """[3 pads, 3] the pad-pen contacts' friction (sliding, torsional m, rolling m): per
+    component the larger of the pad's and the pen barrel's, as MuJoCo mixes them."""
+    barrel = model.geom("pen_barrel").id
+    return np.maximum(model.geom_friction[index.pad_geom], model.geom_friction[barrel])
+
+
+def friction_cone_use(slots: np.ndarray, friction: np.ndarray) -> np.ndarray:
+    """How much of its elliptic friction cone a contact uses: |(f_t1, f_t2) / mu, tau_n / mu_spin,
+    (tau_1, tau_2) / mu_roll| / f_n, from contact-sensor slots [..., 7] (found, force in the
+    contact frame normal first, torque likewise) and the contact's friction [..., 3] (sliding,
+    torsional, rolling); 1 = on the cone (the contact slides, spins or rolls), 0 where a slot
+    holds no contact."""
+    f, tq = slots[..., 1:4], slots[..., 4:7]
+    mu, spin, roll = friction[..., 0], friction[..., 1], friction[..., 2]
+    parts = (
+        (f[..., 1] / mu) ** 2 + (f[..., 2] / mu) ** 2
+        + (tq[..., 0] / spin) ** 2 + (tq[..., 1] / roll) ** 2 + (tq[..., 2] / roll) ** 2
+    )  # fmt: skip
+    normal = np.abs(f[..., 0])
+    found = (slots[..., 0] > 0) & (normal > 0)
+    return np.where(found, np.sqrt(parts) / np.where(found, normal, 1.0), 0.0)
 
 
 STATE_FIELDS = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "eq_active")
@@ -130,6 +157,7 @@ class HandSim:
         self._models: list[mujoco.MjModel] = [self.model] * num_envs
         self._quiet: list[mujoco.MjModel] = [_without_sensors(self.model)] * num_envs
         self._open_q = np.tile(open_hand_q(params, 0.0), (num_envs, 1))  # + open angle
+        self._pad_friction = np.tile(pad_friction(self.model, self.index), (num_envs, 1, 1))
         if variants is not None:
             if len(variants) != num_envs:
                 raise ValueError(f"{len(variants)} variants for {num_envs} simulations")
@@ -150,6 +178,7 @@ class HandSim:
         for i, m, q, v in zip(ids, models, quiet_models, variants, strict=True):
             self._models[i], self._quiet[i], self.variant_params[i] = m, q, v
             self._open_q[i] = open_hand_q(v, 0.0)
+            self._pad_friction[i] = pad_friction(m, self.index)
             stage = "wrist_x_stage"
             self._stage_offset[i] = m.body(stage).pos - self.model.body(stage).pos
         self.batch.set_models(self._models)
@@ -312,9 +341,19 @@ class HandSim:
 
     def pad_forces(self) -> np.ndarray:
         """Contact normal force of each pad on the pen [N, 3] (N), ground truth."""
-        return np.stack(
-            [_contact_normal_sum(self.sensordata, a) for a in self.index.pad_contact_adr], axis=1
-        )
+        size = PAD_CONTACT_SLOT_SIZE
+        adr = self.index.pad_contact_adr
+        return np.stack([_contact_normal_sum(self.sensordata, a, size) for a in adr], axis=1)
+
+    def pad_cone_use(self) -> np.ndarray:
+        """[N, 3] per pad, the most any of its contacts with the pen uses of its friction cone
+        (`friction_cone_use`: 1 = the pad slides, spins or rolls on the pen; 0 = no contact),
+        ground truth. A grasp that carries the pen keeps it under 1; fingers that move
+        against each other along the pen hold it there, and the pen walks."""
+        size = PAD_CONTACT_SLOT_SIZE
+        slots = [_contact_slots(self.sensordata, a, size) for a in self.index.pad_contact_adr]
+        use = [friction_cone_use(s, self._pad_friction[:, k, None, :]) for k, s in enumerate(slots)]
+        return np.stack([u.max(axis=1) for u in use], axis=1)
 
     def taxel_depth(self) -> np.ndarray:
         """Pen penetration depth at each taxel [N, 3, T] (m)."""
