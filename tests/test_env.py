@@ -125,6 +125,7 @@ def test_reward_terms_ranges_and_thresholds():
         ("r_smooth", 0),
         ("r_con", 1),
         ("r_ext", 0),
+        ("r_grip", 0),
     ):
         np.testing.assert_allclose(best[name], value)
     err = np.array([[cfg.sigma_pos, 0.0], [0.0, 10 * cfg.sigma_pos]])
@@ -141,6 +142,11 @@ def test_reward_terms_ranges_and_thresholds():
     # r_ext: quadratic inside sigma_ext, saturated at -1 beyond it
     f = np.array([0.5 * cfg.sigma_ext, 3 * cfg.sigma_ext])
     np.testing.assert_allclose(terms(tip_force_err=f)["r_ext"], [-0.25, -1.0])
+    # r_grip: 0 without the cones, the pads' mean squared use, -1 with every pad on its cone
+    np.testing.assert_allclose(best["r_grip"], 0.0)
+    use = np.array([[0.0, 0.5, 1.0], [1.0, 1.2, 1.0]])  # above 1 (soft contacts): counts as 1
+    np.testing.assert_allclose(terms(pad_cone_use=use)["r_grip"], [-1.25 / 3, -1.0])
+    assert RewardConfig().r_grip == 0.0  # off by default: the paper's six terms
 
 
 def test_observation_takes_pose_from_the_source_and_truth_stays_apart():
@@ -246,3 +252,22 @@ def test_the_pen_lifts_between_paths_and_writes_again():
     z, f, down = np.array(z), np.array(f), pen_down[1:]
     assert z[~down].max() > 0.5 * cfg.lift_height  # lifted during the pen-up moves
     assert np.median(f[down]) > 0.3  # and writing again, near the 0.5 N set point
+
+
+def test_the_grip_term_weighs_the_pads_cone_use_after_the_step():
+    import dataclasses
+
+    cfg = dataclasses.replace(SMALL, reward=RewardConfig(r_grip=0.5))
+    task = WritingTask(config=cfg, num_envs=2, seed=0)
+    task.reset()
+    action = np.zeros((2, 6))
+    action[0] = 0.3 * np.where(np.arange(6) % 2, 1.0, -1.0)  # hand 0 shears the pen
+    for _ in range(2):  # (more, and its fingers let go: no contact, no cone to use)
+        r = task.step(action)
+    use = np.minimum(task.sim.pad_cone_use(), 1.0)
+    want = (0.5 * -np.mean(use**2, axis=1)).astype(np.float32)
+    np.testing.assert_allclose(r.terms["r_grip"], want, rtol=1e-6)
+    assert r.terms["r_grip"][0] < r.terms["r_grip"][1] <= 0  # the shearing hand pays more
+    plain = WritingTask(config=SMALL, num_envs=2, seed=0)  # off by default: nothing paid
+    plain.reset()
+    assert (plain.step(action).terms["r_grip"] == 0).all()

@@ -73,6 +73,9 @@ class TrainConfig:
     per step). At 0.05 it costs the shipped writer about 0.01 per step against up to 1 for
     tracking, and its actions change sign every other step (70% of steps on the digits, 42-45%
     of their power above 5 Hz at the 50 Hz policy rate): the drawn lines' zig-zag."""
+    reward_grip: float = 0.0
+    """The weight of the grip term (`RewardConfig.r_grip`: -mean over pads of their friction-
+    cone use squared, per step; not in the paper). 0: off, the paper's six terms."""
     lr: float = 3e-4
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -171,7 +174,9 @@ class TrainConfig:
             wrist=self.wrist,
             observe_extrinsic=self.observe_extrinsic,
             reward=RewardConfig(
-                sigma_pos=self.reward_sigma_pos_mm / 1000, r_smooth=self.reward_smooth
+                sigma_pos=self.reward_sigma_pos_mm / 1000,
+                r_smooth=self.reward_smooth,
+                r_grip=self.reward_grip,
             ),
         )
 
@@ -217,6 +222,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "critic_warmup_frames",
             "track_termination_mm",
             "reward_smooth",
+            "reward_grip",
         )
     },
     "reward_sigma_pos_mm": ("> 0", _positive),

@@ -1,7 +1,8 @@
-"""The writing reward (eq. 3): six named terms, each unscaled, weighted from config.
+"""The writing reward (eq. 3, and one term beyond it): seven named terms, each unscaled,
+weighted from config.
 
     r = w_pos r_pos + w_height r_height + w_time r_time + w_smooth r_smooth
-        + w_con r_con + w_ext r_ext
+        + w_con r_con + w_ext r_ext + w_grip r_grip
 
 Every term is computed from the state after the step, from simulator ground truth (the reward
 is privileged; only the policy's observation must come from touch). Unscaled ranges:
@@ -15,6 +16,12 @@ is privileged; only the policy's observation must come from touch). Unscaled ran
   grasp force.
 - r_ext    = -min(((f_tip - f_tg) / sigma_ext)^2, 1), [-1, 0]: the tip force stays at the
   wrist's set point while writing (f_tg = wrist.f_desired) and at 0 while lifted.
+- r_grip   = -mean_f min(u_f, 1)^2, [-1, 0]: each pad's use of its friction cone
+  (`HandSim.pad_cone_use`, 1 = sliding on the pen) stays low, so the fingers carry the pen
+  rather than push against each other along it (not in the paper; off by default, w_grip 0).
+  The shipped writer keeps some pad on its cone in 99% of its steps (issue 20's "slid" ends:
+  2-5 N of opposing shear per pad, summing to the pen's < 1 N of load), while the grasp held
+  still uses 9% of it.
 
 The weighted terms are float32 and the reward is their sum in this order, so a log of the terms
 adds up to the reward exactly.
@@ -29,7 +36,7 @@ import numpy as np
 
 from writing_rl.errors import ParameterError
 
-TERMS = ("r_pos", "r_height", "r_time", "r_smooth", "r_con", "r_ext")
+TERMS = ("r_pos", "r_height", "r_time", "r_smooth", "r_con", "r_ext", "r_grip")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +49,7 @@ class RewardConfig:
     r_smooth: float = 0.05
     r_con: float = 0.2
     r_ext: float = 0.2
+    r_grip: float = 0.0
     sigma_pos: float = 0.005  # m
     sigma_height: float = 0.001  # m
     sigma_con: float = 0.5  # N
@@ -69,8 +77,9 @@ def reward_terms(
     pad_force: np.ndarray,
     grasp_force: float,
     tip_force_err: np.ndarray,
+    pad_cone_use: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """The six unscaled terms, [N] float64 each.
+    """The seven unscaled terms, [N] float64 each.
 
     Args:
         tip_err_xy: [N, 2] tip minus target in the paper plane (m).
@@ -79,6 +88,7 @@ def reward_terms(
         pad_force: [N, 3] fingertip normal forces (N).
         grasp_force: the grasp's force per fingertip (N).
         tip_force_err: [N] tip force minus its target (N).
+        pad_cone_use: [N, 3] each pad's use of its friction cone (None: 0, r_grip 0).
     """
     c = config
     n = len(tip_height_err)
@@ -89,6 +99,11 @@ def reward_terms(
         "r_smooth": -np.mean((action - prev_action) ** 2, axis=1),
         "r_con": np.mean(np.exp(-np.abs(pad_force - grasp_force) / c.sigma_con), axis=1),
         "r_ext": -np.minimum((tip_force_err / c.sigma_ext) ** 2, 1.0),
+        "r_grip": (
+            np.zeros(n)
+            if pad_cone_use is None
+            else -np.mean(np.minimum(pad_cone_use, 1.0) ** 2, axis=1)
+        ),
     }
 
 

@@ -646,6 +646,7 @@ class WritingTask:
             pad_force=truth["pad_force"],
             grasp_force=self.params.grasp.grasp_force,
             tip_force_err=tip_force - np.where(pen_down, self.params.wrist.f_desired, 0.0),
+            pad_cone_use=self.sim.pad_cone_use()[ids] if cfg.reward.r_grip else None,
         )
 
     def _termination(self, ids, truth, now, unstable) -> tuple[np.ndarray, np.ndarray]:
