@@ -66,13 +66,10 @@ def press_voltage(
     chi = e.get("taxel_crosstalk", 0.0)
     if chi:
         f = crosstalk_mix(f, chi, _neighbours(rows, cols))
-    f = creep_play_series(
-        f,
-        e.get("taxel_creep", 0.0),
-        model.creep_time,
-        e.get("taxel_hysteresis", 0.0),
-        1.0 / rate_hz,
-    )
+    creep, hysteresis = e.get("taxel_creep", 0.0), e.get("taxel_hysteresis", 0.0)
+    f = np.asarray(f, dtype=np.float64)  # (a copy only where the forces are not float64)
+    if creep > 0.0 or hysteresis > 0.0:
+        f = creep_play_series(f, creep, model.creep_time, hysteresis, 1.0 / rate_hz)
     delta = e.get("taxel_dead_zone", 0.0)
     v_sat = e.get("taxel_saturation", v_max)
     v = np.empty(f.shape)

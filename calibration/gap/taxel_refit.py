@@ -59,11 +59,18 @@ class PressData:
             [lo[m] for lo, m in zip(self.loaded, self.rows, strict=True)]
         )  # [rows]: the residual row's own taxel is loaded
 
-    def residual(self, voltages: list[np.ndarray]) -> np.ndarray:
+    def residual(self, voltages: list[np.ndarray], extra: int = 0) -> np.ndarray:
         """Simulated minus measured voltage (V) on the counted samples of the usable taxels,
-        the rows in `taxel_of_rows`' order (time-major per recording)."""
-        simulated = [np.ravel(v)[i] for v, i in zip(voltages, self._flat, strict=True)]
-        return np.concatenate(simulated) - self._measured
+        the rows in `taxel_of_rows`' order (time-major per recording), and `extra` entries
+        after them for the caller to fill (written in place: a 60 s fit's rows are ~10 MB)."""
+        n = len(self._measured)
+        out = np.empty(n + extra)
+        start = 0
+        for v, i in zip(voltages, self._flat, strict=True):
+            np.take(np.ravel(v), i, out=out[start : start + len(i)])
+            start += len(i)
+        np.subtract(out[:n], self._measured, out=out[:n])
+        return out
 
     def taxel_of_rows(self) -> np.ndarray:
         """The usable-taxel index (0..K-1) of every residual row."""
@@ -201,11 +208,13 @@ class TaxelFit:
     def residual(self, x: np.ndarray) -> np.ndarray:
         """The data residual (V); with per-taxel gains one more entry pins their mean log to 0
         (the curve's a carries the common scale); with the curve's prior its three rows last."""
-        r = self.data.residual(self.simulate(x))
+        extra = int(bool(self.gains)) + (3 if self.prior is not None else 0)
+        r = self.data.residual(self.simulate(x), extra)
+        n = len(r) - extra
         if self.gains:
-            r = np.append(r, self._pin(len(r)) * np.mean(x[3 + len(self.names) :]))
+            r[n] = self._pin(n) * np.mean(x[3 + len(self.names) :])
         if self.prior is not None:
-            r = np.append(r, self.prior.rows(np.clip(x, self.lo, self.hi)))
+            r[len(r) - 3 :] = self.prior.rows(np.clip(x, self.lo, self.hi))
         return r
 
     @staticmethod
@@ -286,7 +295,10 @@ class TaxelFit:
             step = self.steps[i] if x[i] + self.steps[i] <= self.hi[i] else -self.steps[i]
             xp = x.copy()
             xp[i] += step
-            jg[:, i] = (self.residual(xp)[:nd] - rd) / step
+            column = self.residual(xp)[:nd]
+            column -= rd
+            column /= step
+            jg[:, i] = column
         p = len(x)
         jtj = np.zeros((p, p))
         jtr = np.zeros(p)
