@@ -58,6 +58,7 @@ class PressData:
         self.row_loaded = np.concatenate(
             [lo[m] for lo, m in zip(self.loaded, self.rows, strict=True)]
         )  # [rows]: the residual row's own taxel is loaded
+        self._taxel_of_rows: np.ndarray | None = None
 
     def residual(self, voltages: list[np.ndarray], extra: int = 0) -> np.ndarray:
         """Simulated minus measured voltage (V) on the counted samples of the usable taxels,
@@ -73,8 +74,11 @@ class PressData:
         return out
 
     def taxel_of_rows(self) -> np.ndarray:
-        """The usable-taxel index (0..K-1) of every residual row."""
-        return np.concatenate([np.nonzero(m)[1] for m in self.rows])
+        """The usable-taxel index (0..K-1) of every residual row (computed once: every fit
+        reads it)."""
+        if self._taxel_of_rows is None:
+            self._taxel_of_rows = np.concatenate([np.nonzero(m)[1] for m in self.rows])
+        return self._taxel_of_rows
 
 
 LIT_SHARE = 0.5
@@ -145,6 +149,13 @@ class CurvePrior:
         return np.array([lo[0], lo[1], max(lo[2], 0.0)]), np.array([hi[0], hi[1], min(hi[2], 1.0)])
 
 
+class FrameCount:
+    """A count of simulated frames that several fits add to (`TaxelFit.frames`)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+
 class TaxelFit:
     """Simulates press recordings for a parameter vector [log a, log b, c, effects..., (log
     gains [K] when `gains`)] and fits it (with the curve's `prior`, where given)."""
@@ -157,6 +168,7 @@ class TaxelFit:
         library,
         gains,
         prior: CurvePrior | None = None,
+        frames: FrameCount | None = None,
     ):
         self.data, self.params, self.names, self.library = data, params, names, library
         self.gains = gains
@@ -184,8 +196,9 @@ class TaxelFit:
         self.v_max = t.v_max
         self.rows_taxel = data.taxel_of_rows()
         self.creep_time = CREEP_TIME  # s: held in the LM; `profile_creep_time` profiles it
-        self.simulated_frames = 0
-        """Frames simulated so far (every recording of every `simulate`): the fit's work."""
+        self.frames = FrameCount() if frames is None else frames
+        """Frames simulated (every recording of every `simulate`), shared with the other fits
+        of a workflow where given: their work."""
 
     def model(self, x: np.ndarray) -> TaxelModel:
         x = np.clip(x, self.lo, self.hi)
@@ -202,8 +215,12 @@ class TaxelFit:
     def simulate(self, x: np.ndarray, recs: list[TactilePress] | None = None) -> list[np.ndarray]:
         m, t = self.model(x), self.params.tactile
         recs = self.data.recs if recs is None else recs
-        self.simulated_frames += sum(len(r.force) for r in recs)
+        self.frames.n += sum(len(r.force) for r in recs)
         return [press_voltage(r.force, r.rate_hz, m, t.rows, t.cols, self.v_max) for r in recs]
+
+    @property
+    def simulated_frames(self) -> int:
+        return self.frames.n
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         """The data residual (V); with per-taxel gains one more entry pins their mean log to 0

@@ -50,6 +50,7 @@ from calibration.gap.selection import (
 from calibration.gap.structure import COMMON_MODE_LIMIT, common_mode_ratio
 from calibration.gap.taxel_refit import (
     CurvePrior,
+    FrameCount,
     PressData,
     TaxelFit,
     fit_with_line_search,
@@ -80,8 +81,8 @@ class TaxelTrials:
         self.creep_time = CREEP_TIME  # s: creep's time constant in every fit (`profile_creep_time`)
         self.prior: CurvePrior | None = None
         """The given curve's prior in every fit (set once the noise is known)."""
-        self.fitters: list[TaxelFit] = []
-        """Every fit made (`fitter`), for the workflow's work (`work`)."""
+        self.frames = FrameCount()
+        """The frames every fit made here (`fitter`) simulated: the workflow's work (`work`)."""
 
     def data(self, recs: list[TactilePress]) -> PressData:
         """`recs`' counted samples on the usable taxels."""
@@ -92,16 +93,15 @@ class TaxelTrials:
         where the gain spread is among them), creep at `creep_time` (the default until
         `profile_creep_time` fitted one)."""
         f = TaxelFit(self.fit_data, self.params, free, self.library,
-                     "taxel_gain_spread" in free, self.prior)  # fmt: skip
+                     "taxel_gain_spread" in free, self.prior, self.frames)  # fmt: skip
         f.creep_time = self.creep_time
-        self.fitters.append(f)
         return f
 
     def work(self) -> dict:
         """What the workflow's fits cost so far: the frames they simulated, and that over the
         recordings' frames (`passes`: how many times the model ran over every recording; a
         workflow whose cost is linear in the frames keeps it as the recordings grow)."""
-        simulated = sum(f.simulated_frames for f in self.fitters)
+        simulated = self.frames.n
         frames = sum(len(r.force) for r in self.all)
         return {"simulated_frames": int(simulated), "recording_frames": int(frames),
                 "passes": simulated / max(frames, 1)}  # fmt: skip
