@@ -64,17 +64,31 @@ def test_the_fit_counts_the_frames_it_simulates(misfit):
 
 
 def test_the_workflow_reports_every_frame_its_fits_simulated(monkeypatch):
+    """Counted by another route: every call of the simulation's three entry points (the
+    stage-by-stage model, the fused residual, the fused normal equations with its models
+    side by side) wrapped and its frames summed."""
     import calibration.gap.taxel_refit as refit
     from calibration.gap.taxels import run_tactile_gap
 
     frames = []
-    real = refit.press_voltage
+    real_voltage, real_rows, real_normal = (
+        refit.press_voltage, refit.residual_rows, refit.accumulate_normal)  # fmt: skip
 
-    def counting(force, *args, **kwargs):
+    def voltage(force, *args, **kwargs):
         frames.append(len(force))
-        return real(force, *args, **kwargs)
+        return real_voltage(force, *args, **kwargs)
 
-    monkeypatch.setattr(refit, "press_voltage", counting)
+    def rows(force, *args):
+        frames.append(len(force))
+        return real_rows(force, *args)
+
+    def normal(force, models, *args):
+        frames.append(len(force) * len(models))
+        return real_normal(force, models, *args)
+
+    monkeypatch.setattr(refit, "press_voltage", voltage)
+    monkeypatch.setattr(refit, "residual_rows", rows)
+    monkeypatch.setattr(refit, "accumulate_normal", normal)
     p = SimParams()
     recs = gap_cost_recordings(p, 3.0, {}, 2)
     report = run_tactile_gap(recs, p, load_library(), max_effects=1, progress=False)

@@ -18,6 +18,12 @@ import math
 
 import numpy as np
 
+from calibration.gap.press_kernel import (
+    accumulate_normal,
+    neighbour_lists,
+    pack_model,
+    residual_rows,
+)
 from calibration.recordings import TactilePress
 from calibration.taxel_model import CREEP_TIME, TaxelModel, press_voltage
 from writing_rl.sim.params import SimParams
@@ -59,6 +65,19 @@ class PressData:
             [lo[m] for lo, m in zip(self.loaded, self.rows, strict=True)]
         )  # [rows]: the residual row's own taxel is loaded
         self._taxel_of_rows: np.ndarray | None = None
+        # the compiled kernels' view (`press_kernel`): per recording its forces, where each
+        # frame's rows start ([T + 1]) and each row's taxel, and its slice of the rows
+        self._neighbours = neighbour_lists(*grid)
+        self._kernel_recs = []
+        start = 0
+        for r, m in zip(recs, self.rows, strict=True):
+            t, k = np.nonzero(m)
+            ptr = np.concatenate([[0], np.cumsum(m.sum(axis=1))]).astype(np.int64)
+            rows = slice(start, start + len(t))
+            force = np.ascontiguousarray(r.force, dtype=np.float64)
+            self._kernel_recs.append((force, r.rate_hz, ptr, columns[k].astype(np.int64), rows))
+            start += len(t)
+        self._row_tax = self.taxel_of_rows().astype(np.int64)
 
     def residual(self, voltages: list[np.ndarray], extra: int = 0) -> np.ndarray:
         """Simulated minus measured voltage (V) on the counted samples of the usable taxels,
@@ -72,6 +91,45 @@ class PressData:
             start += len(i)
         np.subtract(out[:n], self._measured, out=out[:n])
         return out
+
+    def model_residual(self, model: TaxelModel, v_max: float, extra: int = 0) -> np.ndarray:
+        """`residual` of `model`'s voltages, simulated frame by frame into the rows
+        (`press_kernel.residual_rows`: nothing the length of a recording is built)."""
+        n = len(self._measured)
+        out = np.empty(n + extra)
+        nb, nbn = self._neighbours
+        for force, rate, ptr, col, rows in self._kernel_recs:
+            s, gains = pack_model(model, rate, v_max, force.shape[1])
+            residual_rows(force, s, gains, nb, nbn, ptr, col, self._measured[rows], out[rows])
+        return out
+
+    def normal_equations(
+        self, models: list[TaxelModel], column: list[int], step: list[float], r: np.ndarray,
+        g: int, v_max: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Finite-difference normal equations at residual r [rows (+ extra)]: model i is the
+        parameters with global entry column[i] (of g) moved by step[i], or every log gain
+        (column -1). Returns J^T J [g, g] and J^T r [g] of the global columns, and of the gain
+        column its per-taxel sums d^2, d r [K'] and cross products [g, K'] (`press_kernel.
+        accumulate_normal`; d is 0 on rows whose own taxel is unloaded)."""
+        k = int(self.use.sum())
+        jtj, jtr = np.zeros((g, g)), np.zeros(g)
+        gd, gr, gc = np.zeros(k), np.zeros(k), np.zeros((g, k))
+        nb, nbn = self._neighbours
+        col = np.asarray(column, dtype=np.int64)
+        stp = np.asarray(step, dtype=np.float64)
+        for force, rate, ptr, cols, rows in self._kernel_recs:
+            packed = [pack_model(m, rate, v_max, force.shape[1]) for m in models]
+            ss = np.stack([p[0] for p in packed])
+            gains = np.stack([p[1] for p in packed])
+            accumulate_normal(force, ss, gains, nb, nbn, ptr, cols, self._row_tax[rows],
+                              self.row_loaded[rows], self._measured[rows], r[rows], col, stp,
+                              jtj, jtr, gd, gr, gc)  # fmt: skip
+        return jtj, jtr, gd, gr, gc
+
+    def frames(self) -> int:
+        """Frames over the recordings (one simulation's work)."""
+        return sum(len(r.force) for r in self.recs)
 
     def taxel_of_rows(self) -> np.ndarray:
         """The usable-taxel index (0..K-1) of every residual row (computed once: every fit
@@ -226,7 +284,8 @@ class TaxelFit:
         """The data residual (V); with per-taxel gains one more entry pins their mean log to 0
         (the curve's a carries the common scale); with the curve's prior its three rows last."""
         extra = int(bool(self.gains)) + (3 if self.prior is not None else 0)
-        r = self.data.residual(self.simulate(x), extra)
+        self.frames.n += self.data.frames()
+        r = self.data.model_residual(self.model(x), self.v_max, extra)
         n = len(r) - extra
         if self.gains:
             r[n] = self._pin(n) * np.mean(x[3 + len(self.names) :])
@@ -302,42 +361,49 @@ class TaxelFit:
     def _normal_equations(
         self, x: np.ndarray, r: np.ndarray, only: list[int] | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
+        """J^T J and J^T r at x (residual r), J by forward differences: one column per free
+        global entry (`only` those, where given), one simultaneous column for every log gain
+        (each taxel's reading depends on its own gain), the prior's rows analytic. Every
+        perturbed model runs side by side through the recordings once
+        (`PressData.normal_equations`)."""
         g = 3 + len(self.names)
         nd = len(self.rows_taxel)  # data rows (the pin, if any, is the last entry)
-        rd = r[:nd]
-        jg = np.zeros((nd, g), order="F")  # column by column: each one contiguous
+        models, column, steps = [], [], []
         for i in self.free_globals:
             if only is not None and i not in only:
                 continue
             step = self.steps[i] if x[i] + self.steps[i] <= self.hi[i] else -self.steps[i]
             xp = x.copy()
             xp[i] += step
-            column = self.residual(xp)[:nd]
-            column -= rd
-            column /= step
-            jg[:, i] = column
+            models.append(self.model(xp))
+            column.append(i)
+            steps.append(step)
+        with_gains = self.gains and (only is None or any(i >= g for i in only))
+        if with_gains:
+            h = 1e-4
+            xp = x.copy()
+            xp[g:] += h
+            models.append(self.model(xp))
+            column.append(-1)
+            steps.append(h)
+        self.frames.n += len(models) * self.data.frames()
+        jtj_g, jtr_g, gd, gr, gc = self.data.normal_equations(
+            models, column, steps, r, g, self.v_max
+        )
         p = len(x)
         jtj = np.zeros((p, p))
         jtr = np.zeros(p)
-        jtj[:g, :g] = jg.T @ jg
-        jtr[:g] = jg.T @ rd
+        jtj[:g, :g] = jtj_g
+        jtr[:g] = jtr_g
         if self.prior is not None:  # the prior's rows, analytic: d row_i / d x_i = w_i
             pr = r[len(r) - 3 :]
             jtj[:3, :3] += np.diag(self.prior.w**2)
             jtr[:3] += self.prior.w * pr
-        if self.gains and (only is None or any(i >= g for i in only)):
-            h = 1e-4
-            xp = x.copy()
-            xp[g:] += h
-            jd = (self.residual(xp)[:nd] - rd) / h  # row i: d r_i / d log g_(taxel of row i)
-            # an unloaded row reads only its neighbours' forces: its own gain has no part in it
-            jd = np.where(self.data.row_loaded, jd, 0.0)
-            tax = self.rows_taxel
-            jtj[g:, g:] = np.diag(np.bincount(tax, jd * jd, self.k))
-            jtr[g:] = np.bincount(tax, jd * rd, self.k)
-            cross = np.stack([np.bincount(tax, jg[:, i] * jd, self.k) for i in range(g)])
-            jtj[:g, g:] = cross
-            jtj[g:, :g] = cross.T
+        if with_gains:
+            jtj[g:, g:] = np.diag(gd)
+            jtr[g:] = gr
+            jtj[:g, g:] = gc
+            jtj[g:, :g] = gc.T
             w = self._pin(nd) / self.k  # the pin's derivative by each log gain
             jtj[g:, g:] += w * w
             jtr[g:] += w * r[nd]
