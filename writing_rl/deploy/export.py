@@ -131,6 +131,12 @@ def export(checkpoint: str | Path, out: str | Path) -> dict:
             "the controller runs the compliant wrist and the estimator: export a run of the "
             "default preset"
         )
+    if config.action_mode not in ("offset", "delta"):
+        raise InhandError(
+            f"{checkpoint}: action mode {config.action_mode!r} (the grasp-frame action, an "
+            "experiment in simulation) is not exported yet: the controller maps offset and "
+            "delta actions"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     module = MeanPolicy(actor).eval()

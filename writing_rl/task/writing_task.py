@@ -6,7 +6,8 @@ TorchRL `EnvBase` and `writing_rl.task.gym_env` as a Gymnasium environment, so b
 One `step` is one 50 Hz policy step (Sec. IV-B.1):
 1. the action a [N, 6] in [-1, 1] is the six flexion joints' desired displacement from the
    grasp's commands, a * `action_scale` rad (or, with `action_mode="delta"`, an increment of
-   a * `delta_scale` rad per step), kept within `max_offset` rad of the grasp's commands and
+   a * `delta_scale` rad per step; with `action_mode="grasp"`, the grasp's own motions:
+   `writing_rl.task.grasp_action`), kept within `max_offset` rad of the grasp's commands and
    inside the joint ranges; the spread joints hold the grasp;
 2. `HandSim.policy_step`: five 250 Hz control cycles, the wrist's compliant controller in each,
    sensors on the last substep;
@@ -39,6 +40,7 @@ from writing_rl.sim.params import SimParams
 from writing_rl.sim.pool import grasped_pool
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.simulator import HandSim
+from writing_rl.task.grasp_action import GRASP_SCALES, grasp_step
 from writing_rl.task.reward import TERMS, RewardConfig, reward_terms, weigh
 from writing_rl.task.sources import PoseSource, PrivilegedSource
 
@@ -55,7 +57,7 @@ from writing_rl.task.strokes import (
 )
 
 NUM_ACTIONS = 6
-ActionMode = Literal["offset", "delta"]
+ActionMode = Literal["offset", "delta", "grasp"]
 ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
 PoseSourceName = Literal["estimator", "estimator:paper", "privileged"]
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSourceName)
@@ -105,6 +107,9 @@ class TaskConfig:
     a * `action_scale` rad."""
     action_scale: float = 0.5  # rad at |a| = 1 (offset mode)
     delta_scale: float = 0.02  # rad per policy step at |a| = 1 (delta mode)
+    grasp_scales: tuple[float, ...] = GRASP_SCALES
+    """m of pad motion per policy step at |a| = 1 in `grasp` mode (`writing_rl.task.
+    grasp_action`: move x, move y, squeeze, lift, shear a, shear b)."""
     max_offset: float = 0.5  # rad: flexion commands stay within this of the grasp's
     max_off_paper_time: float = 0.3  # s with the tip off the paper while writing: terminate
     drop_distance: float = 0.01  # m the grasp may slide along / across the pen: terminate
@@ -138,6 +143,11 @@ class TaskConfig:
         if self.action_mode not in ACTION_MODES:
             raise ParameterError(
                 f"task.action_mode = {self.action_mode!r}: expected one of {ACTION_MODES}"
+            )
+        scales = tuple(self.grasp_scales)
+        if len(scales) != NUM_ACTIONS or not all(math.isfinite(v) and v > 0 for v in scales):
+            raise ParameterError(
+                f"task.grasp_scales = {self.grasp_scales!r}: expected {NUM_ACTIONS} values > 0 (m)"
             )
         for name in (
             "speed",
@@ -488,6 +498,11 @@ class WritingTask:
         grasp = self.q_grasp[:, flex]
         if cfg.action_mode == "offset":
             target = grasp + cfg.action_scale * action
+        elif cfg.action_mode == "grasp":
+            hand = self.params.hand
+            target = q[:, flex] + grasp_step(action, q[:, flex], q[:, sim.index.spread],
+                                             hand.proximal_length, hand.distal_length,
+                                             cfg.grasp_scales)  # fmt: skip
         else:
             target = q[:, flex] + cfg.delta_scale * action
         q[:, flex] = np.clip(target, grasp - cfg.max_offset, grasp + cfg.max_offset)
