@@ -7,7 +7,9 @@ lit stretches beside them) on the usable taxels (dead and stuck ones, flagged as
 them for a parameter vector [log a, log b, c, effects..., (log gains [K])] and fits it
 (Levenberg-Marquardt on finite differences; `taxel_gain_spread` fits one gain per taxel, its
 Jacobian block taken from one simultaneous perturbation since each taxel's reading depends on
-its own gain). `starts_for` and `fit_with_line_search` start and finish a candidate's fit (a
+its own gain). The fits' residuals and normal equations run in `calibration.gap.press_kernel`
+(the model frame by frame, straight into the rows and into J^T J), `simulate` (whole
+voltages [T, K]) through `calibration.taxel_model.press_voltage`. `starts_for` and `fit_with_line_search` start and finish a candidate's fit (a
 grid over the effect's bounds, a bounded 1-D search for thresholds), `value_and_interval` gives
 its value and 95% interval. Which effects to fit and keep is `calibration.gap.taxels`'.
 """
