@@ -121,6 +121,9 @@ def test_bad_scales_are_refused_by_name():
         TaskConfig(grasp_scales=(1e-3,) * 5)
     with pytest.raises(ParameterError, match="grasp_scales"):
         TaskConfig(grasp_scales=(1e-3, 1e-3, 0.0, 1e-3, 1e-3, 1e-3))
+    for bad in (1e-3, ("1e-3",) * 6, (True,) * 6, (float("nan"),) * 6):
+        with pytest.raises(ParameterError, match="grasp_scales"):
+            TaskConfig(grasp_scales=bad)
 
 
 def test_the_task_moves_its_finger_commands_by_the_grasp_step():

@@ -9,9 +9,10 @@ them for a parameter vector [log a, log b, c, effects..., (log gains [K])] and f
 Jacobian block taken from one simultaneous perturbation since each taxel's reading depends on
 its own gain). The fits' residuals and normal equations run in `calibration.gap.press_kernel`
 (the model frame by frame, straight into the rows and into J^T J), `simulate` (whole
-voltages [T, K]) through `calibration.taxel_model.press_voltage`. `starts_for` and `fit_with_line_search` start and finish a candidate's fit (a
-grid over the effect's bounds, a bounded 1-D search for thresholds), `value_and_interval` gives
-its value and 95% interval. Which effects to fit and keep is `calibration.gap.taxels`'.
+voltages [T, K]) through `calibration.taxel_model.press_voltage`. `starts_for` and
+`fit_with_line_search` start and finish a candidate's fit (a grid over the effect's bounds, a
+bounded 1-D search for thresholds), `value_and_interval` gives its value and 95% interval.
+Which effects to fit and keep is `calibration.gap.taxels`'.
 """
 
 from __future__ import annotations

@@ -144,8 +144,13 @@ class TaskConfig:
             raise ParameterError(
                 f"task.action_mode = {self.action_mode!r}: expected one of {ACTION_MODES}"
             )
-        scales = tuple(self.grasp_scales)
-        if len(scales) != NUM_ACTIONS or not all(math.isfinite(v) and v > 0 for v in scales):
+        scales = self.grasp_scales
+        if not (
+            isinstance(scales, tuple | list)
+            and len(scales) == NUM_ACTIONS
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in scales)
+            and all(math.isfinite(v) and v > 0 for v in scales)
+        ):
             raise ParameterError(
                 f"task.grasp_scales = {self.grasp_scales!r}: expected {NUM_ACTIONS} values > 0 (m)"
             )
