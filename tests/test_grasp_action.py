@@ -164,3 +164,32 @@ def test_a_grasp_action_run_trains_and_export_refuses_it_by_name(tmp_path):
     assert saved["train"]["action_mode"] == "grasp"
     with pytest.raises(InhandError, match="action mode 'grasp'"):
         export(run / "policy.torchrl", tmp_path / "out")
+
+
+def test_the_grasp_scales_are_a_training_setting_kept_in_the_run_config():
+    from writing_rl.learn.config import config_from_dict, config_to_dict, make_config
+
+    cfg = make_config(action_mode="grasp", grasp_scales_mm=(0.2, 0.2, 0.1, 0.25, 0.5, 0.5))
+    np.testing.assert_allclose(cfg.task().grasp_scales, [2e-4, 2e-4, 1e-4, 2.5e-4, 5e-4, 5e-4])
+    saved = json.loads(json.dumps(config_to_dict(cfg)))  # as config.json holds it
+    assert saved["grasp_scales_mm"] == [0.2, 0.2, 0.1, 0.25, 0.5, 0.5]
+    assert config_from_dict(saved) == cfg
+    # a run from before the setting existed ran with the defaults
+    del saved["grasp_scales_mm"]
+    np.testing.assert_allclose(config_from_dict(saved).task().grasp_scales, GRASP_SCALES)
+
+
+@pytest.mark.parametrize(
+    "values", [["1", "2"], ["0.2", "0.2", "0", "0.25", "0.5", "0.5"], ["nan"] * 6]
+)
+def test_bad_grasp_scales_on_the_command_line_are_refused_before_the_run_folder(
+    tmp_path, capsys, values
+):
+    from writing_rl.apps.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "--run", str(run), "--quiet", "--action-mode", "grasp"]
+    assert main([*argv, "--grasp-scales-mm", *values]) == 2
+    err = capsys.readouterr().err
+    assert "grasp_scales" in err and "Traceback" not in err
+    assert not run.exists()

@@ -224,7 +224,7 @@ def _train(args: argparse.Namespace) -> int:
                 continue
             value = getattr(args, f"set_{f.name}")
             if value is not None:
-                overrides[f.name] = tuple(value) if f.name == "strokes" else value
+                overrides[f.name] = tuple(value) if isinstance(value, list) else value
         preset = args.preset or "default"
         config = make_config(preset, **overrides)
         if config.ray:  # Ray installed and its head answering, before the run folder
@@ -547,12 +547,14 @@ def _add_train_options(parser: argparse.ArgumentParser) -> None:
                 help=f"(default: {default})",
             )
         elif kind is tuple:
+            numbers = get_args(hints[f.name])[0] is float
             parser.add_argument(
                 flag,
                 dest=f"set_{f.name}",
                 nargs="+",
+                type=float if numbers else str,
                 default=None,
-                help=f"(default: {' '.join(default)})",
+                help=f"(default: {' '.join(f'{v:g}' if numbers else v for v in default)})",
             )
         else:
             parser.add_argument(

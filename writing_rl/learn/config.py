@@ -18,6 +18,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from writing_rl.errors import ParameterError
 from writing_rl.learn.networks import CRITIC_INPUTS, CriticInputs
 from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
+from writing_rl.task.grasp_action import GRASP_SCALES
 from writing_rl.task.reward import RewardConfig
 from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig, WristControl
 
@@ -49,6 +50,10 @@ class TrainConfig:
     """Centre each stroke on the start point (`TaskConfig.centre_strokes`): half the reach."""
     action_mode: ActionMode = TaskConfig.action_mode
     """`TaskConfig.action_mode` (its default is the one default)."""
+    grasp_scales_mm: tuple[float, ...] = tuple(1000.0 * v for v in GRASP_SCALES)
+    """mm of pad motion per policy step at |a| = 1 of the `grasp` action's six channels (move
+    x, move y, squeeze, lift, shear a, shear b; `TaskConfig.grasp_scales`); other modes ignore
+    them."""
     randomize: float = TaskConfig.randomize
     pool_size: int = TaskConfig.pool_size
     pose_source: PoseSourceName = TaskConfig.pose_source
@@ -168,6 +173,7 @@ class TrainConfig:
             glyph_speed=self.glyph_speed_mm_s / 1000,
             centre_strokes=self.centre_strokes,
             action_mode=self.action_mode,
+            grasp_scales=tuple(v / 1000.0 for v in self.grasp_scales_mm),
             randomize=self.randomize,
             pool_size=self.pool_size,
             pose_source=self.pose_source,
@@ -252,6 +258,11 @@ def _check_type(name: str, value: Any, hint: Any) -> None:
     elif hint is float:
         ok = isinstance(value, int | float) and not isinstance(value, bool)
         expected = "a number"
+    elif origin is tuple and get_args(hint)[0] is float:
+        ok = isinstance(value, tuple) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        )
+        expected = "a list of numbers"
     elif origin is tuple:
         ok = isinstance(value, tuple) and all(isinstance(v, str) for v in value)
         expected = "a list of names"
@@ -294,6 +305,7 @@ def make_config(preset: str = "default", **overrides: Any) -> TrainConfig:
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     d = dataclasses.asdict(config)
     d["strokes"] = list(config.strokes)
+    d["grasp_scales_mm"] = list(config.grasp_scales_mm)
     return d
 
 
@@ -312,6 +324,12 @@ def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
         if not isinstance(d["strokes"], list | tuple):
             raise ParameterError(f"train.strokes = {d['strokes']!r}: expected a list of names")
         d["strokes"] = tuple(d["strokes"])
+    if "grasp_scales_mm" in d:
+        if not isinstance(d["grasp_scales_mm"], list | tuple):
+            raise ParameterError(
+                f"train.grasp_scales_mm = {d['grasp_scales_mm']!r}: expected a list of numbers"
+            )
+        d["grasp_scales_mm"] = tuple(d["grasp_scales_mm"])
     return TrainConfig(**d)
 
 
