@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from writing_rl.errors import ParameterError
 from writing_rl.sim.params import SimParams, params_to_dict
-from writing_rl.sim.pool import build_pool
+from writing_rl.sim.grasp import run_grasp
+from writing_rl.sim.pool import build_pool, grasp_holds
 from writing_rl.sim.randomization import randomization_ranges, randomization_table, sample_params
+from writing_rl.sim.simulator import HandSim
 from writing_rl.task.writing_task import TaskConfig, WritingTask
 
 PAPER_SET = {  # Sec. IV-C.3: pen mass, geometry, grasp position, frictions; joint gains
@@ -80,3 +84,32 @@ def test_pool_variants_have_their_own_models_and_the_batch_runs_them():
         assert model.body("pen").mass[0] == pytest.approx(variant.pen.mass)
         assert model.geom("pen_barrel").size[0] == pytest.approx(variant.pen.radius)
     assert len(set(task.variant.tolist())) > 1
+
+
+def test_a_pen_whose_grasp_servo_stops_short_of_its_tolerance_is_kept_not_redrawn():
+    # Draw 9 of seed 0 (a 16.6 g pen): its grasp servo ends at 1.32-1.45 N a pad, outside the
+    # 5% tolerance of 1.5 N at the time limit, yet holds the pen and reaches the paper. The
+    # pool refused such pens and redrew them (7 of the shipped policy's 32, mostly the heavy
+    # ones), so the pool under-represented heavy pens; it must keep them.
+    base = SimParams()
+    rng = np.random.default_rng(0)
+    heavy = [sample_params(base, rng, 1.0) for _ in range(9)][-1]
+    sim = HandSim(heavy, 1, seed=0, variants=[heavy])
+    grasp = run_grasp(sim)
+    assert not grasp.closed[0] and (grasp.pad_force[0] > 1.0).all()  # the case itself
+    assert grasp_holds(grasp, heavy.grasp.grasp_force)[0]
+    pool = build_pool(heavy, 1, seed=0, scale=0.0)  # no redraw possible: refused before
+    assert params_to_dict(pool.params[0]) == params_to_dict(heavy)
+    # a grasp that lost a pad, or went unstable, is not held
+    lost = dataclasses.replace(grasp, pad_force=grasp.pad_force * [[1.0, 0.2, 1.0]])
+    unstable = dataclasses.replace(grasp, unstable=np.ones(1, dtype=bool))
+    assert not grasp_holds(lost, 1.5)[0] and not grasp_holds(unstable, 1.5)[0]
+
+
+def test_the_pool_keeps_its_first_draws_so_its_pens_are_the_randomization_distribution():
+    # With every grasp held, no variant is redrawn: the kept pool is the first-round draws.
+    base = SimParams()
+    rng = np.random.default_rng(0)
+    first = [base] + [sample_params(base, rng, 1.0) for _ in range(15)]
+    pool = build_pool(base, 16, seed=0)
+    assert [params_to_dict(p) for p in pool.params] == [params_to_dict(p) for p in first]

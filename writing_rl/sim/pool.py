@@ -26,6 +26,13 @@ from writing_rl.sim.randomization import sample_params
 from writing_rl.sim.simulator import HandSim
 
 _MAX_ROUNDS = 4
+HELD_FRACTION = 0.5
+"""A variant whose grasp servo did not settle within its tolerance by the time limit is kept
+when every pad still presses at least this share of the grasp force after the pen was let go
+(it holds the pen) and the pen reached the paper. Requiring the tolerance redrew 50 of 256
+draws (seed 0), all of them holding the pen at 1.18-1.5 N a pad and nearly all heavier than
+the nominal pen (their mass 0.47 half-widths above the mean of the kept ones' -0.13): the pool
+was biased towards light pens."""
 
 
 @dataclass(frozen=True)
@@ -60,8 +67,10 @@ def build_pool(
 ) -> GraspedPool:
     """Draw `size` variants (variant 0 is `params` itself), grasp, descend, keep the states.
 
-    A variant whose grasp fails or whose simulation goes unstable is redrawn (a few rounds);
-    if some still fail, raises `InhandError` naming the parameters of one that failed.
+    A variant is kept when its grasp holds the pen (`grasp_holds`) and the wrist's descent
+    put the pen on the paper; one whose grasp fails or whose simulation goes unstable is
+    redrawn (a few rounds); if some still fail, raises `InhandError` naming the parameters of
+    one that failed.
     """
     if size < 1:
         raise InhandError(f"pool size = {size} must be >= 1")
@@ -75,7 +84,7 @@ def build_pool(
         )
         grasp = run_grasp(sim)
         on_paper = descend(sim)
-        ok = grasp.closed & ~grasp.unstable & on_paper
+        ok = grasp_holds(grasp, params.grasp.grasp_force) & on_paper
         snap = sim.snapshot()
         for row, k in enumerate(todo):
             if ok[row]:
@@ -99,3 +108,11 @@ def build_pool(
         quiet_models=tuple(r[2] for r in rows),
         states=states,
     )
+
+
+def grasp_holds(grasp, grasp_force: float) -> np.ndarray:
+    """[N] bool: the scripted grasp holds the pen: stable, and either settled within its
+    tolerance (`closed`) or, at the time limit, every pad pressing at least `HELD_FRACTION`
+    of `grasp_force` (N) once the pen hangs in the grasp."""
+    pressing = (grasp.pad_force >= HELD_FRACTION * grasp_force).all(axis=1)
+    return (grasp.closed | pressing) & ~grasp.unstable
