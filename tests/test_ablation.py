@@ -220,6 +220,43 @@ def test_tool_summary_reads_its_rows():
     assert list(s["within_range_ended_early"]) == ["mass-1"]
     assert s["still_writes_steps"]["mass"]["low"] == -1.0  # most episodes still completed
     assert s["worst"]["name"] == "mass-1.5"  # the fewest episodes completed
+    assert s["ratio_intervals"]["mass+1"] is None  # no per-episode errors: no interval
+    assert s["within_range_over_beyond_noise"] == s["within_range_over_within_noise"] == []
+
+
+def test_tool_ratio_intervals_say_whether_a_setting_is_over_the_goal_beyond_the_noise():
+    def row(name, steps, episodes):
+        s = {
+            "err_mm": float(np.mean(episodes)),
+            "err_mm_episodes": episodes,
+            "completed": 1.0,
+            "held": 1.0,
+            "end_causes": {},
+        }
+        return {"name": name, "steps": steps, "inside_range": True,
+                "strokes": {"circle_small": s, "heart": dict(s)}}  # fmt: skip
+
+    nominal = [0.45, 0.5, 0.55] * 3  # mean 0.5 mm
+    clear = [1.15, 1.2, 1.25] * 3  # 2.4x, far beyond the noise
+    marginal = [0.3, 1.3, 0.5, 1.1, 0.4]  # mean 0.72: 1.44x ... over 1.5x in some resamples
+    spread = [0.2, 1.6, 0.4, 1.4, 0.3]  # mean 0.78: 1.56x, its interval reaching below 1.5x
+    s = tool_sweep.summarize([row("nominal", {}, nominal), row("mass+1", {"mass": 1.0}, clear),
+                              row("mass-1", {"mass": -1.0}, marginal),
+                              row("radius+1", {"radius": 1.0}, spread)])  # fmt: skip
+    lo, hi = s["ratio_intervals"]["mass+1"]
+    assert lo < 1.2 / np.mean(nominal) < hi and lo > 1.5
+    assert s["within_range_over_beyond_noise"] == ["mass+1"]
+    assert s["within_range_over_within_noise"] == ["radius+1"]
+    lo, hi = s["ratio_intervals"]["radius+1"]
+    assert lo < 1.5 < hi and hi - lo > 1.0  # five scattered episodes: a wide interval
+    # the interval narrows with more episodes of the same spread, and is reproducible
+    wide = tool_sweep.ratio_interval(spread, nominal)
+    narrow = tool_sweep.ratio_interval(spread * 8, nominal * 8)
+    assert narrow[1] - narrow[0] < (wide[1] - wide[0]) / 2
+    assert tool_sweep.ratio_interval(spread, nominal) == wide
+    assert tool_sweep.ratio_interval([0.7, 0.7, 0.7], [0.5, 0.5]) == pytest.approx([1.4, 1.4])
+    assert tool_sweep.ratio_interval([0.7], nominal) is None  # one episode: no interval
+    assert tool_sweep.ratio_interval([0.7, float("nan"), 0.8], nominal) is not None
 
 
 def test_tool_sweep_runs_on_a_tiny_policy(ablation_root, tmp_path):

@@ -48,6 +48,26 @@ GRASP_FAILURES = ("slid", "tilted", "grip lost")
 """End causes (`writing_rl.task.writing_task.END_CAUSES`) that mean the grasp did not hold."""
 WITHIN_RANGE_LIMIT = 1.5
 """The issue's goal: inside the range the small circle's error within 1.5x of nominal."""
+INTERVAL_LEVEL = 0.9
+"""The ratios' bootstrap intervals (over episodes, `ratio_interval`) cover this share."""
+_BOOTSTRAP_DRAWS = 4000
+
+
+def ratio_interval(errors, nominal_errors, level: float = INTERVAL_LEVEL, seed: int = 0):
+    """A bootstrap percentile interval (`level`) of mean(`errors`) / mean(`nominal_errors`),
+    each resampled over its own episodes (per-episode errors, mm; non-finite ones dropped):
+    how far the episodes' sensor noise alone moves a ratio of a few episodes. None with
+    fewer than two finite episodes on either side."""
+    a = np.asarray([e for e in errors if math.isfinite(e)], dtype=float)
+    b = np.asarray([e for e in nominal_errors if math.isfinite(e)], dtype=float)
+    if len(a) < 2 or len(b) < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    num = rng.choice(a, (_BOOTSTRAP_DRAWS, len(a))).mean(axis=1)
+    den = rng.choice(b, (_BOOTSTRAP_DRAWS, len(b))).mean(axis=1)
+    tail = 100 * (1 - level) / 2
+    lo, hi = np.percentile(num / den, [tail, 100 - tail])
+    return [float(lo), float(hi)]
 
 
 @dataclass(frozen=True)
@@ -147,6 +167,7 @@ def _summary(per_episode: list[dict]) -> dict:
             for k in ("max_slide_mm", "max_tilt_deg")
         },
         "err_mm": mean("x_err_mm") / 2 + mean("y_err_mm") / 2,
+        "err_mm_episodes": [m["x_err_mm"] / 2 + m["y_err_mm"] / 2 for m in per_episode],
         "completed": float(np.mean([m["completed"] for m in per_episode])),
         "held": float(np.mean([c not in GRASP_FAILURES for c in ends])),
         "end_causes": dict(Counter(ends)),
@@ -209,8 +230,11 @@ def sweep(
 
 def summarize(rows: list[dict]) -> dict:
     """Against the nominal pen (the first row): the small circle's largest error ratio inside
-    the range (the goal: <= `WITHIN_RANGE_LIMIT`), the settings inside the range where an
-    episode ended early (and why), the worst setting, and per property how far out it still
+    the range (the goal: <= `WITHIN_RANGE_LIMIT`); each row's ratio's bootstrap interval over
+    episodes (`ratio_interval`; None where a row has no per-episode errors or fewer than two)
+    and the settings inside the range over the goal beyond that noise (the interval's low end
+    above it) or within it (the ratio above, the low end not); the settings inside the range
+    where an episode ended early (and why), the worst setting, and per property how far out it still
     writes (`writes`: most episodes of each stroke completed, the small circle within 1.5x
     nominal), in half-widths."""
     nominal = rows[0]["strokes"]["circle_small"]["err_mm"]
@@ -244,10 +268,23 @@ def summarize(rows: list[dict]) -> dict:
                 ok.append(k)
             sides[side] = ok[-1]
         reach[prop] = sides
+    nominal_eps = rows[0]["strokes"]["circle_small"].get("err_mm_episodes", [])
+    interval = {
+        r["name"]: ratio_interval(r["strokes"]["circle_small"].get("err_mm_episodes", []),
+                                  nominal_eps)
+        for r in rows
+    }  # fmt: skip
+    known = [r["name"] for r in inside if r is not rows[0] and interval[r["name"]]]
     return {
         "nominal_circle_small_err_mm": nominal,
         "within_range_max_ratio": max(ratio[r["name"]] for r in inside),
         "within_range_goal_met": all(ratio[r["name"]] <= WITHIN_RANGE_LIMIT for r in inside),
+        "ratio_interval_level": INTERVAL_LEVEL,
+        "ratio_intervals": interval,
+        "within_range_over_beyond_noise": [n for n in known if interval[n][0] > WITHIN_RANGE_LIMIT],
+        "within_range_over_within_noise": [
+            n for n in known if interval[n][0] <= WITHIN_RANGE_LIMIT < ratio[n]
+        ],
         "within_range_ended_early": {
             r["name"]: {s: m["end_causes"] for s, m in r["strokes"].items() if m["completed"] < 1.0}
             for r in inside
@@ -269,7 +306,9 @@ def markdown(report: dict) -> str:
     lines = [
         f"Pen sweep of {report['checkpoint']} ({report['episodes']} episodes per stroke; "
         f"err = mean of Table I's x and y errors, mm; steps in randomization half-widths, "
-        "|steps| <= 1 inside the range trained on).",
+        "|steps| <= 1 inside the range trained on; the ratio's bracket: its "
+        f"{100 * s.get('ratio_interval_level', INTERVAL_LEVEL):.0f}% bootstrap interval over "
+        "the episodes).",
         "",
         "| setting | values | inside | circle_small err | ratio | heart err | contact "
         "| f_ext N | held | max slide mm | max tilt deg | ends |",
@@ -285,7 +324,8 @@ def markdown(report: dict) -> str:
         )
         lines.append(
             f"| {r['name']} | {values} | {'yes' if r['inside_range'] else 'no'} | "
-            f"{c['err_mm']:.2f} | {c['err_mm'] / nominal:.2f} | {h['err_mm']:.2f} | "
+            f"{c['err_mm']:.2f} | {c['err_mm'] / nominal:.2f}{_interval_text(s, r['name'])} | "
+            f"{h['err_mm']:.2f} | "
             f"{(c['contact_fraction'] + h['contact_fraction']) / 2:.2f} | "
             f"{c['f_ext_mean_N']:.2f} +- {c['f_ext_std_N']:.2f} | "
             f"{min(c['held'], h['held']):.2f} | {max(c['max_slide_mm'], h['max_slide_mm']):.1f} | "
@@ -299,6 +339,9 @@ def markdown(report: dict) -> str:
         f"Inside the randomization range the small circle's error is at most "
         f"{s['within_range_max_ratio']:.2f}x nominal ({nominal:.2f} mm; goal <= "
         f"{WITHIN_RANGE_LIMIT}x: {'met' if s['within_range_goal_met'] else 'not met'}).",
+        "Over the goal inside the range beyond the episodes' noise (the interval's low end above "
+        f"{WITHIN_RANGE_LIMIT}x): {_names(s.get('within_range_over_beyond_noise'))}; over it "
+        f"within the noise: {_names(s.get('within_range_over_within_noise'))}.",
         "Inside the range, episodes ended early at: "
         + (
             "; ".join(
@@ -315,6 +358,15 @@ def markdown(report: dict) -> str:
         f"{s['worst']['ratio']:.2f}x nominal; episodes: {s['worst']['end_causes']}).",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _names(names) -> str:
+    return ", ".join(names or []) or "none"
+
+
+def _interval_text(summary: dict, name: str) -> str:
+    interval = summary.get("ratio_intervals", {}).get(name)
+    return "" if interval is None else f" ({interval[0]:.2f}-{interval[1]:.2f})"
 
 
 UNITS = {"radius": ("mm", 1e3), "length": ("mm", 1e3), "mass": ("g", 1e3)}
