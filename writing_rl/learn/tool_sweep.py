@@ -231,12 +231,12 @@ def sweep(
 def summarize(rows: list[dict]) -> dict:
     """Against the nominal pen (the first row): the small circle's largest error ratio inside
     the range (the goal: <= `WITHIN_RANGE_LIMIT`); each row's ratio's bootstrap interval over
-    episodes (`ratio_interval`; None where a row has no per-episode errors or fewer than two)
-    and the settings inside the range over the goal beyond that noise (the interval's low end
-    above it) or within it (the ratio above, the low end not); the settings inside the range
-    where an episode ended early (and why), the worst setting, and per property how far out it still
-    writes (`writes`: most episodes of each stroke completed, the small circle within 1.5x
-    nominal), in half-widths."""
+    episodes (`ratio_interval`; None where a row has no per-episode errors, or fewer than
+    two) and the settings inside the range over the goal beyond that noise (the interval's
+    low end above it) or within it (the ratio above, the low end not); the settings inside
+    the range where an episode ended early (and why); the worst setting; and per property how
+    far out it still writes (`writes`: most episodes of each stroke completed, the small
+    circle within 1.5x nominal), in half-widths."""
     nominal = rows[0]["strokes"]["circle_small"]["err_mm"]
 
     def writes(row) -> bool:
