@@ -30,9 +30,9 @@ HELD_FRACTION = 0.5
 """A variant whose grasp servo did not settle within its tolerance by the time limit is kept
 when every pad still presses at least this share of the grasp force after the pen was let go
 (it holds the pen) and the pen reached the paper. Requiring the tolerance redrew 50 of 256
-draws (seed 0), all of them holding the pen at 1.18-1.5 N a pad and nearly all heavier than
-the nominal pen (their mass 0.47 half-widths above the mean of the kept ones' -0.13): the pool
-was biased towards light pens."""
+draws (seed 0), all of them holding the pen at 1.18-1.5 N a pad and most of them heavy (their
+mass +0.47 randomization half-widths on average, the others' -0.13): the pool was biased
+towards light pens."""
 
 
 @dataclass(frozen=True)
