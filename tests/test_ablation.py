@@ -257,6 +257,9 @@ def test_tool_ratio_intervals_say_whether_a_setting_is_over_the_goal_beyond_the_
     assert tool_sweep.ratio_interval([0.7, 0.7, 0.7], [0.5, 0.5]) == pytest.approx([1.4, 1.4])
     assert tool_sweep.ratio_interval([0.7], nominal) is None  # one episode: no interval
     assert tool_sweep.ratio_interval([0.7, float("nan"), 0.8], nominal) is not None
+    lo, hi = tool_sweep.mean_interval(spread)
+    assert lo < np.mean(spread) < hi and tool_sweep.mean_interval([0.4]) is None
+    assert tool_sweep.mean_interval([0.4, 0.4, 0.4]) == pytest.approx([0.4, 0.4])
 
 
 def test_tool_sweep_runs_on_a_tiny_policy(ablation_root, tmp_path):

@@ -53,6 +53,18 @@ INTERVAL_LEVEL = 0.9
 _BOOTSTRAP_DRAWS = 4000
 
 
+def mean_interval(errors, level: float = INTERVAL_LEVEL, seed: int = 0):
+    """A bootstrap percentile interval (`level`) of the mean of per-episode `errors` (mm;
+    non-finite ones dropped); None with fewer than two finite episodes."""
+    a = np.asarray([e for e in errors if math.isfinite(e)], dtype=float)
+    if len(a) < 2:
+        return None
+    means = np.random.default_rng(seed).choice(a, (_BOOTSTRAP_DRAWS, len(a))).mean(axis=1)
+    tail = 100 * (1 - level) / 2
+    lo, hi = np.percentile(means, [tail, 100 - tail])
+    return [float(lo), float(hi)]
+
+
 def ratio_interval(errors, nominal_errors, level: float = INTERVAL_LEVEL, seed: int = 0):
     """A bootstrap percentile interval (`level`) of mean(`errors`) / mean(`nominal_errors`),
     each resampled over its own episodes (per-episode errors, mm; non-finite ones dropped):
@@ -386,7 +398,7 @@ def plot_property(report: dict, prop: str, path: str | Path) -> None:
     nominal_value = report["nominal"][prop]
     rows.sort(key=lambda r: r["values"].get(prop, nominal_value))
     x = np.array([r["values"].get(prop, nominal_value) for r in rows]) * factor
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6, 5.5), sharex=True)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6, 5.8), sharex=True)
     lo, hi = np.array(report["randomization"][prop]) * factor
     for ax in (top, bottom):
         ax.axvspan(lo, hi, color="tab:green", alpha=0.12, label="randomization range")
@@ -395,6 +407,11 @@ def plot_property(report: dict, prop: str, path: str | Path) -> None:
     for stroke, color in zip(report["strokes"], ("tab:blue", "tab:orange"), strict=False):
         err = np.array([r["strokes"][stroke]["err_mm"] for r in rows])
         top.plot(x, err, "o-", color=color, label=stroke)
+        bars = [mean_interval(r["strokes"][stroke].get("err_mm_episodes", [])) for r in rows]
+        if all(b is not None for b in bars):  # the episodes' spread of each mean
+            lo, hi = np.array(bars).T
+            top.errorbar(x, err, yerr=[err - lo, hi - err], fmt="none", ecolor=color,
+                         capsize=3, lw=1)  # fmt: skip
         failed = np.array([r["strokes"][stroke]["completed"] < 1 for r in rows])
         top.plot(x[failed], err[failed], "x", color="tab:red", ms=12, mew=2)
         contact = [r["strokes"][stroke]["contact_fraction"] for r in rows]
@@ -405,6 +422,7 @@ def plot_property(report: dict, prop: str, path: str | Path) -> None:
     top.set_ylabel("Table I error, mean of x and y (mm)")
     top.set_title(
         f"pen {prop}: the policy zero-shot (x: an episode did not complete;\n"
+        f"bars: the mean's {100 * INTERVAL_LEVEL:.0f}% bootstrap interval over the episodes;\n"
         f"dashed: {WITHIN_RANGE_LIMIT}x the nominal small circle)",
         fontsize=9,
     )
