@@ -177,6 +177,37 @@ def test_the_writer_paces_its_glyphs_at_the_policys_glyph_speed_or_the_one_asked
         assert "--glyph-speed" in capsys.readouterr().err
 
 
+def test_the_arm_carries_a_share_of_each_glyph_along_the_line_while_the_fingers_write(capsys):
+    """`write_text(arm_follow=a)` (`inhand write --arm-follow`): inside a glyph the wrist stage
+    follows a x the target's offset along the line (x), low-passed with `ARM_FOLLOW_TAU`, and
+    never moves across it (y); the fingers then cover less of the glyph's width. With 0 the
+    stage stays where the carry left it."""
+    from writing_rl.apps.cli import main
+    from writing_rl.learn.write import ARM_FOLLOW_TAU
+
+    actor, config, params = load_policy(SHIPPED)
+    runs = {a: write_text(actor, params, config, "w", arm_follow=a) for a in (0.0, 0.3)}
+    assert runs[0.3]["arm_follow"] == 0.3
+    still = runs[0.0]["wrist_xy"][0]
+    assert np.abs(still).max() == 0.0
+    wrist, target = runs[0.3]["wrist_xy"][0], runs[0.3]["target"][0]
+    glyph = runs[0.3]["glyphs"][0]
+    gain = 1.0 - math.exp(-1.0 / (params.physics.policy_hz * ARM_FOLLOW_TAU))
+    expected, offset = [], 0.0
+    for tx in target[:, 0] - glyph.centre[0]:  # back to the glyph's frame
+        offset += gain * (0.3 * tx - offset)
+        expected.append(offset)
+    np.testing.assert_allclose(wrist[:, 0], expected, atol=1e-12)
+    assert np.abs(wrist[:, 1]).max() == 0.0 and np.ptp(wrist[:, 0]) > 0.002
+    # the fingers' share of the drawn width: the tip's x relative to the stage
+    tip, down = runs[0.3]["tip"][0], runs[0.3]["pen_down"][0]
+    fingers = np.ptp((tip[:, 0] - wrist[:, 0])[down]) / np.ptp(tip[down, 0])
+    assert fingers < 0.85
+    for bad in ("1.5", "-0.1", "nan"):
+        assert main(["write", "1", "--arm-follow", bad, "--out", "never.png"]) == 2
+        assert "--arm-follow" in capsys.readouterr().err
+
+
 class _PushOneFinger(torch.nn.Module):
     """An "actor" that drives one finger's flexion to its limit: it throws the pen away."""
 

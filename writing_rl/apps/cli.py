@@ -349,15 +349,25 @@ def _ablation(args: argparse.Namespace) -> int:
 
 def _write(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, load_policy
-    from writing_rl.learn.write import glyph_metrics, plot_text, write_text
+    from writing_rl.learn.write import ARM_FOLLOW, glyph_metrics, plot_text, write_text
     from writing_rl.task.strokes import glyph_line
 
     _at_least("--size", args.size, 0.1)  # mm
     _at_least("--speed", args.speed, 0.1)  # mm/s (None: the policy's)
+    follow = ARM_FOLLOW if args.arm_follow is None else args.arm_follow
+    if not (follow == follow and 0.0 <= follow <= 1.0):  # NaN fails the first
+        raise InhandError(f"--arm-follow {follow!r}: expected a share from 0 to 1")
     glyph_line(args.text, size=args.size / 1000.0)  # bad text: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
     run = write_text(
-        actor, params, config, args.text, args.size, progress=not args.quiet, speed_mm_s=args.speed
+        actor,
+        params,
+        config,
+        args.text,
+        args.size,
+        progress=not args.quiet,
+        speed_mm_s=args.speed,
+        arm_follow=follow,
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -873,6 +883,14 @@ def _parser_write(sub) -> None:
         type=float,
         default=None,
         help="mm/s along each glyph (default: the speed the policy trained its glyphs at)",
+    )
+    write.add_argument(
+        "--arm-follow",
+        type=float,
+        default=None,
+        help="share (0-1) of each glyph's width along the line that the arm carries while the "
+        "fingers write it (default: writing_rl.learn.write.ARM_FOLLOW, 0.3; 0: the arm moves "
+        "only between glyphs)",
     )
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")

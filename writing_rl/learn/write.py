@@ -10,6 +10,12 @@ the wrist lifts the pen, the fingers hold their commands, the wrist stage moves 
 the distance between the glyphs' centres on the line, and the next glyph begins with the pen
 still lifted (its stroke starts with a pen-up move to its first point and lowers the pen).
 
+Inside a glyph the arm helps too (`arm_follow`, default `ARM_FOLLOW`): the wrist stage moves
+along the line by that share of the target's offset from the glyph's centre (low-passed,
+`ARM_FOLLOW_TAU`), so the fingers cover the rest of the glyph's width. The fingers' sideways
+reach is what slides the pads on the pen (README, "Which moves make the pads slip"): with the
+arm still, a wide glyph such as "w" dropped the pen by the grasp sliding in most sentences.
+
 Everything runs in one simulated episode with the policy's mean action: one grasp, one pen,
 the estimator tracking throughout. The traces are in the line's frame (m): the first glyph's
 centre where the pen tip stood at the start, x along the line.
@@ -31,7 +37,7 @@ from writing_rl.learn.traces import STEP_KEYS, new_trace, trace_step
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
-from writing_rl.task.writing_task import END_CAUSES, WritingTask
+from writing_rl.task.writing_task import END_CAUSES, TARGET, WritingTask
 
 DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
 """The digits' size (15 mm), the size the glyphs are trained and evaluated at."""
@@ -39,6 +45,10 @@ CARRY_SPEED = 0.05  # m/s: the arm's speed along the line between glyphs
 _XY = ("tip", "estimate", "target")
 LIFT_STEPS = 10  # policy steps for the wrist to lift the pen before the arm moves (0.2 s)
 SETTLE_STEPS = 5  # policy steps at rest before the next glyph
+ARM_FOLLOW = 0.3
+"""Default share of a glyph's target offset along the line that the arm carries (0: the
+wrist stage stays at the glyph's centre while the fingers write it, as before 24 December)."""
+ARM_FOLLOW_TAU = 0.1  # s: the arm's low-pass on the target offset it follows within a glyph
 
 
 def _actor_action(actor, observation: np.ndarray) -> np.ndarray:
@@ -77,19 +87,24 @@ def write_text(
     seed: int = 0,
     progress: bool = False,
     speed_mm_s: float | None = None,
+    arm_follow: float = ARM_FOLLOW,
 ) -> dict:
     """Write `text` at cap height `size_mm` with the policy `actor` (the run's `TrainConfig`
     `config` sets the task; no randomization), each glyph drawn at `speed_mm_s` (mm/s along
-    it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`). Returns
+    it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`), the arm
+    carrying `arm_follow` (0 to 1) of each glyph's target offset along the line. Returns
     the traces, per glyph: `glyphs` (the
     `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
     [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
     an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None),
-    `touch_force`, `text`, `size_mm` and `speed_mm_s` (the glyphs' pace)."""
+    `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow` and
+    `wrist_xy` [T_k, 2] per glyph (m, the wrist stage's command from the line's start)."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
+    if not (math.isfinite(arm_follow) and 0.0 <= arm_follow <= 1.0):
+        raise ParameterError(f"arm follow = {arm_follow!r} must be a share from 0 to 1")
     glyphs = glyph_line(text, size=size_mm / 1000.0)
     strokes = tuple(g.stroke for g in glyphs)
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
@@ -101,7 +116,7 @@ def write_text(
     r = task.reset(strokes=np.zeros(1, np.int64))
     origin0 = task.origin[0].copy()
     stage0 = task.sim.wrist_xy()[0]
-    out = {k: [] for k in STEP_KEYS}
+    out = {k: [] for k in (*STEP_KEYS, "wrist_xy")}
     completed = np.zeros(len(glyphs), dtype=bool)
     alive, dropped_at, drop_cause = True, None, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
@@ -112,7 +127,8 @@ def write_text(
                 q_now = task.sim.finger_targets()[0]
                 r = _carry(task, task.sim.wrist_xy()[0], stage0 + shift, q_now)
             r = task.begin_stroke(k, origin0 + [*shift, 0.0])
-        trace = _write_glyph(task, actor, r, alive, bar)
+        trace = _write_glyph(task, actor, r, alive, bar, arm_follow)
+        trace["wrist_xy"] = trace["wrist_xy"] - stage0
         if alive and not trace["alive"]:
             dropped_at, drop_cause = k, END_CAUSES[int(task.end_cause[0])]
         alive = trace.pop("alive")
@@ -132,15 +148,28 @@ def write_text(
         "text": text,
         "size_mm": size_mm,
         "speed_mm_s": 1000.0 * cfg.glyph_pace,
+        "arm_follow": arm_follow,
     }
 
 
-def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
-    """One glyph's stroke with the policy, from result `r`; traces in the glyph's frame."""
+def _write_glyph(task: WritingTask, actor, r, alive: bool, bar, arm_follow: float) -> dict:
+    """One glyph's stroke with the policy, from result `r`, the arm following `arm_follow` of
+    the target's offset along the line (x) from the glyph's centre, where the carry left the
+    wrist stage; traces in the glyph's frame."""
     k = int(task.stroke[0])
     steps = int(task.stroke_len[k]) - 1
     rec = new_trace()
+    centre = task.sim.wrist_xy()[0].copy()  # the stage where the carry left it (m)
+    dt = 1.0 / task.params.physics.policy_hz
+    gain = 1.0 - math.exp(-dt / ARM_FOLLOW_TAU)
+    offset = np.zeros(2)
+    wrist = []
     for _ in range(steps if alive else 0):
+        if arm_follow > 0.0:  # the target at this step's end, stroke frame (m)
+            target = task.targets(task.t + 1)[0, TARGET["pos"]]
+            offset += gain * (arm_follow * target * [1.0, 0.0] - offset)
+            task.sim.set_wrist_xy((centre + offset)[None])
+        wrist.append(centre + offset)
         r = task.step(_actor_action(actor, r.observation))
         trace_step(rec, r, task.targets(), np.ones(1, dtype=bool), task)
         bar.update(1)
@@ -155,6 +184,7 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar) -> dict:
     }
     trace |= {k: np.array(rec[k], dtype=float).reshape(n) for k in ("force",)}
     trace |= {k: np.array(rec[k], dtype=bool).reshape(n) for k in ("pen_down", "active")}
+    trace["wrist_xy"] = np.array(wrist, dtype=float).reshape(n, 2)
     trace["completed"] = alive and int(task.t[0]) >= steps
     trace["alive"] = alive
     return trace
