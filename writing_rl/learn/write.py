@@ -100,7 +100,8 @@ def write_text(
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
     an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None),
     `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow` and
-    `wrist_xy` [T_k, 2] per glyph (m, the wrist stage's command from the line's start)."""
+    `wrist_xy` [T_k, 2] per glyph (m, from the line's start: where the stage stood when the
+    glyph began plus the arm's offset at each step, the command it was sent)."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
     if not (math.isfinite(arm_follow) and 0.0 <= arm_follow <= 1.0):
