@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from writing_rl.errors import ParameterError
-from writing_rl.sim.params import SimParams, params_to_dict
 from writing_rl.sim.grasp import run_grasp
+from writing_rl.sim.params import SimParams, params_to_dict
 from writing_rl.sim.pool import build_pool, grasp_holds
 from writing_rl.sim.randomization import randomization_ranges, randomization_table, sample_params
 from writing_rl.sim.simulator import HandSim
