@@ -18,7 +18,7 @@ from writing_rl.apps.bench_legibility import pen_samples
 from writing_rl.errors import ParameterError
 from writing_rl.json_text import dumps
 from writing_rl.learn.config import make_config
-from writing_rl.learn.evaluate import SHIPPED, load_policy
+from writing_rl.learn.evaluate import SHIPPED, load_policy, text_run
 from writing_rl.learn.train import Trainer
 from writing_rl.learn.write import glyph_metrics, plot_text, write_text
 from writing_rl.sim.params import SimParams
@@ -206,6 +206,11 @@ def test_the_arm_carries_a_share_of_each_glyph_along_the_line_while_the_fingers_
     for bad in ("1.5", "-0.1", "nan"):
         assert main(["write", "1", "--arm-follow", bad, "--out", "never.png"]) == 2
         assert "--arm-follow" in capsys.readouterr().err
+        assert main(["evaluate", "--arm-follow", bad, "--json", "never.json"]) == 2
+        assert "--arm-follow" in capsys.readouterr().err
+    # evaluate's text is this writer: its share reaches the writer
+    flat, line = text_run(actor, params, config, "1", 15.0, arm_follow=0.0)
+    assert line["arm_follow"] == 0.0 and np.abs(line["wrist_xy"][0]).max() == 0.0
 
 
 class _PushOneFinger(torch.nn.Module):

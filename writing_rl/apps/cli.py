@@ -266,6 +266,16 @@ def evaluation_path(checkpoint: Path, json_arg: str | None) -> Path:
     return checkpoint.parent / "evaluate.json"
 
 
+def _arm_follow(value: float | None) -> float:
+    """`--arm-follow` (None: `writing_rl.learn.write.ARM_FOLLOW`), refused unless in [0, 1]."""
+    from writing_rl.learn.write import ARM_FOLLOW
+
+    follow = ARM_FOLLOW if value is None else value
+    if not (follow == follow and 0.0 <= follow <= 1.0):  # NaN fails the first
+        raise InhandError(f"--arm-follow {follow!r}: expected a share from 0 to 1")
+    return follow
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, evaluate_checkpoint, write_report
 
@@ -280,6 +290,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         size_mm=args.size,
         episodes=args.episodes,
         glyph_speed_mm_s=args.glyph_speed,
+        arm_follow=_arm_follow(args.arm_follow),
     )
     out = evaluation_path(path, args.json)  # write_report makes its folder
     write_report(report, runs, out.with_suffix(""))
@@ -349,14 +360,12 @@ def _ablation(args: argparse.Namespace) -> int:
 
 def _write(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, load_policy
-    from writing_rl.learn.write import ARM_FOLLOW, glyph_metrics, plot_text, write_text
+    from writing_rl.learn.write import glyph_metrics, plot_text, write_text
     from writing_rl.task.strokes import glyph_line
 
     _at_least("--size", args.size, 0.1)  # mm
     _at_least("--speed", args.speed, 0.1)  # mm/s (None: the policy's)
-    follow = ARM_FOLLOW if args.arm_follow is None else args.arm_follow
-    if not (follow == follow and 0.0 <= follow <= 1.0):  # NaN fails the first
-        raise InhandError(f"--arm-follow {follow!r}: expected a share from 0 to 1")
+    follow = _arm_follow(args.arm_follow)
     glyph_line(args.text, size=args.size / 1000.0)  # bad text: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
     run = write_text(
@@ -771,6 +780,13 @@ def _parser_evaluate(sub) -> None:
         help="mm/s along the digits and the text (default: the pace the policy trained its "
         "glyphs at; the shapes keep theirs); give --json too, or it replaces the run's own "
         "evaluate.json",
+    )
+    evaluate.add_argument(
+        "--arm-follow",
+        type=float,
+        default=None,
+        help="the text's writer: the share (0-1) of each glyph along the line the arm carries "
+        "(default: writing_rl.learn.write.ARM_FOLLOW, 0.3; 0: as before 24 December)",
     )
     evaluate.add_argument("--quiet", action="store_true")
     evaluate.set_defaults(func=_evaluate)

@@ -29,7 +29,13 @@ from writing_rl.errors import InhandError
 from writing_rl.json_text import dumps
 from writing_rl.learn.networks import make_networks
 from writing_rl.learn.traces import new_trace, trace_step
-from writing_rl.learn.write import DEFAULT_SIZE_MM, glyph_metrics, plot_text, write_text
+from writing_rl.learn.write import (
+    ARM_FOLLOW,
+    DEFAULT_SIZE_MM,
+    glyph_metrics,
+    plot_text,
+    write_text,
+)
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
 from writing_rl.task.strokes import DEFAULT_SPEED, DIGITS, SHAPES, make_stroke
@@ -259,11 +265,20 @@ def digit_episodes(
     return report, subset(run, list(range(n)))
 
 
-def text_run(actor, params: SimParams, config, text: str, size_mm: float, progress=False):
-    """`text` written glyph by glyph (`writing_rl.learn.write`), as one run in `rollout`'s
-    form (traces [1, T, ...], the line's frame) for `metrics` and `plot_runs`, and its
-    per-glyph legibility (`write.glyph_metrics`)."""
-    run = write_text(actor, params, config, text, size_mm, progress=progress)
+def text_run(
+    actor,
+    params: SimParams,
+    config,
+    text: str,
+    size_mm: float,
+    progress=False,
+    arm_follow: float = ARM_FOLLOW,
+):
+    """`text` written glyph by glyph (`writing_rl.learn.write`, the arm following
+    `arm_follow` of each glyph), as one run in `rollout`'s form (traces [1, T, ...], the
+    line's frame) for `metrics` and `plot_runs`, and its per-glyph legibility
+    (`write.glyph_metrics`)."""
+    run = write_text(actor, params, config, text, size_mm, progress=progress, arm_follow=arm_follow)
     flat = {k: np.concatenate(run[k])[None] for k in ("tip", "estimate", "target", "pen_down")}
     flat |= {k: np.concatenate(run[k])[None] for k in ("force", "active")}
     flat["completed"] = np.array([bool(run["completed"].all())])
@@ -279,9 +294,11 @@ def evaluate_checkpoint(
     size_mm: float = DEFAULT_SIZE_MM,
     episodes: int = 1,
     glyph_speed_mm_s: float | None = None,
+    arm_follow: float = ARM_FOLLOW,
 ):
-    """Report (`shapes`, `digits`, `text`) and the runs, for the checkpoint at `path`; the
-    text is written glyph by glyph at cap height `size_mm` (`inhand write`'s writer); each
+    """Report (`shapes`, `digits`, `text`, and the `arm_follow` the text was written with) and
+    the runs, for the checkpoint at `path`; the text is written glyph by glyph at cap height
+    `size_mm` (`inhand write`'s writer, the arm following `arm_follow` of each glyph); each
     digit `episodes` times (`digit_episodes`: one episode says little, a checkpoint's digit
     count moves by 2 between seeds); digits and text at `glyph_speed_mm_s` (None: the pace
     the policy trained its glyphs at, `TrainConfig.glyph_speed_mm_s`)."""
@@ -294,7 +311,7 @@ def evaluate_checkpoint(
         config = dataclasses.replace(config, glyph_speed_mm_s=float(glyph_speed_mm_s))
     if not text.strip():
         raise InhandError(f"evaluate text {text!r} has nothing to write")
-    flat, line = text_run(actor, params, config, text, size_mm, progress)
+    flat, line = text_run(actor, params, config, text, size_mm, progress, arm_follow)
     digits, digit_run = digit_episodes(actor, params, config, episodes, progress=progress)
     runs = {
         "shapes": rollout(actor, params, config, tuple(SHAPES), progress=progress),
@@ -314,6 +331,7 @@ def evaluate_checkpoint(
         "shapes": 1000.0 * task.speed,
         "glyphs": 1000.0 * task.glyph_pace,
     }
+    report["arm_follow"] = arm_follow
     report["table_i"] = TABLE_I
     return report, runs
 
