@@ -853,7 +853,11 @@ def _parser_tools(sub) -> None:
         help="also writes .md and one PNG per property beside it (default: %(default)s)",
     )
     tools.add_argument(
-        "--episodes", type=int, default=3, help="per stroke and value (default: %(default)s)"
+        "--episodes",
+        type=int,
+        default=9,
+        help="per stroke and value (default: %(default)s; with 3 a ratio moves by +-30%% "
+        "between runs)",
     )
     tools.add_argument(
         "--properties",

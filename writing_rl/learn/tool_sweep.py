@@ -203,7 +203,7 @@ def measure(actor, params: SimParams, config, setting: Setting, episodes: int) -
 
 def sweep(
     path: str | Path,
-    episodes: int = 3,
+    episodes: int = 9,
     properties=PROPERTIES,
     steps=STEPS,
     combinations: dict | None = None,
