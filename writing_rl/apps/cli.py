@@ -34,7 +34,7 @@ import json
 import sys
 from pathlib import Path
 
-from writing_rl.errors import InhandError
+from writing_rl.errors import InhandError, ParameterError
 
 
 def _at_least(option: str, value, least: float) -> None:
@@ -267,13 +267,14 @@ def evaluation_path(checkpoint: Path, json_arg: str | None) -> Path:
 
 
 def _arm_follow(value: float | None) -> float:
-    """`--arm-follow` (None: `writing_rl.learn.write.ARM_FOLLOW`), refused unless in [0, 1]."""
-    from writing_rl.learn.write import ARM_FOLLOW
+    """`--arm-follow` (None: `writing_rl.learn.write.ARM_FOLLOW`), refused before any work
+    unless a share in [0, 1] (`write.check_arm_follow`)."""
+    from writing_rl.learn.write import ARM_FOLLOW, check_arm_follow
 
-    follow = ARM_FOLLOW if value is None else value
-    if not (follow == follow and 0.0 <= follow <= 1.0):  # NaN fails the first
-        raise InhandError(f"--arm-follow {follow!r}: expected a share from 0 to 1")
-    return follow
+    try:
+        return check_arm_follow(ARM_FOLLOW if value is None else value)
+    except ParameterError:
+        raise InhandError(f"--arm-follow {value!r}: expected a share from 0 to 1") from None
 
 
 def _evaluate(args: argparse.Namespace) -> int:

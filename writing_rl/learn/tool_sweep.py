@@ -53,16 +53,23 @@ INTERVAL_LEVEL = 0.9
 _BOOTSTRAP_DRAWS = 4000
 
 
+def _resampled_means(errors, rng: np.random.Generator) -> np.ndarray | None:
+    """`_BOOTSTRAP_DRAWS` means of `errors` resampled with replacement (non-finite ones
+    dropped); None with fewer than two finite ones."""
+    a = np.asarray([e for e in errors if math.isfinite(e)], dtype=float)
+    return rng.choice(a, (_BOOTSTRAP_DRAWS, len(a))).mean(axis=1) if len(a) >= 2 else None
+
+
+def _percentile_interval(samples: np.ndarray, level: float) -> list[float]:
+    tail = 100 * (1 - level) / 2
+    return [float(v) for v in np.percentile(samples, [tail, 100 - tail])]
+
+
 def mean_interval(errors, level: float = INTERVAL_LEVEL, seed: int = 0):
     """A bootstrap percentile interval (`level`) of the mean of per-episode `errors` (mm;
     non-finite ones dropped); None with fewer than two finite episodes."""
-    a = np.asarray([e for e in errors if math.isfinite(e)], dtype=float)
-    if len(a) < 2:
-        return None
-    means = np.random.default_rng(seed).choice(a, (_BOOTSTRAP_DRAWS, len(a))).mean(axis=1)
-    tail = 100 * (1 - level) / 2
-    lo, hi = np.percentile(means, [tail, 100 - tail])
-    return [float(lo), float(hi)]
+    means = _resampled_means(errors, np.random.default_rng(seed))
+    return None if means is None else _percentile_interval(means, level)
 
 
 def ratio_interval(errors, nominal_errors, level: float = INTERVAL_LEVEL, seed: int = 0):
@@ -70,16 +77,9 @@ def ratio_interval(errors, nominal_errors, level: float = INTERVAL_LEVEL, seed: 
     each resampled over its own episodes (per-episode errors, mm; non-finite ones dropped):
     how far the episodes' sensor noise alone moves a ratio of a few episodes. None with
     fewer than two finite episodes on either side."""
-    a = np.asarray([e for e in errors if math.isfinite(e)], dtype=float)
-    b = np.asarray([e for e in nominal_errors if math.isfinite(e)], dtype=float)
-    if len(a) < 2 or len(b) < 2:
-        return None
     rng = np.random.default_rng(seed)
-    num = rng.choice(a, (_BOOTSTRAP_DRAWS, len(a))).mean(axis=1)
-    den = rng.choice(b, (_BOOTSTRAP_DRAWS, len(b))).mean(axis=1)
-    tail = 100 * (1 - level) / 2
-    lo, hi = np.percentile(num / den, [tail, 100 - tail])
-    return [float(lo), float(hi)]
+    num, den = _resampled_means(errors, rng), _resampled_means(nominal_errors, rng)
+    return None if num is None or den is None else _percentile_interval(num / den, level)
 
 
 @dataclass(frozen=True)

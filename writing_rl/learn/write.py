@@ -51,6 +51,13 @@ wrist stage stays at the glyph's centre while the fingers write it, as before 24
 ARM_FOLLOW_TAU = 0.1  # s: the arm's low-pass on the target offset it follows within a glyph
 
 
+def check_arm_follow(arm_follow: float) -> float:
+    """`arm_follow` itself, refused (`ParameterError`, naming it) unless a share in [0, 1]."""
+    if not (math.isfinite(arm_follow) and 0.0 <= arm_follow <= 1.0):
+        raise ParameterError(f"arm follow = {arm_follow!r}: expected a share from 0 to 1")
+    return arm_follow
+
+
 def _actor_action(actor, observation: np.ndarray) -> np.ndarray:
     obs = torch.from_numpy(observation)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -104,8 +111,7 @@ def write_text(
     glyph began plus the arm's offset at each step, the command it was sent)."""
     if not (math.isfinite(size_mm) and size_mm > 0):
         raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
-    if not (math.isfinite(arm_follow) and 0.0 <= arm_follow <= 1.0):
-        raise ParameterError(f"arm follow = {arm_follow!r} must be a share from 0 to 1")
+    check_arm_follow(arm_follow)
     glyphs = glyph_line(text, size=size_mm / 1000.0)
     strokes = tuple(g.stroke for g in glyphs)
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
