@@ -65,6 +65,14 @@ def test_a_setting_out_of_range_is_refused_before_the_run_folder(tmp_path, capsy
     assert not run.exists()
 
 
+def test_a_widened_randomization_names_a_bad_entry_before_the_run_folder(tmp_path, capsys):
+    run = tmp_path / "run"
+    setting = ["--randomize-widths", "pen.pad_friction=0.4", "pen.mass=2"]
+    assert main(["train", "--run", str(run), "--quiet", *setting]) == 2
+    assert "pen.mass = 2.0: expected a half-width in [0, 1)" in _one_line(capsys)
+    assert not run.exists()
+
+
 @pytest.mark.parametrize(
     ("setting", "message"),
     [

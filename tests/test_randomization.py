@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import re
 
 import numpy as np
 import pytest
@@ -113,3 +115,60 @@ def test_the_pool_keeps_its_first_draws_so_its_pens_are_the_randomization_distri
     first = [base] + [sample_params(base, rng, 1.0) for _ in range(15)]
     pool = build_pool(base, 16, seed=0)
     assert [params_to_dict(p) for p in pool.params] == [params_to_dict(p) for p in first]
+
+
+def test_a_width_override_widens_its_row_alone_and_leaves_the_other_draws_as_they_were():
+    base = SimParams()
+    widths = {"pen.pad_friction": 0.4}  # the table's 0.25
+    lo, hi = randomization_ranges(base, 1.0, widths)["pen.pad_friction"]
+    assert (lo, hi) == pytest.approx((0.6, 1.4))
+    rng_plain, rng_wide = np.random.default_rng(3), np.random.default_rng(3)
+    plain = [sample_params(base, rng_plain) for _ in range(300)]
+    wide = [sample_params(base, rng_wide, 1.0, widths) for _ in range(300)]
+    friction = np.array([p.pen.pad_friction for p in wide])
+    assert friction.min() < 0.7 and friction.max() > 1.3  # beyond the table's 0.75-1.25
+    assert ((friction >= 0.6 - 1e-12) & (friction <= 1.4 + 1e-12)).all()
+    for a, b in zip(plain, wide, strict=True):
+        da, db = params_to_dict(a), params_to_dict(b)
+        da["pen"].pop("pad_friction"), db["pen"].pop("pad_friction")
+        assert da == db  # every other row drew the same values
+    # a field the table leaves fixed can be randomized; width 0 removes a row
+    assert "pen.tip_radius" in randomization_ranges(base, 1.0, {"pen.tip_radius": 0.1})
+    assert "pen.mass" not in randomization_ranges(base, 1.0, {"pen.mass": 0.0})
+
+
+@pytest.mark.parametrize(
+    ("entries", "message"),
+    [
+        (("pen.padfriction=0.4",), "'pen.padfriction': not a parameter with a range"),
+        (("pen.pad_friction",), "expected section.name=half-width"),
+        (("pen.pad_friction=wide",), "expected section.name=half-width"),
+        (("pen.pad_friction=1.2",), "expected a half-width in [0, 1)"),
+        (("pen.pad_friction=0.3", "pen.pad_friction=0.4"), "given twice"),
+    ],
+)
+def test_a_bad_width_override_is_refused_naming_it(entries, message):
+    from writing_rl.learn.config import TrainConfig
+
+    with pytest.raises(ParameterError, match=re.escape(message)):
+        TrainConfig(randomize_widths=entries)
+
+
+def test_a_run_trains_on_the_widened_pool_and_its_config_keeps_the_widths(tmp_path):
+    from writing_rl.learn.config import TrainConfig, config_from_dict, config_to_dict
+
+    cfg = TrainConfig(randomize_widths=("pen.pad_friction=0.9",), pool_size=6)
+    again = config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
+    assert again == cfg and again.task().randomize_widths == (("pen.pad_friction", 0.9),)
+    pool = WritingTask(config=again.task(), num_envs=1, seed=0).pool
+    rng = np.random.default_rng(0)  # the pool's own draws: pool seed 0
+    expected = [SimParams()] + [
+        sample_params(SimParams(), rng, 1.0, {"pen.pad_friction": 0.9}) for _ in range(5)
+    ]
+    assert [p.pen.pad_friction for p in pool.params] == pytest.approx(
+        [p.pen.pad_friction for p in expected]
+    )
+    assert min(p.pen.pad_friction for p in pool.params) < 0.75  # outside the table's range
+    assert [m.geom("pen_barrel").friction[0] for m in pool.models] == pytest.approx(
+        [p.pen.pad_friction for p in pool.params]
+    )

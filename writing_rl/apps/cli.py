@@ -574,7 +574,13 @@ def _add_train_options(parser: argparse.ArgumentParser) -> None:
                 nargs="+",
                 type=float if numbers else str,
                 default=None,
-                help=f"(default: {' '.join(f'{v:g}' if numbers else v for v in default)})",
+                **(
+                    {"metavar": _TRAIN_OPTION_METAVAR[f.name]}
+                    if f.name in _TRAIN_OPTION_METAVAR
+                    else {}
+                ),
+                help=_TRAIN_OPTION_HELP.get(f.name, "")
+                + f"(default: {' '.join(f'{v:g}' if numbers else v for v in default) or 'none'})",
             )
         else:
             parser.add_argument(
@@ -595,8 +601,13 @@ _TRAIN_OPTION_HELP = {
     "speed": "m/s along the shapes (Table I's pace by default) ",
     "glyph_speed_mm_s": "mm/s along the digits and text, in training and in this policy's "
     "evaluation and writing; 0: --speed ",
+    "randomize_widths": "in training, replace (or add) rows of the randomization table: "
+    "section.name=half-width entries, e.g. pen.pad_friction=0.4 (the table's 0.25); "
+    "evaluation and inhand tools keep the table ",
 }
 """Help for the training options whose name alone does not say enough."""
+
+_TRAIN_OPTION_METAVAR = {"randomize_widths": "SECTION.NAME=W"}
 
 
 def _parser_sim_demo(sub) -> None:

@@ -18,6 +18,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from writing_rl.errors import ParameterError
 from writing_rl.learn.networks import CRITIC_INPUTS, CriticInputs
 from writing_rl.sim.params import SimParams, params_from_dict, read_json_file
+from writing_rl.sim.randomization import parse_widths
 from writing_rl.task.grasp_action import GRASP_SCALES
 from writing_rl.task.reward import RewardConfig
 from writing_rl.task.writing_task import ActionMode, PoseSourceName, TaskConfig, WristControl
@@ -55,6 +56,10 @@ class TrainConfig:
     x, move y, squeeze, lift, shear a, shear b; `TaskConfig.grasp_scales`); other modes ignore
     them."""
     randomize: float = TaskConfig.randomize
+    randomize_widths: tuple[str, ...] = ()
+    """`section.name=w` entries replacing (or adding) rows of the randomization table in
+    training, e.g. `pen.pad_friction=0.4` (the table's 0.25): a run trained on a wider range
+    than the one its policy is judged on. Evaluation and the pen sweep keep the table."""
     pool_size: int = TaskConfig.pool_size
     pose_source: PoseSourceName = TaskConfig.pose_source
     wrist: WristControl = TaskConfig.wrist
@@ -175,6 +180,7 @@ class TrainConfig:
             action_mode=self.action_mode,
             grasp_scales=tuple(v / 1000.0 for v in self.grasp_scales_mm),
             randomize=self.randomize,
+            randomize_widths=tuple(parse_widths(self.randomize_widths).items()),
             pool_size=self.pool_size,
             pose_source=self.pose_source,
             wrist=self.wrist,
@@ -306,6 +312,7 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     d = dataclasses.asdict(config)
     d["strokes"] = list(config.strokes)
     d["grasp_scales_mm"] = list(config.grasp_scales_mm)
+    d["randomize_widths"] = list(config.randomize_widths)
     return d
 
 
@@ -330,6 +337,13 @@ def config_from_dict(d: Mapping[str, Any]) -> TrainConfig:
                 f"train.grasp_scales_mm = {d['grasp_scales_mm']!r}: expected a list of numbers"
             )
         d["grasp_scales_mm"] = tuple(d["grasp_scales_mm"])
+    if "randomize_widths" in d:
+        if not isinstance(d["randomize_widths"], list | tuple):
+            raise ParameterError(
+                f"train.randomize_widths = {d['randomize_widths']!r}: expected a list of "
+                "section.name=w entries"
+            )
+        d["randomize_widths"] = tuple(d["randomize_widths"])
     return TrainConfig(**d)
 
 

@@ -7,13 +7,14 @@ runs the grasp and the descent for all of them in one batch, and keeps each vari
 its state with the pen on the paper in force mode. An environment reset then assigns a variant
 and copies its state (`HandSim.restore`): microseconds instead of seconds.
 
-Pools are cached per process by (parameters, size, seed, scale), so environments built with the
-same settings share one.
+Pools are cached per process by (parameters, size, seed, scale, widths), so environments built
+with the same settings share one.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import mujoco
@@ -53,19 +54,37 @@ _CACHE: dict[tuple, GraspedPool] = {}
 
 
 def grasped_pool(
-    params: SimParams, size: int, seed: int = 0, scale: float = 1.0, nthread: int = 1
+    params: SimParams,
+    size: int,
+    seed: int = 0,
+    scale: float = 1.0,
+    nthread: int = 1,
+    widths: Mapping[str, float] | None = None,
 ) -> GraspedPool:
     """The pool for these settings (built on first use, then cached)."""
-    key = (json.dumps(params_to_dict(params), sort_keys=True), size, seed, scale)
+    widths = dict(widths or {})
+    key = (
+        json.dumps(params_to_dict(params), sort_keys=True),
+        size,
+        seed,
+        scale,
+        json.dumps(widths, sort_keys=True),
+    )
     if key not in _CACHE:
-        _CACHE[key] = build_pool(params, size, seed, scale, nthread)
+        _CACHE[key] = build_pool(params, size, seed, scale, nthread, widths)
     return _CACHE[key]
 
 
 def build_pool(
-    params: SimParams, size: int, seed: int = 0, scale: float = 1.0, nthread: int = 1
+    params: SimParams,
+    size: int,
+    seed: int = 0,
+    scale: float = 1.0,
+    nthread: int = 1,
+    widths: Mapping[str, float] | None = None,
 ) -> GraspedPool:
-    """Draw `size` variants (variant 0 is `params` itself), grasp, descend, keep the states.
+    """Draw `size` variants (variant 0 is `params` itself; `widths` override the randomization
+    table's half-widths, `writing_rl.sim.randomization`), grasp, descend, keep the states.
 
     A variant is kept when its grasp holds the pen (`grasp_holds`) and the wrist's descent
     put the pen on the paper; one whose grasp fails or whose simulation goes unstable is
@@ -75,7 +94,7 @@ def build_pool(
     if size < 1:
         raise InhandError(f"pool size = {size} must be >= 1")
     rng = np.random.default_rng(seed)
-    variants = [params] + [sample_params(params, rng, scale) for _ in range(size - 1)]
+    variants = [params] + [sample_params(params, rng, scale, widths) for _ in range(size - 1)]
     kept: dict[int, tuple] = {}
     for _ in range(_MAX_ROUNDS):
         todo = [k for k in range(size) if k not in kept]
@@ -92,7 +111,7 @@ def build_pool(
                 kept[k] = (variants[k], model, quiet, {f: v[row] for f, v in snap.items()})
             else:
                 failed = variants[k]
-                variants[k] = sample_params(params, rng, scale)
+                variants[k] = sample_params(params, rng, scale, widths)
         if len(kept) == size:
             break
     else:

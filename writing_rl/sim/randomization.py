@@ -5,13 +5,18 @@ The table is the parameter table itself: a field of `writing_rl.sim.params` decl
 (the default, or what a parameter or calibration file sets), where `s` is the run's overall
 `scale` (0 switches randomization off, 1 is the table). Tuples (per-joint gains) draw each
 entry independently. Draws are clipped to each field's allowed range, and the pen's grasp
-height to the pen's length, so every draw is a valid `SimParams`.
+height to the pen's length, so every draw is a valid `SimParams`. A run may change a row's
+half-width, or randomize a field the table leaves fixed (`widths`, `section.name` -> w; the
+CLI's `--randomize-widths pen.pad_friction=0.4`): training on a wider range than the one a
+policy is judged on (`inhand tools` shades the table's).
 
 Nothing is written twice: `randomization_table` reads the ranges from the field metadata.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -36,26 +41,76 @@ class RandomizedField:
         return f"{self.section}.{self.name}"
 
 
-def randomization_table(params: SimParams | None = None) -> list[RandomizedField]:
-    """Every randomized field, in declaration order."""
-    params = SimParams() if params is None else params
-    rows = []
+def _numeric_fields(params: SimParams) -> dict[str, tuple]:
+    """`section.name` -> (field, section name) of every field with an allowed range."""
+    out = {}
     for section_field in fields(params):
-        section = getattr(params, section_field.name)
-        for f in fields(section):
-            width = f.metadata.get("randomize", 0.0)
-            if width > 0.0:
-                lo, hi = f.metadata["range"]
-                rows.append(
-                    RandomizedField(section_field.name, f.name, width, lo, hi, f.metadata["unit"])
-                )
+        for f in fields(getattr(params, section_field.name)):
+            if "range" in f.metadata:
+                out[f"{section_field.name}.{f.name}"] = (f, section_field.name)
+    return out
+
+
+def check_widths(widths: Mapping[str, float], params: SimParams | None = None) -> None:
+    """Refuse (`ParameterError`, naming it) a width override whose path is not a field with an
+    allowed range or whose half-width is not in [0, 1)."""
+    known = _numeric_fields(SimParams() if params is None else params)
+    for path, w in widths.items():
+        if path not in known:
+            table = ", ".join(row.path for row in randomization_table())
+            raise ParameterError(
+                f"randomize width {path!r}: not a parameter with a range (section.name; the "
+                f"table's rows: {table})"
+            )
+        if not (isinstance(w, int | float) and math.isfinite(w) and 0.0 <= w < 1.0):
+            raise ParameterError(f"randomize width {path} = {w!r}: expected a half-width in [0, 1)")
+
+
+def parse_widths(entries: Iterable[str]) -> dict[str, float]:
+    """`section.name=w` strings (the CLI's and a run config's form) -> {path: w}, checked
+    (`check_widths`); a malformed entry or a path given twice raises `ParameterError`."""
+    out: dict[str, float] = {}
+    for entry in entries:
+        path, sep, value = str(entry).partition("=")
+        try:
+            w = float(value) if sep else math.nan
+        except ValueError:
+            w = math.nan
+        if not sep or not math.isfinite(w):
+            raise ParameterError(
+                f"randomize width {entry!r}: expected section.name=half-width, e.g. "
+                "pen.pad_friction=0.4"
+            )
+        if path in out:
+            raise ParameterError(f"randomize width {path!r} is given twice")
+        out[path] = w
+    check_widths(out)
+    return out
+
+
+def randomization_table(
+    params: SimParams | None = None, widths: Mapping[str, float] | None = None
+) -> list[RandomizedField]:
+    """Every randomized field, in declaration order: the parameter table's half-widths, with
+    `widths` (`section.name` -> w, checked) replacing or adding rows (w = 0 removes one)."""
+    params = SimParams() if params is None else params
+    widths = dict(widths or {})
+    check_widths(widths, params)
+    rows = []
+    for path, (f, section) in _numeric_fields(params).items():
+        width = widths.get(path, f.metadata.get("randomize", 0.0))
+        if width > 0.0:
+            lo, hi = f.metadata["range"]
+            rows.append(RandomizedField(section, f.name, width, lo, hi, f.metadata["unit"]))
     return rows
 
 
-def randomization_ranges(params: SimParams, scale: float = 1.0) -> dict[str, tuple]:
+def randomization_ranges(
+    params: SimParams, scale: float = 1.0, widths: Mapping[str, float] | None = None
+) -> dict[str, tuple]:
     """`section.name` -> (low, high) of the draws around `params` (tuples: per entry)."""
     out = {}
-    for row in randomization_table(params):
+    for row in randomization_table(params, widths):
         v = np.asarray(getattr(getattr(params, row.section), row.name), dtype=float)
         lo, hi = v * (1 - row.width * scale), v * (1 + row.width * scale)
         lo = np.maximum(lo, row.lo) if row.lo is not None else lo
@@ -64,14 +119,21 @@ def randomization_ranges(params: SimParams, scale: float = 1.0) -> dict[str, tup
     return out
 
 
-def sample_params(params: SimParams, rng: np.random.Generator, scale: float = 1.0) -> SimParams:
-    """One randomized copy of `params` (a new, validated `SimParams`)."""
+def sample_params(
+    params: SimParams,
+    rng: np.random.Generator,
+    scale: float = 1.0,
+    widths: Mapping[str, float] | None = None,
+) -> SimParams:
+    """One randomized copy of `params` (a new, validated `SimParams`), `widths` overriding the
+    table's half-widths. The rows draw in declaration order, so changing one row's width leaves
+    every other row's draws as they were (for the same `rng`)."""
     if not (0.0 <= scale <= 2.0):
         raise ParameterError(f"randomization scale = {scale!r} is out of range: allowed [0, 2]")
     if scale == 0.0:
         return params
     updates: dict[str, dict] = {}
-    for path, (lo, hi) in randomization_ranges(params, scale).items():
+    for path, (lo, hi) in randomization_ranges(params, scale, widths).items():
         section, name = path.split(".")
         value = np.asarray(rng.uniform(lo, hi))
         value = tuple(float(x) for x in value) if value.ndim else float(value)

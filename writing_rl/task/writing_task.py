@@ -38,6 +38,7 @@ import numpy as np
 from writing_rl.errors import ParameterError
 from writing_rl.sim.params import SimParams
 from writing_rl.sim.pool import grasped_pool
+from writing_rl.sim.randomization import check_widths
 from writing_rl.sim.rng import EnvRandom
 from writing_rl.sim.simulator import HandSim
 from writing_rl.task.grasp_action import GRASP_SCALES, grasp_step
@@ -122,6 +123,9 @@ class TaskConfig:
     touch_force: float = 0.02  # N: the tip touches the paper above this force
     pool_size: int = 32  # grasped model variants (domain randomization draws)
     randomize: float = 1.0  # scale of the randomization table (0: off)
+    randomize_widths: tuple[tuple[str, float], ...] = ()
+    """(`section.name`, half-width) pairs replacing or adding rows of the randomization table
+    (`writing_rl.sim.randomization`) for this task's pool; () the table as declared."""
     pool_seed: int = 0
     pose_source: PoseSourceName = "estimator"
     """Where the observation's pen pose and extrinsic contact come from: `estimator` (the
@@ -175,6 +179,9 @@ class TaskConfig:
             raise ParameterError(f"task.max_tilt_deg = {self.max_tilt_deg!r}: allowed (0, 90]")
         if self.pool_size < 1:
             raise ParameterError(f"task.pool_size = {self.pool_size} must be >= 1")
+        if len({path for path, _ in self.randomize_widths}) < len(self.randomize_widths):
+            raise ParameterError(f"task.randomize_widths = {self.randomize_widths!r}: a path twice")
+        check_widths(dict(self.randomize_widths))
         if self.pose_source not in POSE_SOURCES:
             raise ParameterError(
                 f"task.pose_source = {self.pose_source!r}: expected one of {POSE_SOURCES}"
@@ -350,7 +357,14 @@ class WritingTask:
         self.config = TaskConfig() if config is None else config
         self.num_envs = num_envs
         cfg = self.config
-        self.pool = grasped_pool(self.params, cfg.pool_size, cfg.pool_seed, cfg.randomize, nthread)
+        self.pool = grasped_pool(
+            self.params,
+            cfg.pool_size,
+            cfg.pool_seed,
+            cfg.randomize,
+            nthread,
+            dict(cfg.randomize_widths),
+        )
         self.sim = HandSim(self.params, num_envs, seed=seed, nthread=nthread)
         self.sim.wrist.fixed[:] = cfg.wrist == "fixed"
         self.rng = self.sim.rng
