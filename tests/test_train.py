@@ -48,6 +48,8 @@ def test_a_two_iteration_run_writes_config_events_and_a_checkpoint(tiny_run):
         "train/entropy",
         "train/kl_approx",
         "train/lr",
+        "train/critic_lr",
+        "train/explained_variance",
         "reward/r_pos",
         "reward/r_ext",
         "track/x_err_mm",

@@ -87,6 +87,10 @@ class TrainConfig:
     """The weight of the grip term (`RewardConfig.r_grip`: -mean over pads of their friction-
     cone use squared, per step; not in the paper). 0: off, the paper's six terms."""
     lr: float = 3e-4
+    critic_lr: float = 0.0
+    """The value network's own learning rate; 0: `lr` (one rate for both, as before). A
+    fine-tune at a small `lr` otherwise teaches its fresh critic slowly too (README, "The
+    shipped policy")."""
     gamma: float = 0.99
     lmbda: float = 0.95
     clip_epsilon: float = 0.2
@@ -229,6 +233,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
         for name in (
             "entropy_coeff",
             "critic_coeff",
+            "critic_lr",
             "randomize",
             "picture_minutes",
             "critic_warmup_frames",

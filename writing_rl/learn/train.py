@@ -83,6 +83,38 @@ class _JSONState:
         self._set(json.loads(state["json"]))
 
 
+class _OptimizerState:
+    """The optimizer as a checkpoint component that also loads the one-group state of runs
+    from before the critic had its own learning rate (`TrainConfig.critic_lr`): that group's
+    parameters, in `params` order, are split into this optimizer's groups by identity."""
+
+    def __init__(self, optim: torch.optim.Optimizer, params: list[torch.nn.Parameter]):
+        self.optim, self.params = optim, params
+
+    def state_dict(self) -> dict:
+        return self.optim.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        groups = self.optim.param_groups
+        if len(state["param_groups"]) == 1 and len(groups) > 1:
+            (old,) = state["param_groups"]
+            position = {id(p): i for i, p in enumerate(self.params)}
+            order = [position[id(p)] for g in groups for p in g["params"]]
+            new_index = {old_i: new_i for new_i, old_i in enumerate(order)}
+            saved = state["state"]
+            state = {
+                "state": {new_index[int(i)]: v for i, v in saved.items()},
+                "param_groups": [],
+            }
+            start = 0
+            for g in groups:
+                n = len(g["params"])
+                hyper = {k: v for k, v in old.items() if k != "params"} | {"lr": g["lr"]}
+                state["param_groups"].append({**hyper, "params": list(range(start, start + n))})
+                start += n
+        self.optim.load_state_dict(state)
+
+
 OBS = observation_slices()
 _STAGING = re.compile(r"\.(?P<target>.+)\.(?P<what>stage|archive|backup)-[0-9a-f]{32}")
 """torchrl.checkpoint's temporary names beside a checkpoint being written (`Checkpoint.save`,
@@ -161,7 +193,15 @@ class Trainer:
             loss_critic_type="smooth_l1",
         )
         # fused: one kernel for all parameters (5% of the update on 2 cores, same algorithm)
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=True)
+        critic_ids = {id(p) for p in self.critic.parameters()}
+        groups = [
+            {"params": [p for p in self.loss.parameters() if id(p) not in critic_ids]},
+            {
+                "params": [p for p in self.loss.parameters() if id(p) in critic_ids],
+                "lr": c.critic_lr or c.lr,
+            },
+        ]
+        self.optim = torch.optim.Adam(groups, lr=c.lr, fused=True)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(c.frames_per_batch),
             sampler=SamplerWithoutReplacement(),
@@ -188,7 +228,7 @@ class Trainer:
         self.components = {
             "actor": self.actor,
             "critic": self.critic,
-            "optim": self.optim,
+            "optim": _OptimizerState(self.optim, list(self.loss.parameters())),
             "rng": self.rng_state,
             "env_rng": _JSONState(env_rng_get, env_rng_set),
             "run": _JSONState(run_get, run_set),
@@ -459,6 +499,8 @@ class Trainer:
                 count += 1
         stats = {f"train/{k}": v / count for k, v in sums.items()}
         stats["train/lr"] = self.optim.param_groups[0]["lr"]
+        stats["train/critic_lr"] = self.optim.param_groups[1]["lr"]
+        stats["train/explained_variance"] = explained_variance(batch)
         stats["train/critic_warmup"] = float(warmup)
         nxt = batch["next"]
         for t in TERMS:
@@ -479,6 +521,16 @@ class Trainer:
         stats["episode/done_fraction"] = float(done.float().mean())
         stats["episode/terminated"] = float(nxt["terminated"].float().sum())
         return stats
+
+
+def explained_variance(batch: TensorDict) -> float:
+    """1 - Var(value target - value) / Var(value target) over a batch after `GAE` (the critic's
+    values and their GAE targets): 1 a critic that predicts the returns, 0 one no better than
+    their mean, negative worse; NaN for a batch whose targets do not vary."""
+    target = batch["value_target"].reshape(-1)
+    value = batch["state_value"].reshape(-1)
+    var = float(target.var())
+    return 1.0 - float((target - value).var()) / var if var > 0 else float("nan")
 
 
 def train_main(
