@@ -140,7 +140,8 @@ def test_a_width_override_widens_its_row_alone_and_leaves_the_other_draws_as_the
 @pytest.mark.parametrize(
     ("entries", "message"),
     [
-        (("pen.padfriction=0.4",), "'pen.padfriction': not a parameter with a range"),
+        (("pen.padfriction=0.4",), "'pen.padfriction': not a real-valued parameter"),
+        (("tactile.rows=0.1",), "'tactile.rows': not a real-valued parameter"),
         (("pen.pad_friction",), "expected section.name=half-width"),
         (("pen.pad_friction=wide",), "expected section.name=half-width"),
         (("pen.pad_friction=1.2",), "expected a half-width in [0, 1)"),

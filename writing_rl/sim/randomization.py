@@ -41,12 +41,19 @@ class RandomizedField:
         return f"{self.section}.{self.name}"
 
 
+def _is_real(value) -> bool:
+    values = value if isinstance(value, tuple) else (value,)
+    return bool(values) and all(isinstance(v, float) for v in values)
+
+
 def _numeric_fields(params: SimParams) -> dict[str, tuple]:
-    """`section.name` -> (field, section name) of every field with an allowed range."""
+    """`section.name` -> (field, section name) of every real-valued field (a float or a tuple
+    of floats) with an allowed range: what a draw may vary (counts such as `tactile.rows` not)."""
     out = {}
     for section_field in fields(params):
-        for f in fields(getattr(params, section_field.name)):
-            if "range" in f.metadata:
+        section = getattr(params, section_field.name)
+        for f in fields(section):
+            if "range" in f.metadata and _is_real(getattr(section, f.name)):
                 out[f"{section_field.name}.{f.name}"] = (f, section_field.name)
     return out
 
@@ -59,8 +66,8 @@ def check_widths(widths: Mapping[str, float], params: SimParams | None = None) -
         if path not in known:
             table = ", ".join(row.path for row in randomization_table())
             raise ParameterError(
-                f"randomize width {path!r}: not a parameter with a range (section.name; the "
-                f"table's rows: {table})"
+                f"randomize width {path!r}: not a real-valued parameter with a range "
+                f"(section.name; the table's rows: {table})"
             )
         if not (isinstance(w, int | float) and math.isfinite(w) and 0.0 <= w < 1.0):
             raise ParameterError(f"randomize width {path} = {w!r}: expected a half-width in [0, 1)")
