@@ -155,7 +155,7 @@ def test_a_bad_width_override_is_refused_naming_it(entries, message):
         TrainConfig(randomize_widths=entries)
 
 
-def test_a_run_trains_on_the_widened_pool_and_its_config_keeps_the_widths(tmp_path):
+def test_a_run_s_pool_draws_the_widened_row_and_its_config_keeps_the_widths():
     from writing_rl.learn.config import TrainConfig, config_from_dict, config_to_dict
 
     cfg = TrainConfig(randomize_widths=("pen.pad_friction=0.9",), pool_size=6)
