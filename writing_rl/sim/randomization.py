@@ -61,7 +61,10 @@ def _numeric_fields(params: SimParams) -> dict[str, tuple]:
 def check_widths(widths: Mapping[str, float], params: SimParams | None = None) -> None:
     """Refuse (`ParameterError`, naming it) a width override whose path is not a field with an
     allowed range or whose half-width is not in [0, 1)."""
-    known = _numeric_fields(SimParams() if params is None else params)
+    _check_against(widths, _numeric_fields(SimParams() if params is None else params))
+
+
+def _check_against(widths: Mapping[str, float], known: Mapping[str, tuple]) -> None:
     for path, w in widths.items():
         if path not in known:
             table = ", ".join(row.path for row in randomization_table())
@@ -102,9 +105,10 @@ def randomization_table(
     `widths` (`section.name` -> w, checked) replacing or adding rows (w = 0 removes one)."""
     params = SimParams() if params is None else params
     widths = dict(widths or {})
-    check_widths(widths, params)
+    known = _numeric_fields(params)
+    _check_against(widths, known)
     rows = []
-    for path, (f, section) in _numeric_fields(params).items():
+    for path, (f, section) in known.items():
         width = widths.get(path, f.metadata.get("randomize", 0.0))
         if width > 0.0:
             lo, hi = f.metadata["range"]
