@@ -91,6 +91,12 @@ class TrainConfig:
     """The value network's own learning rate; 0: `lr` (one rate for both, as before). A
     fine-tune at a small `lr` otherwise teaches its fresh critic slowly too (README, "The
     shipped policy")."""
+    anchor_kl: float = 0.0
+    """With `--init-from`: the weight of a KL penalty that holds the actor near the policy it
+    started from, KL(start || actor) of the pre-tanh Normals (summed over the six actions,
+    averaged over the minibatch's observations; the start's own observation normalization,
+    frozen). 0: off. A fine-tune otherwise loses what the batch does not pay for (the shipped
+    writer's small circle, README "The shipped policy")."""
     gamma: float = 0.99
     lmbda: float = 0.95
     clip_epsilon: float = 0.2
@@ -234,6 +240,7 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "entropy_coeff",
             "critic_coeff",
             "critic_lr",
+            "anchor_kl",
             "randomize",
             "picture_minutes",
             "critic_warmup_frames",

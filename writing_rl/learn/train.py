@@ -48,6 +48,7 @@ from torchrl.checkpoint import (
 )
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
@@ -166,6 +167,8 @@ class Trainer:
     them (`collection.is_distributed`)."""
     frames: int = 0
     iteration: int = 0
+    anchor: ProbabilisticActor | None = field(init=False, default=None)
+    """The frozen policy a fine-tune is held near (`anchor_to`); None without `anchor_kl`."""
 
     def __post_init__(self) -> None:
         c = self.config
@@ -252,6 +255,11 @@ class Trainer:
         hold) from another run's checkpoint (fine-tuning: new settings, fresh optimizer).
         The run holds its folder's lock until `close`."""
         run_dir = Path(run_dir)
+        if config.anchor_kl > 0 and init_from is None:
+            raise InhandError(
+                f"anchor_kl = {config.anchor_kl}: the KL anchor holds a fine-tune near the "
+                "policy it starts from; give that policy with --init-from"
+            )
         if run_dir.exists() and not run_dir.is_dir():
             raise InhandError(f"--run {run_dir}: exists and is not a folder")
         if _latest_checkpoint(run_dir / "checkpoints") is not None:
@@ -282,6 +290,8 @@ class Trainer:
         trainer.lock = lock
         if init_from is not None:
             trainer.initialize_from(Path(init_from))
+            if config.anchor_kl > 0:
+                trainer.anchor_to(Path(init_from))
         return trainer
 
     def initialize_from(self, path: Path) -> None:
@@ -303,6 +313,16 @@ class Trainer:
                 "the critic starts fresh (--critic-warmup-frames lets it learn first)",
                 file=sys.stderr,
             )
+
+    def anchor_to(self, path: Path) -> None:
+        """Hold the actor near the policy at `path` (`TrainConfig.anchor_kl`): a frozen copy
+        of that actor with its own observation normalization, never updated."""
+        actor, _, _ = make_networks(self.config.hidden, self.config.layers, self.config.init_scale)
+        try:
+            load_checkpoint(path, {"actor": actor})
+        except InhandError as e:
+            raise InhandError(f"cannot anchor to {path}: {e}") from None
+        self.anchor = actor.requires_grad_(False)
 
     @classmethod
     def resume(cls, run_dir: Path, total_frames: int | None = None) -> Trainer:
@@ -340,6 +360,10 @@ class Trainer:
             tmp.replace(cfg_path)
         trainer = cls(config, params, run_dir)
         trainer.lock = lock
+        if config.anchor_kl > 0:  # the policy the run started from, as config.json names it
+            if "init_from" not in saved:
+                raise InhandError(f"{cfg_path}: anchor_kl > 0 but no init_from to anchor to")
+            trainer.anchor_to(Path(saved["init_from"]))
         path = _latest_checkpoint(run_dir / "checkpoints")
         if path is not None:  # else: killed before its first checkpoint, nothing to lose
             trainer.load(path)
@@ -488,6 +512,11 @@ class Trainer:
                     total = out["loss_critic"]
                 else:
                     total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                if self.anchor is not None:
+                    kl = anchor_kl(self.anchor, self.actor, mb["observation"])
+                    sums["anchor_kl"] = sums.get("anchor_kl", 0.0) + float(kl.detach())
+                    if not warmup:
+                        total = total + c.anchor_kl * kl
                 self.optim.zero_grad()
                 total.backward()
                 grad = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
@@ -521,6 +550,20 @@ class Trainer:
         stats["episode/done_fraction"] = float(done.float().mean())
         stats["episode/terminated"] = float(nxt["terminated"].float().sum())
         return stats
+
+
+def anchor_kl(
+    anchor: ProbabilisticActor, actor: ProbabilisticActor, observation: torch.Tensor
+) -> torch.Tensor:
+    """KL(anchor || actor) of the two policies' pre-tanh Normals at `observation` [B, 49],
+    summed over the actions and averaged over B (nats; the tanh squashing is the same
+    bijection for both, so this is also the KL of their TanhNormals). Differentiable in the
+    actor's weights only."""
+    with torch.no_grad():
+        loc_a, scale_a = anchor.module[0].module(observation)
+    loc, scale = actor.module[0].module(observation)
+    kl = torch.log(scale / scale_a) + (scale_a**2 + (loc_a - loc) ** 2) / (2 * scale**2) - 0.5
+    return kl.sum(-1).mean()
 
 
 def explained_variance(batch: TensorDict) -> float:
