@@ -52,6 +52,7 @@ def test_a_bad_parameter_file_gets_one_line(tmp_path, capsys, content, message):
         ["--keep-checkpoints", "0"],
         ["--checkpoint-minutes", "nan"],
         ["--randomize", "-0.5"],
+        ["--anchor-kl", "-1"],
         ["--collectors", "0"],
         ["--collectors", "3"],  # 256 environments do not split in 3
         ["--workers", "2"],  # without --ray
@@ -70,6 +71,15 @@ def test_a_widened_randomization_names_a_bad_entry_before_the_run_folder(tmp_pat
     setting = ["--randomize-widths", "pen.pad_friction=0.4", "pen.mass=2"]
     assert main(["train", "--run", str(run), "--quiet", *setting]) == 2
     assert "pen.mass = 2.0: expected a half-width in [0, 1)" in _one_line(capsys)
+    assert not run.exists()
+
+
+def test_a_kl_anchor_without_a_policy_to_start_from_is_refused_before_the_run_folder(
+    tmp_path, capsys
+):
+    run = tmp_path / "run"
+    assert main(["train", "--run", str(run), "--quiet", "--anchor-kl", "1"]) == 2
+    assert "give that policy with --init-from" in _one_line(capsys)
     assert not run.exists()
 
 
