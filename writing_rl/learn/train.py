@@ -5,7 +5,8 @@ By default one in-process `Collector` over `WritingEnv` (N environments in one M
 workers instead (`writing_rl.learn.collection`: synchronous, weights sent after every update,
 each batch's policy version checked). Then `GAE`, `ClipPPOLoss`, a TanhNormal
 `ProbabilisticActor` and a separate value network (`writing_rl.learn.networks`), observation
-normalization saved with the policy.
+normalization saved with the policy. A fine-tune (`--init-from`) may hold its actor near the
+policy it started from with a KL penalty (`TrainConfig.anchor_kl`, `anchor_kl`).
 
 The run folder `runs/<run>/` gets, before any work, `config.json` (the resolved `TrainConfig`,
 the simulator parameters and the git revision); then TensorBoard event files (`tb/`; the global
