@@ -99,7 +99,7 @@ def test_the_anchor_kl_is_the_normals_kl_and_zero_for_the_same_policy():
     got = anchor_kl(a, b, obs)
     assert float(got.detach()) > 0.01
     assert torch.allclose(got, oracle, rtol=1e-5)
-    assert float(anchor_kl(a, a, obs)) == 0.0
+    assert float(anchor_kl(a, a, obs).detach()) == 0.0
     got.backward()  # the gradient reaches the actor, never the anchor
     assert all(p.grad is None for p in a.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in b.parameters())
