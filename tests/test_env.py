@@ -126,6 +126,7 @@ def test_reward_terms_ranges_and_thresholds():
         ("r_con", 1),
         ("r_ext", 0),
         ("r_grip", 0),
+        ("r_slide", 0),
     ):
         np.testing.assert_allclose(best[name], value)
     err = np.array([[cfg.sigma_pos, 0.0], [0.0, 10 * cfg.sigma_pos]])
@@ -147,6 +148,9 @@ def test_reward_terms_ranges_and_thresholds():
     use = np.array([[0.0, 0.5, 1.0], [1.0, 1.2, 1.0]])  # above 1 (soft contacts): counts as 1
     np.testing.assert_allclose(terms(pad_cone_use=use)["r_grip"], [-1.25 / 3, -1.0])
     assert RewardConfig().r_grip == 0.0  # off by default: the paper's six terms
+    # r_slide: quadratic in the slide's share of the drop distance, saturated at -1
+    np.testing.assert_allclose(terms(slide_share=np.array([0.5, 1.5]))["r_slide"], [-0.25, -1.0])
+    assert RewardConfig().r_slide == 0.0
 
 
 def test_observation_takes_pose_from_the_source_and_truth_stays_apart():
@@ -254,20 +258,38 @@ def test_the_pen_lifts_between_paths_and_writes_again():
     assert np.median(f[down]) > 0.3  # and writing again, near the 0.5 N set point
 
 
-def test_the_grip_term_weighs_the_pads_cone_use_after_the_step():
+def _shear(reward: RewardConfig, steps: int):
+    """Two hands `steps` policy steps on `SMALL` with `reward`: hand 0 shears the pen (its
+    fingers' flexion alternating in sign), hand 1 holds still. Returns the task, the last
+    result, and the last result of the same steps with the default reward."""
     import dataclasses
 
-    cfg = dataclasses.replace(SMALL, reward=RewardConfig(r_grip=0.5))
-    task = WritingTask(config=cfg, num_envs=2, seed=0)
+    task = WritingTask(config=dataclasses.replace(SMALL, reward=reward), num_envs=2, seed=0)
     task.reset()
     action = np.zeros((2, 6))
-    action[0] = 0.3 * np.where(np.arange(6) % 2, 1.0, -1.0)  # hand 0 shears the pen
-    for _ in range(2):  # (more, and its fingers let go: no contact, no cone to use)
+    action[0] = 0.3 * np.where(np.arange(6) % 2, 1.0, -1.0)
+    for _ in range(steps):
         r = task.step(action)
+    plain = WritingTask(config=SMALL, num_envs=2, seed=0)  # off by default: nothing paid
+    plain.reset()
+    return task, r, plain.step(action)
+
+
+def test_the_grip_term_weighs_the_pads_cone_use_after_the_step():
+    # (two steps: more, and the shearing hand's fingers let go: no contact, no cone to use)
+    task, r, plain = _shear(RewardConfig(r_grip=0.5), 2)
     use = np.minimum(task.sim.pad_cone_use(), 1.0)
     want = (0.5 * -np.mean(use**2, axis=1)).astype(np.float32)
     np.testing.assert_allclose(r.terms["r_grip"], want, rtol=1e-6)
     assert r.terms["r_grip"][0] < r.terms["r_grip"][1] <= 0  # the shearing hand pays more
-    plain = WritingTask(config=SMALL, num_envs=2, seed=0)  # off by default: nothing paid
-    plain.reset()
-    assert (plain.step(action).terms["r_grip"] == 0).all()
+    assert (plain.terms["r_grip"] == 0).all()
+
+
+def test_the_slide_term_weighs_the_grasps_slide_on_the_pen():
+    task, r, plain = _shear(RewardConfig(r_slide=2.0), 3)
+    slid = np.linalg.norm(task.sim.pen_in_hand() - task.in_hand0, axis=1)  # the termination's
+    want = (2.0 * -np.minimum((slid / task.config.drop_distance) ** 2, 1.0)).astype(np.float32)
+    np.testing.assert_allclose(r.terms["r_slide"], want, rtol=1e-5)
+    assert r.terms["r_slide"][0] < r.terms["r_slide"][1] <= 0  # the shearing hand slid more
+    np.testing.assert_allclose(task.slide, slid)
+    assert (plain.terms["r_slide"] == 0).all()

@@ -601,6 +601,8 @@ _TRAIN_OPTION_HELP = {
     "speed": "m/s along the shapes (Table I's pace by default) ",
     "glyph_speed_mm_s": "mm/s along the digits and text, in training and in this policy's "
     "evaluation and writing; 0: --speed ",
+    "chain_glyphs": "in training, the probability that a completed glyph is followed by another "
+    "in the same grasp (the pen slid and tilted as it is), as inhand write writes a line ",
     "randomize_widths": "in training, replace (or add) rows of the randomization table: "
     "section.name=half-width entries, e.g. pen.pad_friction=0.4 (the table's 0.25); "
     "evaluation and inhand tools keep the table ",

@@ -74,6 +74,11 @@ class TrainConfig:
     `training_task` adds it). With it (and the asymmetric critic) seed 0 left the ~10 mm
     plateau by 1.6M frames; without it, with or without that critic, it stayed there (README,
     "The default training configuration")."""
+    chain_glyphs: float = 0.0
+    """In training, the probability that an environment whose glyph ended complete writes
+    another glyph in the same grasp (`TaskConfig.chain_glyphs`), as `inhand write` writes a
+    line: the policy then also learns from the slid, tilted grasps a line's later glyphs start
+    from. 0: every episode from a fresh grasp. Never applied when evaluating or writing."""
     reward_sigma_pos_mm: float = 5.0
     """The tracking reward's scale (`RewardConfig.sigma_pos`, mm): r_pos = exp(-d / sigma),
     whose slope 1 / sigma is what pays for the last millimetres (5 mm: 0.23 per step between
@@ -86,6 +91,10 @@ class TrainConfig:
     reward_grip: float = 0.0
     """The weight of the grip term (`RewardConfig.r_grip`: -mean over pads of their friction-
     cone use squared, per step; not in the paper). 0: off, the paper's six terms."""
+    reward_slide: float = 0.0
+    """The weight of the slide term (`RewardConfig.r_slide`: -(slide / drop distance)^2 per
+    step, the grasp's slide on the pen since it began). 0: off. With `chain_glyphs` it is paid
+    from the slide the earlier glyphs of the grasp left."""
     lr: float = 3e-4
     critic_lr: float = 0.0
     """The value network's own learning rate; 0: `lr` (one rate for both, as before). A
@@ -176,10 +185,11 @@ class TrainConfig:
 
     def training_task(self) -> TaskConfig:
         """The task the trainer's environments run: `task()` with the training-only early
-        termination (`track_termination_mm`)."""
+        termination (`track_termination_mm`) and glyph chaining (`chain_glyphs`)."""
+        task = dataclasses.replace(self.task(), chain_glyphs=self.chain_glyphs)
         if self.track_termination_mm <= 0:
-            return self.task()
-        return dataclasses.replace(self.task(), max_track_error=self.track_termination_mm / 1000)
+            return task
+        return dataclasses.replace(task, max_track_error=self.track_termination_mm / 1000)
 
     def task(self) -> TaskConfig:
         return TaskConfig(
@@ -199,6 +209,7 @@ class TrainConfig:
                 sigma_pos=self.reward_sigma_pos_mm / 1000,
                 r_smooth=self.reward_smooth,
                 r_grip=self.reward_grip,
+                r_slide=self.reward_slide,
             ),
         )
 
@@ -247,11 +258,13 @@ ALLOWED: dict[str, tuple[str, Any]] = {
             "track_termination_mm",
             "reward_smooth",
             "reward_grip",
+            "reward_slide",
         )
     },
     "reward_sigma_pos_mm": ("> 0", _positive),
     # mm/s: a value in m/s (as --speed takes) would make a glyph tens of thousands of steps
     "glyph_speed_mm_s": ("0 or >= 1", lambda v: v == 0 or (math.isfinite(v) and v >= 1)),
+    "chain_glyphs": ("[0, 1)", lambda v: 0 <= v < 1),
     "gamma": ("(0, 1]", lambda v: 0 < v <= 1),
     "lmbda": ("(0, 1]", lambda v: 0 < v <= 1),
     "clip_epsilon": ("(0, 1)", lambda v: 0 < v < 1),

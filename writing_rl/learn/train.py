@@ -550,6 +550,8 @@ class Trainer:
         done = nxt["done"]
         stats["episode/done_fraction"] = float(done.float().mean())
         stats["episode/terminated"] = float(nxt["terminated"].float().sum())
+        if "chain" in nxt.keys():  # the share of steps in a grasp that wrote a glyph before
+            stats["episode/chained_share"] = float((nxt["chain"] > 0).float().mean())
         return stats
 
 

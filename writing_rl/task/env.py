@@ -13,6 +13,8 @@ tensordicts and specs). Keys, all [N, ...]:
   truth for evaluation and logging (stroke frame, m, N); never part of `observation`.
 - `unstable` [N, 1] bool: MuJoCo's warning counters rose in this step (then also truncated).
 - `stroke_id` [N, 1] int64: which of `task.strokes` the episode writes.
+- `chain` [N, 1] int64: glyphs written in this grasp before the episode's one
+  (`TaskConfig.chain_glyphs`; 0: a fresh grasp).
 
 Partial resets follow TorchRL's `_reset` mask: only the masked environments restart; the
 others are not advanced. Seeding: environment i of a batch seeded s behaves exactly as a
@@ -76,6 +78,7 @@ class WritingEnv(EnvBase):
             ),
             unstable=flag(),
             stroke_id=Unbounded(shape=(n, 1), dtype=torch.int64),
+            chain=Unbounded(shape=(n, 1), dtype=torch.int64),
             shape=(n,),
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(n, NUM_ACTIONS), dtype=torch.float32)
@@ -97,6 +100,7 @@ class WritingEnv(EnvBase):
             "reward_terms": TensorDict({k: col(v) for k, v in r.terms.items()}, [n]),
             "unstable": col(r.unstable),
             "stroke_id": col(self.task.stroke.copy()),
+            "chain": col(self.task.chain.copy()),
             "terminated": col(r.terminated),
             "truncated": col(r.truncated),
             "done": col(r.terminated | r.truncated),

@@ -1,8 +1,8 @@
-"""The writing reward (eq. 3, and one term beyond it): seven named terms, each unscaled,
+"""The writing reward (eq. 3, and two terms beyond it): eight named terms, each unscaled,
 weighted from config.
 
     r = w_pos r_pos + w_height r_height + w_time r_time + w_smooth r_smooth
-        + w_con r_con + w_ext r_ext + w_grip r_grip
+        + w_con r_con + w_ext r_ext + w_grip r_grip + w_slide r_slide
 
 Every term is computed from the state after the step, from simulator ground truth (the reward
 is privileged; only the policy's observation must come from touch). Unscaled ranges:
@@ -22,6 +22,11 @@ is privileged; only the policy's observation must come from touch). Unscaled ran
   The shipped writer keeps some pad on its cone in 99% of its steps (issue 20's "slid" ends:
   2-5 N of opposing shear per pad, summing to the pen's < 1 N of load), while the grasp held
   still uses 9% of it.
+- r_slide  = -min((s / s_drop)^2, 1), [-1, 0]: how far the grasp has slid on the pen since the
+  grasp began (s, m, as the "slid" termination measures it) against that termination's
+  `drop_distance` s_drop (not in the paper; off by default, w_slide 0). A line's glyphs share
+  one grasp (`TaskConfig.chain_glyphs`), and its slide adds up glyph by glyph until the pen
+  drops: 1.5-2 mm a glyph along the pen in "i can write" (README, "The shipped policy").
 
 The weighted terms are float32 and the reward is their sum in this order, so a log of the terms
 adds up to the reward exactly.
@@ -36,7 +41,7 @@ import numpy as np
 
 from writing_rl.errors import ParameterError
 
-TERMS = ("r_pos", "r_height", "r_time", "r_smooth", "r_con", "r_ext", "r_grip")
+TERMS = ("r_pos", "r_height", "r_time", "r_smooth", "r_con", "r_ext", "r_grip", "r_slide")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +55,7 @@ class RewardConfig:
     r_con: float = 0.2
     r_ext: float = 0.2
     r_grip: float = 0.0
+    r_slide: float = 0.0
     sigma_pos: float = 0.005  # m
     sigma_height: float = 0.001  # m
     sigma_con: float = 0.5  # N
@@ -78,8 +84,9 @@ def reward_terms(
     grasp_force: float,
     tip_force_err: np.ndarray,
     pad_cone_use: np.ndarray | None = None,
+    slide_share: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """The seven unscaled terms, [N] float64 each.
+    """The eight unscaled terms, [N] float64 each.
 
     Args:
         tip_err_xy: [N, 2] tip minus target in the paper plane (m).
@@ -89,6 +96,8 @@ def reward_terms(
         grasp_force: the grasp's force per fingertip (N).
         tip_force_err: [N] tip force minus its target (N).
         pad_cone_use: [N, 3] each pad's use of its friction cone (None: 0, r_grip 0).
+        slide_share: [N] the grasp's slide on the pen over the termination's drop distance
+            (None: 0, r_slide 0).
     """
     c = config
     n = len(tip_height_err)
@@ -104,6 +113,7 @@ def reward_terms(
             if pad_cone_use is None
             else -np.mean(np.minimum(pad_cone_use, 1.0) ** 2, axis=1)
         ),
+        "r_slide": np.zeros(n) if slide_share is None else -np.minimum(slide_share**2, 1.0),
     }
 
 

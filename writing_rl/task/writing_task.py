@@ -64,6 +64,9 @@ PoseSourceName = Literal["estimator", "estimator:paper", "privileged"]
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSourceName)
 WristControl = Literal["compliant", "fixed"]
 WRIST_CONTROLS: tuple[str, ...] = get_args(WristControl)
+MAX_CHAIN = 16
+"""Glyphs written in one grasp at most when `TaskConfig.chain_glyphs` chains them (a sentence's
+worth: "the quick brown fox" is 16)."""
 END_CAUSES = ("", "slid", "tilted", "grip lost", "off paper", "off track", "unstable")
 """Why an episode ended early (`WritingTask.end_cause` indexes it; "" while it runs): the
 grasp slid `drop_distance` along or across the pen, the pen tilted `max_tilt_deg`, the
@@ -120,6 +123,13 @@ class TaskConfig:
     (training's early termination on a lost track, `TrainConfig.track_termination_mm`, as in
     motion imitation: staying on the stroke is what keeps the episode's rewards coming). Off
     (inf) by default, and so whenever a policy is evaluated, writes or is exported."""
+    chain_glyphs: float = 0.0
+    """Probability that an environment whose glyph (`strokes.is_glyph`) ended complete goes on
+    with another glyph, drawn from this task's glyphs, in the same grasp: no reset, the pen
+    slid and tilted as the last glyph left it, the slide and tilt bounds and the observation's
+    pen axis still counted from the episode's first grasp, the pose source still tracking.
+    That is how `inhand write` writes a line (up to `MAX_CHAIN` glyphs); 0: every episode
+    starts from a fresh grasp. Training's only (`TrainConfig.training_task`)."""
     touch_force: float = 0.02  # N: the tip touches the paper above this force
     pool_size: int = 32  # grasped model variants (domain randomization draws)
     randomize: float = 1.0  # scale of the randomization table (0: off)
@@ -175,6 +185,10 @@ class TaskConfig:
                 raise ParameterError(f"task.{name} = {v!r} must be >= 0")
         if not (self.max_track_error > 0):  # inf allowed (off); nan and <= 0 refused
             raise ParameterError(f"task.max_track_error = {self.max_track_error!r} must be > 0")
+        if not (math.isfinite(self.chain_glyphs) and 0 <= self.chain_glyphs < 1):
+            raise ParameterError(
+                f"task.chain_glyphs = {self.chain_glyphs!r}: expected a probability in [0, 1)"
+            )
         if not 0 < self.max_tilt_deg <= 90:
             raise ParameterError(f"task.max_tilt_deg = {self.max_tilt_deg!r}: allowed (0, 90]")
         if self.pool_size < 1:
@@ -386,6 +400,8 @@ class WritingTask:
             for s in made
         ]
         self.stroke_names = tuple(s.name for s in made)
+        self.glyph_strokes = np.flatnonzero([is_glyph(s) for s in made])
+        """Indices of this task's glyph strokes (what `TaskConfig.chain_glyphs` chains)."""
         self.stroke_len = np.array([len(t) for t in trajs])
         t_max = self.stroke_len.max()
         self.stroke_targets = np.zeros((len(trajs), t_max, sum(TARGET_LAYOUT.values())))
@@ -413,10 +429,14 @@ class WritingTask:
         self.end_cause = np.zeros(n, dtype=np.int64)
         """[N] index into `END_CAUSES` of the last step's termination (0: not terminated)."""
         self.slide = np.zeros(n)
-        """[N] m the grasp has slid on the pen since the episode's start (last step)."""
+        """[N] m the grasp has slid on the pen since the grasp began (last step): the episode's
+        start, or with `TaskConfig.chain_glyphs` the first glyph of the grasp."""
         self.tilt_deg = np.zeros(n)
         """[N] deg the pen axis has tilted from its start (last step)."""
         self.lifted = np.zeros(n, dtype=bool)  # has the wrist been told to lift the pen?
+        self.chain = np.zeros(n, dtype=np.int64)
+        """[N] glyphs written in this grasp before the current one (`TaskConfig.chain_glyphs`;
+        0: the episode started from a fresh grasp)."""
         self.f_ext = np.zeros(n)
         self._last: StepResult | None = None
         self.timings: defaultdict[str, float] = defaultdict(float)
@@ -464,7 +484,45 @@ class WritingTask:
         self._last = out
         return out
 
+    def _chained(self, ids: np.ndarray, strokes: np.ndarray | None) -> np.ndarray:
+        """[len(ids)] bool: which of `ids` go on with another glyph in the same grasp
+        (`TaskConfig.chain_glyphs`): their glyph ended complete (not terminated, not unstable:
+        the last step of its stroke), fewer than `MAX_CHAIN` glyphs in this grasp, and a draw
+        from their stream below `chain_glyphs`. Never when the caller names the strokes."""
+        p = self.config.chain_glyphs
+        if p <= 0 or strokes is not None or not len(self.glyph_strokes):
+            return np.zeros(len(ids), dtype=bool)
+        stroke = self.stroke[ids]
+        whole = (self.end_cause[ids] == 0) & (self.t[ids] >= self.stroke_len[stroke] - 1)
+        glyph = np.isin(stroke, self.glyph_strokes)
+        draw = self.rng.random((), ids)  # always drawn: a stream's draws do not depend on it
+        return whole & glyph & (self.chain[ids] < MAX_CHAIN - 1) & (draw < p)
+
+    def _chain_ids(self, ids: np.ndarray) -> None:
+        """The next glyph in the same grasp for `ids`: a glyph stroke drawn from each one's
+        stream, its step counter restarted; the simulation, the grasp's references (origin,
+        axis, in-hand point, commands) and the pose source go on as they are."""
+        pick = self.rng.integers(len(self.glyph_strokes), ids)
+        self._restart_stroke(ids, self.glyph_strokes[pick])
+        self.end_cause[ids] = 0
+        self.chain[ids] += 1
+        self.episodes += len(ids)
+
+    def _restart_stroke(self, ids: np.ndarray, stroke) -> None:
+        """Stroke index (or indices) `stroke` from its first step in `ids`, the hand holding
+        the pen where it is: the step counter, previous action and off-paper count restart."""
+        self.stroke[ids] = stroke
+        self.t[ids] = 0
+        self.prev_action[ids] = 0.0
+        self.off_paper[ids] = 0
+
     def _reset_ids(self, ids: np.ndarray, strokes: np.ndarray | None = None) -> None:
+        chained = self._chained(ids, strokes)
+        if chained.any():
+            self._chain_ids(ids[chained])
+            ids = ids[~chained]  # (never chained when the caller names the strokes)
+            if not len(ids):
+                return
         pool, sim = self.pool, self.sim
         variant = self.rng.integers(pool.size, ids)
         if strokes is None:
@@ -491,6 +549,7 @@ class WritingTask:
         self.end_cause[ids] = 0
         self.slide[ids] = self.tilt_deg[ids] = 0.0
         self.lifted[ids] = False
+        self.chain[ids] = 0
         self.source.reset(sim, ids)
         self.episodes += len(ids)
 
@@ -571,11 +630,8 @@ class WritingTask:
         (the hand holds the pen where it is): its frame's origin is `origin` [N, 3] (m,
         world; the paper, z = 0), the step counter restarts, the previous action is zero."""
         every = np.arange(self.num_envs)
-        self.stroke[:] = stroke
-        self.t[:] = 0
+        self._restart_stroke(every, stroke)
         self.origin[:] = np.asarray(origin, dtype=float).reshape(self.num_envs, 3) * [1, 1, 0]
-        self.prev_action[:] = 0.0
-        self.off_paper[:] = 0
         zero = np.zeros((self.num_envs, NUM_ACTIONS))
         self._last = self._observe(every, zero, np.zeros(self.num_envs, bool), reset=True)
         return self._last
@@ -681,19 +737,24 @@ class WritingTask:
             grasp_force=self.params.grasp.grasp_force,
             tip_force_err=tip_force - np.where(pen_down, self.params.wrist.f_desired, 0.0),
             pad_cone_use=self.sim.pad_cone_use()[ids] if cfg.reward.r_grip else None,
+            slide_share=self._slid(ids) / cfg.drop_distance if cfg.reward.r_slide else None,
         )
+
+    def _slid(self, ids: np.ndarray) -> np.ndarray:
+        """[n] m the grasp has slid on the pen since the grasp began (the "slid" bound's)."""
+        return np.linalg.norm(self.sim.pen_in_hand()[ids] - self.in_hand0[ids], axis=1)
 
     def _termination(self, ids, truth, now, unstable) -> tuple[np.ndarray, np.ndarray]:
         """`terminated` [n] (the pen dropped: no grip, slid, tilted; off the paper too long
         while writing; or, in training with `max_track_error`, too far from the target) and
         `truncated` [n] (the stroke's end, or an unstable step)."""
-        cfg, sim = self.config, self.sim
+        cfg = self.config
         pen_down = now[:, TARGET["pen_down"]][:, 0] > 0.5
         touching = truth["tip_force"][:, 0] > cfg.touch_force
         off_paper = np.where(pen_down & ~touching, self.off_paper[ids] + 1, 0)
         self.off_paper[ids] = off_paper
         off_limit = int(math.floor(cfg.max_off_paper_time * self.params.physics.policy_hz))
-        slid = np.linalg.norm(sim.pen_in_hand()[ids] - self.in_hand0[ids], axis=1)
+        slid = self._slid(ids)
         tilt_cos = np.einsum("ni,ni->n", truth["pen_axis"], self.axis0[ids])
         lost = truth["pad_force"].sum(axis=1) < cfg.touch_force
         tilted = tilt_cos < math.cos(math.radians(cfg.max_tilt_deg))
