@@ -361,13 +361,13 @@ def _ablation(args: argparse.Namespace) -> int:
 
 def _write(args: argparse.Namespace) -> int:
     from writing_rl.learn.evaluate import SHIPPED, load_policy
-    from writing_rl.learn.write import glyph_metrics, plot_text, write_text
-    from writing_rl.task.strokes import glyph_line
+    from writing_rl.learn.write import glyph_metrics, plot_text, text_layout, write_text
 
     _at_least("--size", args.size, 0.1)  # mm
     _at_least("--speed", args.speed, 0.1)  # mm/s (None: the policy's)
+    _at_least("--line-mm", args.line_mm, 1.0)  # mm (None: the arm's reach)
     follow = _arm_follow(args.arm_follow)
-    glyph_line(args.text, size=args.size / 1000.0)  # bad text: refused before loading
+    text_layout(args.text, args.size, args.line_mm)  # bad text or page: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
     run = write_text(
         actor,
@@ -378,6 +378,7 @@ def _write(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         speed_mm_s=args.speed,
         arm_follow=follow,
+        line_mm=args.line_mm,
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -925,6 +926,13 @@ def _parser_write(sub) -> None:
         help="share (0-1) of each glyph's width along the line that the arm carries while the "
         "fingers write it (default: writing_rl.learn.write.ARM_FOLLOW, 0.3; 0: the arm moves "
         "only between glyphs)",
+    )
+    write.add_argument(
+        "--line-mm",
+        type=float,
+        default=None,
+        help="the longest line, mm: longer text wraps to the next line (default: what the "
+        "arm's wrist stage reaches along a line, writing_rl.learn.write.LINE_WIDTH, 145 mm)",
     )
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")

@@ -16,9 +16,17 @@ along the line by that share of the target's offset from the glyph's centre (low
 reach is what slides the pads on the pen (README, "Which moves make the pads slip"): with the
 arm still, a wide glyph such as "w" dropped the pen by the grasp sliding in most sentences.
 
+Text longer than the arm's reach wraps: the wrist stage travels `STAGE_TRAVEL` (15 cm) each way
+from where the grasp began, so the words are laid out in lines of at most `LINE_WIDTH`
+(`strokes.glyph_lines`; `inhand write --line-mm`), and after a line's last glyph the arm carries
+the hand back to the next line's start, one line pitch down the page. (Before 25 December a
+sentence ran on in one line past the stage's end: the stage stopped at its limit and the
+fingers, left to reach the rest, slid on the pen: "the quick brown fox" dropped in the w of
+"brown", "the hand can hold a pen" in the h of "hold", both about 150 mm along the line.)
+
 Everything runs in one simulated episode with the policy's mean action: one grasp, one pen,
-the estimator tracking throughout. The traces are in the line's frame (m): the first glyph's
-centre where the pen tip stood at the start, x along the line.
+the estimator tracking throughout. The traces are in the page's frame (m): the first glyph's
+centre where the pen tip stood at the start, x along the lines, y up the page.
 """
 
 from __future__ import annotations
@@ -34,9 +42,10 @@ from tqdm import tqdm
 
 from writing_rl.errors import ParameterError
 from writing_rl.learn.traces import STEP_KEYS, new_trace, trace_step
+from writing_rl.sim.model import STAGE_TRAVEL
 from writing_rl.sim.params import SimParams
 from writing_rl.task.legibility import legibility
-from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_line
+from writing_rl.task.strokes import GLYPH_SIZE, Glyph, glyph_lines
 from writing_rl.task.writing_task import END_CAUSES, TARGET, WritingTask
 
 DEFAULT_SIZE_MM = 1000.0 * GLYPH_SIZE
@@ -49,6 +58,29 @@ ARM_FOLLOW = 0.3
 """Default share of a glyph's target offset along the line that the arm carries (0: the
 wrist stage stays at the glyph's centre while the fingers write it, as before 24 December)."""
 ARM_FOLLOW_TAU = 0.1  # s: the arm's low-pass on the target offset it follows within a glyph
+STAGE_MARGIN = 0.005
+"""m the writer keeps from the stage's limits: a glyph's own half-width and the arm's follow
+(`ARM_FOLLOW` of it) stay inside the travel."""
+LINE_WIDTH = STAGE_TRAVEL - STAGE_MARGIN
+"""m: the longest line (first glyph's left edge to the last one's right edge) the arm reaches."""
+PAGE_DEPTH = STAGE_TRAVEL - STAGE_MARGIN
+"""m: how far down the page the last line's baseline may lie below the first's."""
+
+
+def text_layout(text: str, size_mm: float = DEFAULT_SIZE_MM, line_mm: float | None = None):
+    """`text`'s glyphs on the page (`strokes.glyph_lines`) at cap height `size_mm`, in lines of
+    at most `line_mm` (mm; None: `LINE_WIDTH`, the arm's reach). Refused (`ParameterError`,
+    naming it) for a size or line width that is not a positive number, a line longer than the
+    arm reaches, or more lines than fit down the page."""
+    if not (math.isfinite(size_mm) and size_mm > 0):
+        raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
+    width = LINE_WIDTH if line_mm is None else line_mm / 1000.0
+    if not (math.isfinite(width) and 0 < width <= LINE_WIDTH + 1e-12):
+        raise ParameterError(
+            f"line width = {line_mm!r} mm: expected a positive number up to "
+            f"{1000 * LINE_WIDTH:.0f} mm, what the arm's stage reaches along a line"
+        )
+    return glyph_lines(text, size=size_mm / 1000.0, width=width, depth=PAGE_DEPTH)
 
 
 def check_arm_follow(arm_follow: float) -> float:
@@ -95,13 +127,15 @@ def write_text(
     progress: bool = False,
     speed_mm_s: float | None = None,
     arm_follow: float = ARM_FOLLOW,
+    line_mm: float | None = None,
 ) -> dict:
-    """Write `text` at cap height `size_mm` with the policy `actor` (the run's `TrainConfig`
+    """Write `text` at cap height `size_mm`, in lines of at most `line_mm` (mm; None: the
+    arm's reach, `LINE_WIDTH`; `text_layout`) with the policy `actor` (the run's `TrainConfig`
     `config` sets the task; no randomization), each glyph drawn at `speed_mm_s` (mm/s along
     it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`), the arm
     carrying `arm_follow` (0 to 1) of each glyph's target offset along the line. Returns
     the traces, per glyph: `glyphs` (the
-    `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, line frame), `pen_down`, `active`
+    `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, the page's frame), `pen_down`, `active`
     [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
@@ -109,10 +143,8 @@ def write_text(
     `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow` and
     `wrist_xy` [T_k, 2] per glyph (m, from the line's start: where the stage stood when the
     glyph began plus the arm's offset at each step, the command it was sent)."""
-    if not (math.isfinite(size_mm) and size_mm > 0):
-        raise ParameterError(f"write size = {size_mm!r} must be a positive number of mm")
     check_arm_follow(arm_follow)
-    glyphs = glyph_line(text, size=size_mm / 1000.0)
+    glyphs = text_layout(text, size_mm, line_mm)
     strokes = tuple(g.stroke for g in glyphs)
     cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
     if speed_mm_s is not None:
@@ -128,7 +160,7 @@ def write_text(
     alive, dropped_at, drop_cause = True, None, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
     for k, glyph in enumerate(glyphs):
-        shift = glyph.centre - glyphs[0].centre  # the glyph's place on the line (m)
+        shift = glyph.centre - glyphs[0].centre  # the glyph's place on the page (m)
         if k > 0:
             if alive:
                 q_now = task.sim.finger_targets()[0]
@@ -142,7 +174,7 @@ def write_text(
         completed[k] = trace.pop("completed")
         for key, v in trace.items():
             if key in _XY:
-                v = v + glyph.centre  # glyph frame -> line frame
+                v = v + glyph.centre  # glyph frame -> page frame
             out[key].append(v)
     bar.close()
     return {
@@ -232,8 +264,9 @@ def glyph_metrics(run: dict) -> dict:
 
 
 def plot_text(run: dict, path, title: str | None = None) -> None:
-    """The line as written: targets in red, the pen tip's path in blue (pen-down steps), at
-    a scale a person reads (2 cm of figure per glyph height), recognition marked."""
+    """The text as written, line by line: targets in red, the pen tip's path in blue (pen-down
+    steps), at a scale a person reads (2 cm of figure per glyph height), recognition marked
+    under each glyph."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -241,6 +274,10 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
 
     metrics = glyph_metrics(run)
     pts = np.concatenate([p + g.centre for g in run["glyphs"] for p in g.stroke.paths]) * 1000
+    floor = {}  # mm: each line's lowest target point, the marks go under it
+    for g in run["glyphs"]:
+        low = 1000 * float(np.concatenate(g.stroke.paths)[:, 1].min() + g.centre[1])
+        floor[g.line] = min(floor.get(g.line, low), low)
     lo, hi = pts.min(axis=0) - run["size_mm"] * 0.6, pts.max(axis=0) + run["size_mm"] * 0.6
     inch_per_mm = 0.8 / run["size_mm"]  # a glyph is 2 cm tall on the figure
     w, h = (hi - lo) * inch_per_mm
@@ -258,7 +295,7 @@ def plot_text(run: dict, path, title: str | None = None) -> None:
             mark = "misplaced"
         ax.annotate(
             f"{glyph.char} {mark}\n{100 * g['rmse_share']:.0f}%",
-            ((glyph.centre[0]) * 1000, lo[1] + 0.2 * run["size_mm"]),
+            ((glyph.centre[0]) * 1000, floor[glyph.line] - 0.4 * run["size_mm"]),
             ha="center",
             fontsize=8,
             color="black" if g["recognized"] else "tab:red",

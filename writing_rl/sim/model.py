@@ -260,6 +260,13 @@ def _add_paper(spec: mujoco.MjSpec, params: SimParams):
     return world
 
 
+STAGE_TRAVEL = 0.15
+"""m: how far the wrist stage's x, y and z slides travel each way from the stage's start (the
+joints' limits). The paper's hand rides a Franka arm, which reaches much further; the simulated
+stage is the part of that reach the writer uses: a line of text fits in it (`inhand write`
+wraps lines to it, `writing_rl.task.strokes.glyph_lines`)."""
+
+
 def _add_wrist_and_hand(spec: mujoco.MjSpec, world, params: SimParams) -> None:
     """The arm's Cartesian wrist stage (x, y, z slides) carrying the palm and three fingers."""
     hand, pen = params.hand, params.pen
@@ -275,7 +282,7 @@ def _add_wrist_and_hand(spec: mujoco.MjSpec, world, params: SimParams) -> None:
             name=f"wrist_{axis_name}",
             type=mujoco.mjtJoint.mjJNT_SLIDE,
             axis=axis,
-            range=[-0.15, 0.15],
+            range=[-STAGE_TRAVEL, STAGE_TRAVEL],
             damping=[params.wrist.servo_damping, 0.0, 0.0],
         )
         stage.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.005], mass=0.05, **_VISUAL_BITS)

@@ -243,11 +243,14 @@ def text_stroke(
 class Glyph:
     """One character of a line of text: its pen-down paths centred on their bounding box
     (`stroke`, m) and where that centre sits on the line (`centre` [2], m, the line's frame:
-    x along the line from the first glyph's left edge, y up from the baseline)."""
+    x along the line from the first glyph's left edge, y up from the baseline; on a page of
+    several lines, `glyph_lines`, from the first line's baseline) and the line it is on
+    (`line`, 0 the first)."""
 
     char: str
     stroke: Stroke
     centre: np.ndarray
+    line: int = 0
 
 
 def glyph_line(text: str, *, size: float = GLYPH_SIZE, font: str = "futural") -> list[Glyph]:
@@ -282,6 +285,69 @@ def glyph_line(text: str, *, size: float = GLYPH_SIZE, font: str = "futural") ->
         raise ParameterError(f"text {text!r}: the font {font!r} has no strokes for it")
     x0 = min(float(np.concatenate(g.stroke.paths)[:, 0].min() + g.centre[0]) for g in glyphs)
     return [Glyph(g.char, g.stroke, g.centre - [x0, 0.0]) for g in glyphs]
+
+
+LINE_PITCH = 2.0
+"""Baseline to baseline of consecutive lines (`glyph_lines`), in cap heights: the font's
+descenders (p, g, y) reach about a third of a cap height below the baseline, and a picture's
+marks under each glyph (`writing_rl.learn.write.plot_text`) take a little under half."""
+
+
+def _short(text: str, most: int = 40) -> str:
+    """`text`, cut to its first `most` characters for a message."""
+    return text if len(text) <= most else text[: most - 3] + "..."
+
+
+def _line_width(glyphs: list[Glyph]) -> float:
+    """m from the first glyph's left edge to the last one's right edge."""
+    right = max(float(np.concatenate(g.stroke.paths)[:, 0].max() + g.centre[0]) for g in glyphs)
+    return right  # `glyph_line` puts the first glyph's left edge at x = 0
+
+
+def glyph_lines(
+    text: str,
+    *,
+    size: float = GLYPH_SIZE,
+    width: float,
+    depth: float,
+    font: str = "futural",
+) -> list[Glyph]:
+    """`text` laid out as a page of lines at most `width` (m) wide, for a writer whose arm
+    reaches `width` along a line and `depth` (m) down the page: words wrap to the next line
+    (their spaces draw nothing; a word wider than a line alone breaks between its glyphs), and
+    line k's baseline is `k * LINE_PITCH * size` below the first's. Each glyph as
+    `glyph_line`'s: centred on the origin, its `centre` [2] (m) where it belongs on the page
+    (x from the lines' left edge, y up from the first line's baseline). Refused
+    (`ParameterError`, saying how much is needed) when the lines need more than `depth`."""
+    if not (math.isfinite(width) and width > 0 and math.isfinite(depth) and depth >= 0):
+        raise ParameterError(f"line width {width!r} m / page depth {depth!r} m: expected > 0")
+    glyph_line(text, size=size, font=font)  # refuses empty text and sizes, by name
+    lines: list[str] = []
+    for word in text.split():
+        trial = f"{lines[-1]} {word}" if lines else word
+        if lines and _line_width(glyph_line(trial, size=size, font=font)) <= width:
+            lines[-1] = trial
+            continue
+        while word:  # the word starts a line; one too wide for a line breaks
+            cut = len(word)
+            while cut > 1 and _line_width(glyph_line(word[:cut], size=size, font=font)) > width:
+                cut -= 1
+            lines.append(word[:cut])
+            word = word[cut:]
+    pitch = LINE_PITCH * size
+    if (len(lines) - 1) * pitch > depth:
+        raise ParameterError(
+            f"text {_short(text)!r} needs {len(lines)} lines of {1000 * width:.0f} mm at "
+            f"{1000 * size:.0f} mm glyphs, {1000 * (len(lines) - 1) * pitch:.0f} mm down the "
+            f"page: the arm reaches {1000 * depth:.0f} mm; write less or smaller"
+        )
+    page = []
+    for k, line in enumerate(lines):
+        page += [
+            Glyph(g.char, g.stroke, g.centre + [0.0, -k * pitch], line=k)
+            for g in glyph_line(line, size=size, font=font)
+        ]
+    return page
 
 
 def _walk(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
