@@ -76,14 +76,17 @@ of machine came back up to 7e-8 off (viscous_friction_strong's Kd in the full su
 with the case alone), so byte-identical reports failed where nothing had changed. A change
 of what the workflow computes moves its figures by far more (a named effect, a gate, an
 interval: 1e-4 and up)."""
-REJECTED_VALUE_RTOL = 0.1
-"""How close a rejected candidate's fitted value (`.report.rejected[i].value`) must stay. A
-candidate the workflow rejects explains little, so its value sits on a flat optimum: on 22
-December, with nothing changed (467cc45 too) and a fresh environment on this machine type,
-taxel_out_of_library seed 2's rejected `taxel_saturation` came back at 2.367 V for the golden's
-2.466 (4%) while its delta_bic and held-out RMSE agreed to 1e-5. Everything the report
-concludes (the accepted effects, every gate's figure) keeps `GOLDEN_RTOL`."""
 _REJECTED_VALUE = re.compile(r"\.report\.rejected\[\d+\]\.value")
+"""The path of a rejected candidate's fitted value, checked to be a finite float and not
+against its golden figure. A candidate the workflow rejects explains little, so its value sits
+on a flat optimum that the CPU's last digits move along: on 22 December, with nothing
+changed and a fresh environment, taxel_out_of_library seed 2's rejected `taxel_saturation`
+came back at 2.367 V for the golden's 2.466 (4%); on 25 December on an AMD EPYC machine,
+taxel_crosstalk_strong seed 0's came back at 2.787 V for 2.367 (18%; the same with mujoco
+4.0.1, 4.1.0 and 4.2.0), each time with its delta_bic and held-out RMSE agreeing to 1e-5 (the
+SSE did not move: its delta_bic is the one parameter's BIC penalty). What decides the rejection
+(its delta_bic, held-out RMSE, reason) and everything the report concludes (the accepted
+effects, every gate's figure) keeps `GOLDEN_RTOL`."""
 WORK_RTOL = 0.25
 """How close the taxel fits' work (`.report.taxel_work`: frames simulated, passes) must stay:
 it counts every residual the search evaluated, so one more LM step or line-search point on
@@ -109,7 +112,7 @@ def _digest(a: np.ndarray) -> dict:
 
 def _close(new, old, path: str = "") -> list[str]:
     """Where two golden bodies differ: structure, strings, integers and booleans exactly,
-    floats to `GOLDEN_RTOL` (a rejected candidate's value to `REJECTED_VALUE_RTOL`, the taxel
+    floats to `GOLDEN_RTOL` (a rejected candidate's value only finite, `_REJECTED_VALUE`; the taxel
     fits' work to `WORK_RTOL`); [] if they agree."""
     if isinstance(old, dict):
         if not isinstance(new, dict) or list(new) != list(old):
@@ -123,10 +126,11 @@ def _close(new, old, path: str = "") -> list[str]:
     if _WORK.fullmatch(path) and all(isinstance(v, (int, float)) for v in (new, old)):
         return [] if math.isclose(new, old, rel_tol=WORK_RTOL) else [f"{path}: {new!r} != {old!r}"]
     if isinstance(old, float) and isinstance(new, float):
-        rtol = REJECTED_VALUE_RTOL if _REJECTED_VALUE.fullmatch(path) else GOLDEN_RTOL
+        if _REJECTED_VALUE.fullmatch(path):
+            return [] if math.isfinite(new) else [f"{path}: {new!r} is not finite"]
         return (
             []
-            if math.isclose(new, old, rel_tol=rtol, abs_tol=1e-12)
+            if math.isclose(new, old, rel_tol=GOLDEN_RTOL, abs_tol=1e-12)
             else [f"{path}: {new!r} != {old!r}"]
         )
     return [] if (type(new) is type(old) and new == old) else [f"{path}: {new!r} != {old!r}"]
