@@ -558,13 +558,19 @@ def test_the_golden_comparison_tolerates_rounding_and_nothing_else():
         changed = copy.deepcopy(old)
         change(changed)
         assert _close(changed, old), changed
-    # a rejected candidate's value on its flat optimum: 4% passes, 20% does not; its other
-    # figures keep the tight tolerance
+    # a rejected candidate's value on its flat optimum: 4% and 18% pass (two machines' runs),
+    # a non-finite value or a string does not; its delta_bic keeps the tight tolerance
     report = {"report": {"rejected": [{"value": 2.465912150925061, "delta_bic": 6.675782255}]}}
+    for value in (2.3666666666666663, 2.787):
+        moved = copy.deepcopy(report)
+        moved["report"]["rejected"][0]["value"] = value
+        assert _close(moved, report) == []
+    for value in (float("nan"), float("inf"), "2.4"):
+        moved = copy.deepcopy(report)
+        moved["report"]["rejected"][0]["value"] = value
+        assert _close(moved, report), value
     moved = copy.deepcopy(report)
-    moved["report"]["rejected"][0]["value"] = 2.3666666666666663
-    assert _close(moved, report) == []
-    moved["report"]["rejected"][0]["value"] = 2.0
+    moved["report"]["rejected"][0]["delta_bic"] = 6.68
     assert _close(moved, report)
     # the fits' work: a few more evaluations pass, twice as many do not
     work = {"report": {"taxel_work": {"simulated_frames": 1000000, "passes": 800.0}}}
