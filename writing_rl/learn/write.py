@@ -65,6 +65,15 @@ LINE_WIDTH = STAGE_TRAVEL - STAGE_MARGIN
 """m: the longest line (first glyph's left edge to the last one's right edge) the arm reaches."""
 PAGE_DEPTH = STAGE_TRAVEL - STAGE_MARGIN
 """m: how far down the page the last line's baseline may lie below the first's."""
+SLIDE_LIMIT = 0.025
+"""m the grasp may slide on the pen before the writer stops the text as dropped (training's
+bound, `TaskConfig.drop_distance`, is 10 mm: it ends a stroke to teach the policy not to slide).
+Measured on 25 December with the shipped policy, the 10 mm bound stopped "the hand can hold a
+pen" in 1 of 4 seeds and the pangram in 2 of 2 while the grasp held: over a line of text the
+slide wanders up to 15 mm and back, the pads' grip stays at 11-15 N (median per glyph, at
+least 3 N), and the glyphs past 10 mm are as legible as those before. At the default grasp (60
+mm from the tip) 25 mm leaves the pads 23 mm off the tip's cone; "grip lost" and the tilt
+bound still end the text where the hand really lets go."""
 
 
 def text_layout(text: str, size_mm: float = DEFAULT_SIZE_MM, line_mm: float | None = None):
@@ -81,6 +90,20 @@ def text_layout(text: str, size_mm: float = DEFAULT_SIZE_MM, line_mm: float | No
             f"{1000 * LINE_WIDTH:.0f} mm, what the arm's stage reaches along a line"
         )
     return glyph_lines(text, size=size_mm / 1000.0, width=width, depth=PAGE_DEPTH)
+
+
+def check_slide_limit(slide_mm: float, params: SimParams) -> float:
+    """`slide_mm` (mm) in metres, refused (`ParameterError`, naming it) unless a positive number
+    that keeps the pads on the pen's shaft: at most the grasp's height above the tip's cone,
+    less 10 mm (`PenParams.grasp_height - tip_length - 0.01`, the grasp's own bound)."""
+    pen = params.pen
+    most = pen.grasp_height - pen.tip_length - 0.01
+    if not (math.isfinite(slide_mm) and 0 < slide_mm / 1000.0 <= most + 1e-12):
+        raise ParameterError(
+            f"slide limit = {slide_mm!r} mm: expected a positive number up to "
+            f"{1000 * most:.0f} mm, where the pads would reach the pen's tip cone"
+        )
+    return slide_mm / 1000.0
 
 
 def check_arm_follow(arm_follow: float) -> float:
@@ -128,25 +151,35 @@ def write_text(
     speed_mm_s: float | None = None,
     arm_follow: float = ARM_FOLLOW,
     line_mm: float | None = None,
+    slide_limit_mm: float = 1000.0 * SLIDE_LIMIT,
 ) -> dict:
     """Write `text` at cap height `size_mm`, in lines of at most `line_mm` (mm; None: the
     arm's reach, `LINE_WIDTH`; `text_layout`) with the policy `actor` (the run's `TrainConfig`
     `config` sets the task; no randomization), each glyph drawn at `speed_mm_s` (mm/s along
     it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`), the arm
-    carrying `arm_follow` (0 to 1) of each glyph's target offset along the line. Returns
+    carrying `arm_follow` (0 to 1) of each glyph's target offset along the line, the text
+    ending where the grasp has slid `slide_limit_mm` on the pen (`SLIDE_LIMIT`). Returns
     the traces, per glyph: `glyphs` (the
     `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, the page's frame), `pen_down`, `active`
-    [T_k] (bool), `force` [T_k] (N, true tip force), `completed` [G] (bool), `dropped_at`
+    [T_k] (bool), `force` [T_k] (N, true tip force), `slide` [T_k] (m, the grasp's slide on
+    the pen since the text began), `completed` [G] (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
     an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None),
-    `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow` and
+    `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow`,
+    `slide_limit_mm` and
     `wrist_xy` [T_k, 2] per glyph (m, from the line's start: where the stage stood when the
     glyph began plus the arm's offset at each step, the command it was sent)."""
     check_arm_follow(arm_follow)
     glyphs = text_layout(text, size_mm, line_mm)
     strokes = tuple(g.stroke for g in glyphs)
-    cfg = dataclasses.replace(config.task(), strokes=strokes, randomize=0.0, pool_size=1)
+    cfg = dataclasses.replace(
+        config.task(),
+        strokes=strokes,
+        randomize=0.0,
+        pool_size=1,
+        drop_distance=check_slide_limit(slide_limit_mm, params),
+    )
     if speed_mm_s is not None:
         if not (math.isfinite(speed_mm_s) and speed_mm_s > 0):
             raise ParameterError(f"write speed = {speed_mm_s!r} must be a positive number of mm/s")
@@ -155,7 +188,7 @@ def write_text(
     r = task.reset(strokes=np.zeros(1, np.int64))
     origin0 = task.origin[0].copy()
     stage0 = task.sim.wrist_xy()[0]
-    out = {k: [] for k in (*STEP_KEYS, "wrist_xy")}
+    out = {k: [] for k in (*STEP_KEYS, "slide", "wrist_xy")}
     completed = np.zeros(len(glyphs), dtype=bool)
     alive, dropped_at, drop_cause = True, None, None
     bar = tqdm(total=int(task.stroke_len.sum()), desc="write", disable=not progress)
@@ -188,6 +221,7 @@ def write_text(
         "size_mm": size_mm,
         "speed_mm_s": 1000.0 * cfg.glyph_pace,
         "arm_follow": arm_follow,
+        "slide_limit_mm": slide_limit_mm,
     }
 
 
@@ -221,7 +255,7 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar, arm_follow: floa
         k: np.array(rec[k], dtype=float).reshape(n, -1)[:, :2] if n else np.zeros((0, 2))
         for k in _XY
     }
-    trace |= {k: np.array(rec[k], dtype=float).reshape(n) for k in ("force",)}
+    trace |= {k: np.array(rec[k], dtype=float).reshape(n) for k in ("force", "slide")}
     trace |= {k: np.array(rec[k], dtype=bool).reshape(n) for k in ("pen_down", "active")}
     trace["wrist_xy"] = np.array(wrist, dtype=float).reshape(n, 2)
     trace["completed"] = alive and int(task.t[0]) >= steps
@@ -229,9 +263,15 @@ def _write_glyph(task: WritingTask, actor, r, alive: bool, bar, arm_follow: floa
     return trace
 
 
+def _max_mm(slide: np.ndarray) -> float:
+    """The largest of a slide trace [T] (m) in mm; NaN for an empty trace."""
+    return float(1000.0 * slide.max()) if len(slide) else float("nan")
+
+
 def glyph_metrics(run: dict) -> dict:
-    """Per glyph (`<index>:<char>`) and for the whole text: Table I's errors (mm) and the
-    legibility figures (`writing_rl.task.legibility`)."""
+    """Per glyph (`<index>:<char>`) and for the whole text: Table I's errors (mm), the
+    grasp's largest slide on the pen (mm) and the legibility figures
+    (`writing_rl.task.legibility`)."""
     per_glyph, errs, nan = {}, [], float("nan")
     for k, glyph in enumerate(run["glyphs"]):
         m = run["pen_down"][k] & run["active"][k]
@@ -244,6 +284,7 @@ def glyph_metrics(run: dict) -> dict:
             "x_err_mm": float(np.abs(err[:, 0]).mean()) if len(err) else nan,
             "y_err_mm": float(np.abs(err[:, 1]).mean()) if len(err) else nan,
             "completed": bool(run["completed"][k]),
+            "max_slide_mm": _max_mm(run["slide"][k]),
             **leg.as_dict(),
         }
     allerr = np.concatenate(errs) * 1000 if errs else np.zeros((0, 2))
@@ -257,6 +298,8 @@ def glyph_metrics(run: dict) -> dict:
         "rmse_share_mean": float(np.nanmean(shares)) if np.isfinite(shares).any() else nan,
         "recognized_fraction": float(np.mean([g["recognized"] for g in per_glyph.values()])),
         "completed": bool(run["completed"].all()),
+        "max_slide_mm": _max_mm(np.concatenate(run["slide"])),
+        "slide_limit_mm": run["slide_limit_mm"],
         "dropped_at_glyph": run.get("dropped_at"),
         "drop_cause": run.get("drop_cause"),
         "glyphs": per_glyph,

@@ -1,0 +1,59 @@
+"""The writer's slide limit: a line of text ends where the grasp has slid `SLIDE_LIMIT` on the
+pen (not training's 10 mm stroke bound), the slide is measured per glyph, and a limit that
+would put the pads on the pen's tip cone is refused by name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from writing_rl.errors import ParameterError
+from writing_rl.learn.evaluate import SHIPPED, load_policy
+from writing_rl.learn.write import SLIDE_LIMIT, check_slide_limit, glyph_metrics, write_text
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_policy(SHIPPED)
+
+
+def test_a_limit_off_the_pens_shaft_or_not_a_positive_number_is_refused(shipped):
+    _, _, params = shipped
+    pen = params.pen
+    most_mm = 1000 * (pen.grasp_height - pen.tip_length - 0.01)
+    assert check_slide_limit(25.0, params) == pytest.approx(0.025)
+    assert check_slide_limit(most_mm, params) == pytest.approx(most_mm / 1000)
+    for bad in (0.0, -1.0, float("nan"), float("inf"), most_mm + 1.0):
+        with pytest.raises(ParameterError, match="slide limit"):
+            check_slide_limit(bad, params)
+
+
+def test_the_text_stops_as_slid_where_the_grasp_passes_the_limit_and_not_before(shipped):
+    actor, config, params = shipped
+    whole = write_text(actor, params, config, "11", size_mm=10.0)
+    assert whole["completed"].all() and whole["dropped_at"] is None
+    m = glyph_metrics(whole)
+    peak = m["max_slide_mm"]
+    assert 0.0 < peak < 1000 * SLIDE_LIMIT and m["slide_limit_mm"] == 1000 * SLIDE_LIMIT
+    per_glyph = [g["max_slide_mm"] for g in m["glyphs"].values()]
+    assert max(per_glyph) == pytest.approx(peak)
+    # the same text with a limit below the slide it reached: stopped, as slid, where it passed
+    limit = 0.5 * peak
+    cut = write_text(actor, params, config, "11", size_mm=10.0, slide_limit_mm=limit)
+    assert cut["drop_cause"] == "slid" and cut["dropped_at"] is not None
+    k = cut["dropped_at"]
+    assert 1000 * cut["slide"][k][-1] > limit  # the step that ended it had passed the limit
+    assert (1000 * np.concatenate(cut["slide"])[:-1] <= limit).all()  # and none before it
+
+
+def test_inhand_write_takes_the_limit_and_its_default_is_the_writers(capsys, tmp_path):
+    from writing_rl.apps.cli import main, make_parser
+
+    args = make_parser().parse_args(["write", "1"])
+    assert args.slide_limit_mm == 1000 * SLIDE_LIMIT
+    out = tmp_path / "n.png"
+    for bad in ("0", "nan", "500"):
+        assert main(["write", "1", "--slide-limit-mm", bad, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "slide" in err, err
+    assert not out.exists()
