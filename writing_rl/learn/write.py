@@ -70,7 +70,7 @@ SLIDE_LIMIT = 0.025
 bound, `TaskConfig.drop_distance`, is 10 mm: it ends a stroke to teach the policy not to slide).
 Measured on 25 December with the shipped policy, the 10 mm bound stopped "the hand can hold a
 pen" in 1 of 4 seeds and the pangram in 2 of 2 while the grasp held: over a line of text the
-slide wanders up to 15 mm and back, the pads' grip stays at 11-15 N (median per glyph, at
+slide wanders up to 15 mm and back, the pads' grip stays at 10.5-16.6 N (median per glyph, at
 least 3 N), and the glyphs past 10 mm are as legible as those before. At the default grasp (60
 mm from the tip) 25 mm leaves the pads 23 mm off the tip's cone; "grip lost" and the tilt
 bound still end the text where the hand really lets go."""
