@@ -56,4 +56,17 @@ def test_inhand_write_takes_the_limit_and_its_default_is_the_writers(capsys, tmp
         assert main(["write", "1", "--slide-limit-mm", bad, "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert "slide" in err, err
+    assert main(["write", "1", "--seed", "-1", "--out", str(out)]) == 2
+    assert "--seed" in capsys.readouterr().err
     assert not out.exists()
+    # the seed reaches the simulation: the touch noise, so the drawn line, differs
+    assert main(["write", "1", "--size", "10", "--seed", "3", "--quiet", "--out", str(out)]) == 0
+    assert out.stat().st_size > 0
+
+
+def test_another_seed_writes_another_line(shipped):
+    actor, config, params = shipped
+    a, b = (write_text(actor, params, config, "1", size_mm=10.0, seed=s) for s in (0, 3))
+    assert a["completed"].all() and b["completed"].all()
+    n = min(len(a["tip"][0]), len(b["tip"][0]))
+    assert not np.allclose(a["tip"][0][:n], b["tip"][0][:n])

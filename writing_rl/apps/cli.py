@@ -367,6 +367,7 @@ def _write(args: argparse.Namespace) -> int:
     _at_least("--speed", args.speed, 0.1)  # mm/s (None: the policy's)
     _at_least("--line-mm", args.line_mm, 1.0)  # mm (None: the arm's reach)
     _at_least("--slide-limit-mm", args.slide_limit_mm, 0.1)  # mm
+    _at_least("--seed", args.seed, 0)
     follow = _arm_follow(args.arm_follow)
     text_layout(args.text, args.size, args.line_mm)  # bad text or page: refused before loading
     actor, config, params = load_policy(Path(args.checkpoint) if args.checkpoint else SHIPPED)
@@ -381,6 +382,7 @@ def _write(args: argparse.Namespace) -> int:
         arm_follow=follow,
         line_mm=args.line_mm,
         slide_limit_mm=args.slide_limit_mm,
+        seed=args.seed,
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -943,6 +945,12 @@ def _parser_write(sub) -> None:
         help="how far the grasp may slide on the pen before the text stops as dropped, mm "
         "(default: %(default)s, writing_rl.learn.write.SLIDE_LIMIT; training ends a stroke at "
         "10 mm)",
+    )
+    write.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the simulation's seed: the touch sensors' noise (default: %(default)s)",
     )
     write.add_argument("--checkpoint", default=None, help="(default: the shipped policy)")
     write.add_argument("--out", default="runs/write.png")
