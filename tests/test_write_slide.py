@@ -64,6 +64,17 @@ def test_inhand_write_takes_the_limit_and_its_default_is_the_writers(capsys, tmp
     assert out.stat().st_size > 0
 
 
+def test_inhand_write_says_where_the_slide_limit_ended_the_text(capsys, tmp_path):
+    from writing_rl.apps.cli import main
+
+    out = tmp_path / "w.png"
+    args = ["write", "11", "--size", "10", "--slide-limit-mm", "0.1", "--quiet", "--out", str(out)]
+    assert main(args) == 0  # what was written is kept: the picture and the metrics
+    err = capsys.readouterr().err
+    assert "the grasp slid 0.1 mm on the pen: --slide-limit-mm" in err, err
+    assert out.stat().st_size > 0
+
+
 def test_another_seed_writes_another_line(shipped):
     actor, config, params = shipped
     a, b = (write_text(actor, params, config, "1", size_mm=10.0, seed=s) for s in (0, 3))

@@ -390,8 +390,11 @@ def _write(args: argparse.Namespace) -> int:
     print(_json(glyph_metrics(run), indent=2))
     if run["dropped_at"] is not None:
         k = run["dropped_at"]
+        cause = run["drop_cause"] or "unknown cause"
+        if cause == "slid":
+            cause = f"the grasp slid {run['slide_limit_mm']:g} mm on the pen: --slide-limit-mm"
         print(
-            f"the hand dropped the pen ({run['drop_cause'] or 'unknown cause'}) in glyph {k} "
+            f"the hand dropped the pen ({cause}) in glyph {k} "
             f"({run['glyphs'][k].char!r}): nothing after it was written",
             file=sys.stderr,
         )
