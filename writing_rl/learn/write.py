@@ -159,17 +159,17 @@ def write_text(
     it; None: the speed the policy trained its glyphs at, `TaskConfig.stroke_speed`), the arm
     carrying `arm_follow` (0 to 1) of each glyph's target offset along the line, the text
     ending where the grasp has slid `slide_limit_mm` on the pen (`SLIDE_LIMIT`). Returns
-    the traces, per glyph: `glyphs` (the
-    `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m, the page's frame), `pen_down`, `active`
-    [T_k] (bool), `force` [T_k] (N, true tip force), `slide` [T_k] (m, the grasp's slide on
-    the pen since the text began), `completed` [G] (bool), `dropped_at`
+    the traces, per glyph: `glyphs` (the `Glyph`s), `tip`, `estimate`, `target` [T_k, 2] (m,
+    the page's frame), `pen_down`, `active` [T_k] (bool), `force` [T_k] (N, true tip force),
+    `slide` [T_k] (m, the grasp's slide on the pen since the text began), `completed` [G]
+    (bool), `dropped_at`
     (the glyph in which the pen was dropped or the simulation went unstable, after which
     nothing more is written: its glyphs' traces are empty; None), `drop_cause` (why:
     an `END_CAUSES` name such as "slid", the grasp sliding along the pen; None),
     `touch_force`, `text`, `size_mm`, `speed_mm_s` (the glyphs' pace), `arm_follow`,
-    `slide_limit_mm` and
-    `wrist_xy` [T_k, 2] per glyph (m, from the line's start: where the stage stood when the
-    glyph began plus the arm's offset at each step, the command it was sent)."""
+    `slide_limit_mm` and `wrist_xy` [T_k, 2] per glyph (m, from the line's start: where the
+    stage stood when the glyph began plus the arm's offset at each step, the command it was
+    sent)."""
     check_arm_follow(arm_follow)
     glyphs = text_layout(text, size_mm, line_mm)
     strokes = tuple(g.stroke for g in glyphs)
