@@ -10,7 +10,7 @@ import torch
 from torchrl.checkpoint import Checkpoint
 
 from writing_rl.errors import InhandError
-from writing_rl.learn.average import average_actors, save_average
+from writing_rl.learn.average import average_actors, mixing_weights, save_average
 from writing_rl.learn.evaluate import SHIPPED, load_policy, run_config_path
 from writing_rl.learn.networks import make_networks
 from writing_rl.task.writing_task import OBS_DIM
@@ -94,3 +94,48 @@ def test_the_command_writes_a_policy_that_loads(tmp_path, capsys):
     load_policy(printed["policy"])
     assert main(["average", paths[0], "--out", str(tmp_path / "one")]) == 2
     assert "at least two" in capsys.readouterr().err
+
+
+def test_weights_mix_the_sources_in_their_proportions(tmp_path):
+    paths = [_policy(tmp_path / f"p{i}", seed=i) for i in range(2)]
+    states = [load_policy(p)[0].state_dict() for p in paths]
+    out = save_average(paths, tmp_path / "avg", weights=[3, 1])
+    mixed = load_policy(out)[0].state_dict()
+    for k, v in mixed.items():
+        if torch.is_floating_point(v):
+            by_hand = 0.75 * states[0][k].double() + 0.25 * states[1][k].double()
+            assert torch.allclose(v.double(), by_hand, rtol=1e-6, atol=1e-7), k
+    saved = json.loads((tmp_path / "avg" / "config.json").read_text())
+    assert saved["shipped_from"]["weights"] == [0.75, 0.25]
+    # a weight of 0 leaves the other source as it was
+    only_first = average_actors(paths, weights=[1, 0])[0].state_dict()
+    for k, v in only_first.items():
+        if torch.is_floating_point(v):
+            assert torch.allclose(v.double(), states[0][k].double(), atol=1e-7), k
+    assert mixing_weights(None, 4) == [0.25] * 4
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"),
+    [
+        ([1], "1 weights for 2"),
+        ([1, -1], "non-negative"),
+        ([0, 0], "sum to 0"),
+        ([1, float("nan")], "finite"),
+    ],
+)
+def test_bad_weights_are_refused_by_name(tmp_path, weights, message):
+    paths = [_policy(tmp_path / f"p{i}", seed=i) for i in range(2)]
+    with pytest.raises(InhandError, match=message):
+        average_actors(paths, weights=weights)
+
+
+def test_the_command_takes_weights(tmp_path, capsys):
+    from writing_rl.apps.cli import main
+
+    paths = [str(_policy(tmp_path / f"p{i}", seed=i)) for i in range(2)]
+    assert main(["average", *paths, "--out", str(tmp_path / "avg"), "--weights", "1", "3"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["weights"] == [0.25, 0.75]
+    assert main(["average", *paths, "--out", str(tmp_path / "bad"), "--weights", "1"]) == 2
+    assert "give one each" in capsys.readouterr().err

@@ -528,10 +528,12 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _average(args: argparse.Namespace) -> int:
-    from writing_rl.learn.average import save_average
+    from writing_rl.learn.average import mixing_weights, save_average
 
-    out = save_average(args.checkpoints, args.out, history=args.history)
-    print(_json({"policy": str(out), "averaged": [str(c) for c in args.checkpoints]}))
+    out = save_average(args.checkpoints, args.out, history=args.history, weights=args.weights)
+    averaged = [str(c) for c in args.checkpoints]
+    weights = mixing_weights(args.weights, len(averaged))
+    print(_json({"policy": str(out), "averaged": averaged, "weights": weights}))
     return 0
 
 
@@ -1039,6 +1041,14 @@ def _parser_average(sub) -> None:
     avg.add_argument("checkpoints", nargs="+", help="two or more checkpoints of one network")
     avg.add_argument("--out", required=True, help="folder for policy.torchrl and config.json")
     avg.add_argument("--history", default="", help="how the sources came to be (in config.json)")
+    avg.add_argument(
+        "--weights",
+        nargs="+",
+        type=float,
+        default=None,
+        help="one non-negative weight per checkpoint, normalized to sum to 1 (default: equal; "
+        "3 1: 3/4 of the first, 1/4 of the second)",
+    )
     avg.set_defaults(func=_average)
 
 

@@ -4,9 +4,11 @@ Fine-tunes that start from the same checkpoint tend to stay in one basin of the 
 mean of their weights is itself a good policy and often better than each ("model soups",
 Wortsman et al., ICML 2022). `average_actors` averages every floating-point parameter and
 buffer of the actors (the observation normalization's running mean, variance and count
-included) with equal weights; `save_average` writes the result as a shipped policy is written
-(`writing_rl.learn.evaluate.write_policy`, as `save_actor` does: the actor alone, weights
-only, the first checkpoint's run `config.json` beside it with `shipped_from` naming every source).
+included), with equal weights or with the `weights` given (normalized to sum to 1: weights
+3 and 1 are 3/4 of the first and 1/4 of the second); `save_average` writes the result as a
+shipped policy is written (`writing_rl.learn.evaluate.write_policy`, as `save_actor` does: the
+actor alone, weights only, the first checkpoint's run `config.json` beside it with
+`shipped_from` naming every source and its weight).
 
 The checkpoints must be the same network (the same hidden sizes and layers) reading the same
 observation with the same action interface: the run configurations' task and network fields
@@ -16,6 +18,7 @@ must agree, or the mean of their weights is not a policy of either task. Trainin
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -44,17 +47,37 @@ def _agree(configs: list, paths: list[Path]) -> None:
             )
 
 
-def average_actors(checkpoints: list[str | Path]):
+def mixing_weights(weights, count: int) -> list[float]:
+    """`weights` (one per checkpoint, finite, >= 0, not all 0) normalized to sum to 1; None:
+    `count` equal ones."""
+    if weights is None:
+        return [1.0 / count] * count
+    w = [float(x) for x in weights]
+    if len(w) != count:
+        raise InhandError(f"average: {len(w)} weights for {count} checkpoints: give one each")
+    bad = [x for x in w if not math.isfinite(x) or x < 0]
+    if bad:
+        raise InhandError(f"average: weights must be finite and non-negative (got {bad})")
+    if sum(w) <= 0:
+        raise InhandError("average: the weights sum to 0: give at least one positive weight")
+    return [x / sum(w) for x in w]
+
+
+def average_actors(checkpoints: list[str | Path], weights=None):
     """The actor whose every floating-point parameter and buffer is the mean over the
-    `checkpoints`' actors (loaded by `load_policy`: nothing is unpickled), with the first
-    checkpoint's run configuration and simulator parameters: (actor, config, params)."""
+    `checkpoints`' actors (loaded by `load_policy`: nothing is unpickled), weighted by
+    `weights` (`mixing_weights`; None: equal), with the first checkpoint's run configuration
+    and simulator parameters: (actor, config, params)."""
     from writing_rl.learn.evaluate import load_policy
 
     paths = [Path(c) for c in checkpoints]
     if len(paths) < 2:
         raise InhandError(f"average: give at least two checkpoints (got {len(paths)})")
     if len(set(p.resolve() for p in paths)) < len(paths):
-        raise InhandError("average: a checkpoint is given twice (it would weigh double)")
+        raise InhandError(
+            "average: a checkpoint is given twice (it would weigh double; --weights weighs one)"
+        )
+    w = mixing_weights(weights, len(paths))
     loaded = [load_policy(p) for p in paths]
     _agree([cfg for _, cfg, _ in loaded], paths)
     states = [actor.state_dict() for actor, _, _ in loaded]
@@ -66,7 +89,7 @@ def average_actors(checkpoints: list[str | Path]):
     for k in keys:
         v = states[0][k]
         if torch.is_floating_point(v):
-            total = torch.stack([s[k].double() for s in states]).mean(0)
+            total = sum(wi * s[k].double() for wi, s in zip(w, states, strict=True))
             mean[k] = total.to(v.dtype)
         else:
             mean[k] = v
@@ -75,16 +98,20 @@ def average_actors(checkpoints: list[str | Path]):
     return actor, config, params
 
 
-def save_average(checkpoints: list[str | Path], folder: str | Path, history: str = "") -> Path:
-    """`average_actors(checkpoints)` written to `folder/policy.torchrl` (actor only, weights
-    only) with the first checkpoint's run `config.json` beside it, its `shipped_from` naming
-    the sources and `history`; `load_policy(folder / "policy.torchrl")` reads it back."""
+def save_average(
+    checkpoints: list[str | Path], folder: str | Path, history: str = "", weights=None
+) -> Path:
+    """`average_actors(checkpoints, weights)` written to `folder/policy.torchrl` (actor only,
+    weights only) with the first checkpoint's run `config.json` beside it, its `shipped_from`
+    naming the sources, their normalized weights and `history`; `load_policy(folder /
+    "policy.torchrl")` reads it back."""
     from writing_rl.learn.evaluate import write_policy
 
-    actor, _, _ = average_actors(checkpoints)
+    actor, _, _ = average_actors(checkpoints, weights)
     shipped_from = {
         "checkpoint": [str(c) for c in checkpoints],
         "average": "the mean of the checkpoints' actor weights (inhand average)",
+        "weights": mixing_weights(weights, len(checkpoints)),
         "history": history,
     }
     return write_policy(actor, checkpoints[0], folder, shipped_from)
