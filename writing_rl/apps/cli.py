@@ -530,9 +530,9 @@ def _export(args: argparse.Namespace) -> int:
 def _average(args: argparse.Namespace) -> int:
     from writing_rl.learn.average import mixing_weights, save_average
 
-    out = save_average(args.checkpoints, args.out, history=args.history, weights=args.weights)
+    weights = mixing_weights(args.weights, len(args.checkpoints))  # refused before any loading
+    out = save_average(args.checkpoints, args.out, history=args.history, weights=weights)
     averaged = [str(c) for c in args.checkpoints]
-    weights = mixing_weights(args.weights, len(averaged))
     print(_json({"policy": str(out), "averaged": averaged, "weights": weights}))
     return 0
 

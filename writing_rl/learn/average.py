@@ -107,11 +107,12 @@ def save_average(
     "policy.torchrl")` reads it back."""
     from writing_rl.learn.evaluate import write_policy
 
-    actor, _, _ = average_actors(checkpoints, weights)
+    w = mixing_weights(weights, len(checkpoints))
+    actor, _, _ = average_actors(checkpoints, w)
     shipped_from = {
         "checkpoint": [str(c) for c in checkpoints],
         "average": "the mean of the checkpoints' actor weights (inhand average)",
-        "weights": mixing_weights(weights, len(checkpoints)),
+        "weights": w,
         "history": history,
     }
     return write_policy(actor, checkpoints[0], folder, shipped_from)
